@@ -1,0 +1,36 @@
+"""The fixed-threshold contact estimator of Mrva & Faigl (seed eqs. 3-4).
+
+err(k) = theta_des - theta_real; a foot-strike is declared when the error of a checked joint
+exceeds a fixed threshold. The expected position of a free leg is simply the goal in force.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gait.contact import Estimate
+
+# rad per joint (coxa, femur, tibia). The coxa moves sideways and meets the ground last, so it
+# is not checked by default; femur and tibia carry the body's weight at touchdown.
+DEFAULT_THRESHOLDS = (np.inf, 0.06, 0.06)
+
+
+@dataclass
+class ThresholdEstimator:
+    thresholds: tuple[float, float, float] = DEFAULT_THRESHOLDS
+    name: str = "threshold"
+
+    def __post_init__(self):
+        t = np.asarray(self.thresholds, dtype=float)
+        if t.shape != (3,) or np.isnan(t).any() or (t <= 0).any():
+            raise ValueError(f"thresholds must be 3 positive numbers, got {self.thresholds!r}")
+        self._t = t
+
+    def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
+        pass  # stateless
+
+    def update(self, leg: int, goal: np.ndarray, measured: np.ndarray, checking: bool) -> Estimate:
+        error = goal - measured
+        contact = bool(checking and (np.abs(error) > self._t).any())
+        return Estimate(goal, error, contact)

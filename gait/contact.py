@@ -1,0 +1,33 @@
+"""The estimator interface the gait engine calls during a swing (DESIGN section 2).
+
+Defined here, where it is used, so `gait` never imports an estimator implementation. Timing of
+one call at tick k: `goal` is the goal that was in force during the last tick (sent at k-1),
+`measured` the position just read at k. The estimator returns where a collision-free leg would
+be now (`expected`) and its decision. It owns its decision rule: a fixed threshold, a model's
+error statistics, a CUSUM, ...
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Estimate:
+    expected: np.ndarray  # (3,) expected joint positions of a free leg, rad
+    error: np.ndarray  # (3,) expected - measured, rad
+    contact: bool
+
+
+class ContactEstimator(Protocol):
+    name: str
+
+    def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
+        """A swing of `leg` begins: reset per-leg state from the measurement."""
+
+    def update(
+        self, leg: int, goal: np.ndarray, measured: np.ndarray, checking: bool
+    ) -> Estimate:
+        """One tick of a swing. `checking` is True while the foot descends."""

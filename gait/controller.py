@@ -1,0 +1,449 @@
+"""The pure controller: lifecycle (sit, stand, walk), the adaptive gait, IK to 18 goals.
+
+It does no I/O and reads no clock: `step(measured)` is called once per 10 ms tick with the 18
+joint positions just read and returns the 18 goals to write. The daemon steps it in real time,
+the offline tools in lockstep with the physics world, faster than real time.
+
+Walking follows the adaptive gait of Faigl & Cizek (seed section 3.3, Fig. 5 and 9): in each
+gait frame the frame's legs swing along a Cartesian path while the others stand; a descending
+leg is checked for contact every tick and, on contact, holds its current joint positions; a leg
+that meets nothing stops at a final position `search_depth` below the expected ground. When all
+swinging legs are down, a body phase levels the body on the actual footholds (height and
+attitude) and moves it along the commanded velocity. The regular gait is the same cycle open
+loop: swings end on the expected ground and the body is not levelled.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from gait.body import FootTransform, body_step
+from gait.contact import ContactEstimator, Estimate
+from gait.kinematics import LegKinematics, robot_kinematics
+from gait.patterns import GaitPattern, gait_pattern
+from gait.robot import LEG_NAMES, Robot
+from gait.trajectory import SwingPath, SwingShape, plan_swing
+
+DT = 0.01  # s, the control tick
+
+
+class RobotState(str, Enum):
+    SITTING = "sitting"
+    STANDING_UP = "standing_up"
+    STANDING = "standing"
+    WALKING = "walking"
+    SITTING_DOWN = "sitting_down"
+
+
+class LegState(str, Enum):
+    STANCE = "stance"
+    SWING_UP = "swing_up"  # lifting and moving forward: no contact check
+    SWING_DOWN = "swing_down"  # descending: contact checked every tick
+    HOLD = "hold"  # down (contact or final position), waiting for the other swinging legs
+    MOVE = "move"  # standing up or sitting down
+
+
+class GaitMode(str, Enum):
+    ADAPTIVE = "adaptive"
+    REGULAR = "regular"
+
+
+class FramePhase(str, Enum):
+    SWING = "swing"
+    BODY = "body"
+
+
+class CommandRejected(ValueError):
+    """A command that is not allowed in the current state; the message says why."""
+
+
+@dataclass(frozen=True)
+class Velocity:
+    vx: float = 0.0  # m/s, body frame
+    vy: float = 0.0
+    yaw_rate: float = 0.0  # rad/s
+
+    def is_zero(self) -> bool:
+        return self.vx == 0.0 and self.vy == 0.0 and self.yaw_rate == 0.0
+
+
+@dataclass(frozen=True)
+class SwingRecord:
+    """One finished swing, for evaluation against ground truth and for telemetry."""
+
+    leg: int
+    start_tick: int  # first tick of the swing (the first new goal)
+    descend_tick: int  # first tick with the contact check active
+    touchdown_tick: int  # tick the nominal foothold was commanded
+    end_tick: int  # tick the leg stopped
+    reason: str  # "contact" (estimator), "final" (no contact found), "open_loop" (regular)
+
+
+@dataclass
+class _Swing:
+    path: SwingPath
+    joints: np.ndarray  # (N, 3) IK of the path
+    start_tick: int
+    index: int = -1
+    descend_tick: int = -1
+
+
+@dataclass
+class _LegMotion:
+    """A straight Cartesian move of all feet (stand-up, sit-down)."""
+
+    start: np.ndarray  # (6, 3) body frame
+    end: np.ndarray
+    ticks: int
+    tick: int = 0
+
+
+@dataclass
+class GaitSettings:
+    gait: GaitPattern
+    mode: GaitMode
+    shape: SwingShape
+
+
+class Controller:
+    """The whole-robot controller, stepped once per tick."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        estimator: ContactEstimator,
+        *,
+        gait: str = "tripod",
+        mode: str = "adaptive",
+        swing: str = "triangle",
+        history: int = 256,
+    ):
+        self.robot = robot
+        self.kin: tuple[LegKinematics, ...] = robot_kinematics(robot)
+        self.g = robot.gait
+        self.estimator = estimator
+        self.settings = GaitSettings(gait_pattern(gait), GaitMode(mode), SwingShape(swing))
+        self._pending: GaitSettings | None = None
+        self.tick = 0
+        self.state = RobotState.SITTING
+        self.velocity = Velocity()
+        self.leg_states = [LegState.STANCE] * 6
+        self.phase = FramePhase.SWING
+        self.frame = 0
+        self.feet = self.sit_feet()  # (6, 3) commanded stance feet, body frame
+        self.goals = self._ik_all(self.feet)
+        self.measured = self.goals.copy()
+        self.estimates: list[Estimate | None] = [None] * 6
+        self.contact = np.zeros(6, dtype=bool)
+        self.swings: deque[SwingRecord] = deque(maxlen=history)
+        self.swing_count = 0
+        self._swing: dict[int, _Swing] = {}
+        self._held: dict[int, np.ndarray] = {}
+        self._held_reason: dict[int, str] = {}
+        self._motion: _LegMotion | None = None
+        self._body: tuple[FootTransform, np.ndarray, int, int] | None = None
+        self._stop_requested = False
+        self._nominal_ticks: dict[SwingShape, int] = {}
+
+    # --- poses ---------------------------------------------------------------------------
+    def _pose(self, reach: float, height: float) -> np.ndarray:
+        return np.array([k.leg_to_body((reach, 0.0, -height)) for k in self.kin])
+
+    def sit_feet(self) -> np.ndarray:
+        return self._pose(self.g.sit_reach, self.g.sit_height)
+
+    def stand_feet(self) -> np.ndarray:
+        return self._pose(self.g.stand_reach, self.g.stand_height)
+
+    def sit_joints(self) -> np.ndarray:
+        """The 18 joint angles of the sitting pose (the robot's power-up pose)."""
+        return self._ik_all(self.sit_feet())
+
+    def _ik_all(self, feet: np.ndarray) -> np.ndarray:
+        return np.concatenate([self._ik(i, feet[i]) for i in range(6)])
+
+    def _ik(self, leg: int, p_body: np.ndarray) -> np.ndarray:
+        # Planned feet stay inside the workspace (clamped strides); the nearest-point IK only
+        # guards against the odd sample just outside it, and never returns a NaN.
+        return self.kin[leg].ik_nearest_body(p_body)
+
+    # --- commands (validated here; the daemon maps CommandRejected to an error reply) ------
+    def stand(self) -> None:
+        if self.state in (RobotState.STANDING, RobotState.STANDING_UP, RobotState.WALKING):
+            return
+        self._move_feet(self.stand_feet(), RobotState.STANDING_UP)
+
+    def sit(self) -> None:
+        if self.state in (RobotState.SITTING, RobotState.SITTING_DOWN):
+            return
+        if self.state is RobotState.WALKING:
+            raise CommandRejected("stop walking before sitting down")
+        self._move_feet(self.sit_feet(), RobotState.SITTING_DOWN)
+
+    def walk(self, vx: float, vy: float, yaw_rate: float) -> Velocity:
+        if self.state not in (RobotState.STANDING, RobotState.WALKING):
+            raise CommandRejected(f"cannot walk while {self.state.value}; stand up first")
+        self.velocity = self.clamp_velocity(Velocity(vx, vy, yaw_rate))
+        self._stop_requested = False
+        if self.state is RobotState.STANDING:
+            self.state = RobotState.WALKING
+            self._begin_frame()
+        return self.velocity
+
+    def stop(self) -> None:
+        """Stop walking: the current frame finishes (feet down), then the robot stands."""
+        self.velocity = Velocity()
+        if self.state is RobotState.WALKING:
+            self._stop_requested = True
+
+    def set_gait(self, name: str) -> None:
+        self._queue(gait=gait_pattern(name))
+
+    def set_mode(self, name: str) -> None:
+        try:
+            mode = GaitMode(name)
+        except ValueError:
+            raise ValueError(f"unknown mode {name!r}; modes are adaptive, regular") from None
+        self._queue(mode=mode)
+
+    def set_swing(self, name: str) -> None:
+        try:
+            shape = SwingShape(name)
+        except ValueError:
+            names = ", ".join(s.value for s in SwingShape)
+            raise ValueError(f"unknown swing shape {name!r}; shapes are {names}") from None
+        self._queue(shape=shape)
+
+    def set_estimator(self, estimator: ContactEstimator) -> None:
+        """Takes effect at the next tick; swings in progress restart the new estimator's state."""
+        self.estimator = estimator
+        for leg, sw in self._swing.items():
+            i = 3 * leg
+            estimator.start_swing(leg, self.measured[i : i + 3], self.goals[i : i + 3])
+
+    def _queue(self, **changes) -> None:
+        base = self._pending or self.settings
+        new = GaitSettings(**{**base.__dict__, **changes})
+        if self.state is RobotState.WALKING:
+            self._pending = new  # applied at the next frame boundary
+        else:
+            self.settings = new
+
+    # --- velocity limits ---------------------------------------------------------------------
+    def frame_duration(self) -> float:
+        """Nominal duration of one gait frame on flat ground, s."""
+        n = self._nominal_swing_ticks()
+        return (n + round(self.g.body_duration / DT)) * DT
+
+    def _nominal_swing_ticks(self) -> int:
+        shape = self.settings.shape
+        if shape not in self._nominal_ticks:
+            self._nominal_ticks[shape] = self._plan_nominal_swing(shape)
+        return self._nominal_ticks[shape]
+
+    def _plan_nominal_swing(self, shape: SwingShape) -> int:
+        neutral = self.stand_feet()[0]
+        stride = self.g.max_stride
+        end = neutral + np.array([stride / 2, 0.0, 0.0])
+        start = neutral - np.array([stride / 2, 0.0, 0.0])
+        path = plan_swing(
+            shape, start, end, step=self.g.swing_step, height=self.g.swing_height,
+            depth=0.0, circumradius=self.g.triangle_circumradius,
+        )
+        return len(path)
+
+    def cycle_strides(self, v: Velocity) -> np.ndarray:
+        """(6, 2) foot travel per gait cycle in the body frame at velocity v."""
+        n = len(self.settings.gait.frames)
+        tf = self.frame_duration()
+        neutral = self.stand_feet()
+        # Velocity of a ground point under each foot relative to the body: v + w x p.
+        vel = np.column_stack([
+            v.vx - v.yaw_rate * neutral[:, 1],
+            v.vy + v.yaw_rate * neutral[:, 0],
+        ])
+        return vel * tf * n
+
+    def clamp_velocity(self, v: Velocity) -> Velocity:
+        """Scale the command so that no foot travels more than max_stride per cycle."""
+        for name, value in (("vx", v.vx), ("vy", v.vy), ("yaw_rate", v.yaw_rate)):
+            if not math.isfinite(value):
+                raise ValueError(f"{name} must be finite, got {value}")
+        longest = float(np.linalg.norm(self.cycle_strides(v), axis=1).max())
+        if longest <= self.g.max_stride:
+            return v
+        k = self.g.max_stride / longest
+        return Velocity(v.vx * k, v.vy * k, v.yaw_rate * k)
+
+    def max_speed(self) -> float:
+        """Fastest forward speed the current gait allows, m/s."""
+        return self.clamp_velocity(Velocity(10.0, 0.0, 0.0)).vx
+
+    # --- the tick ------------------------------------------------------------------------------
+    def step(self, measured: np.ndarray) -> np.ndarray:
+        """One control tick: measured (18,) rad -> goals (18,) rad."""
+        self.tick += 1
+        self.measured = np.asarray(measured, dtype=float)
+        if self.state in (RobotState.STANDING_UP, RobotState.SITTING_DOWN):
+            self._step_motion()
+        elif self.state is RobotState.WALKING:
+            if self.phase is FramePhase.SWING:
+                self._step_swing()
+            else:
+                self._step_body()
+        return self.goals
+
+    def _move_feet(self, target: np.ndarray, state: RobotState) -> None:
+        ticks = max(1, round(self.g.stand_duration / DT))
+        self._motion = _LegMotion(self.feet.copy(), target, ticks)
+        self.state = state
+        self.leg_states = [LegState.MOVE] * 6
+
+    def _step_motion(self) -> None:
+        m = self._motion
+        m.tick += 1
+        u = m.tick / m.ticks
+        s = u * u * (3.0 - 2.0 * u)
+        self.feet = m.start + (m.end - m.start) * s
+        self.goals = self._ik_all(self.feet)
+        if m.tick >= m.ticks:
+            self._motion = None
+            self.state = (
+                RobotState.STANDING if self.state is RobotState.STANDING_UP else RobotState.SITTING
+            )
+            self.leg_states = [LegState.STANCE] * 6
+
+    # --- walking: frames -----------------------------------------------------------------------
+    def _begin_frame(self) -> None:
+        if self._pending is not None:
+            if self._pending.gait != self.settings.gait:
+                self.frame = 0
+            self.settings, self._pending = self._pending, None
+        if self._stop_requested:
+            self._stop_requested = False
+            self.state = RobotState.STANDING
+            self.leg_states = [LegState.STANCE] * 6
+            return
+        self.phase = FramePhase.SWING
+        strides = self.cycle_strides(self.velocity)
+        neutral = self.stand_feet()
+        adaptive = self.settings.mode is GaitMode.ADAPTIVE
+        self._swing.clear()
+        self._held.clear()
+        self._held_reason.clear()
+        for leg in self.settings.gait.swinging(self.frame):
+            target = neutral[leg].copy()
+            target[:2] += strides[leg] / 2.0
+            path = plan_swing(
+                self.settings.shape, self.feet[leg], target, step=self.g.swing_step,
+                height=self.g.swing_height, depth=self.g.search_depth if adaptive else 0.0,
+                circumradius=self.g.triangle_circumradius,
+            )
+            joints = np.array([self._ik(leg, p) for p in path.points])
+            self._swing[leg] = _Swing(path, joints, self.tick + 1)
+            self.leg_states[leg] = LegState.SWING_UP
+            i = 3 * leg
+            self.estimator.start_swing(leg, self.measured[i : i + 3], self.goals[i : i + 3])
+
+    def _step_swing(self) -> None:
+        adaptive = self.settings.mode is GaitMode.ADAPTIVE
+        for leg, sw in self._swing.items():
+            if leg in self._held:
+                continue
+            i = 3 * leg
+            q = self.measured[i : i + 3]
+            checking = adaptive and sw.index >= 0 and bool(sw.path.descending[sw.index])
+            est = self.estimator.update(leg, self.goals[i : i + 3].copy(), q, checking)
+            self.estimates[leg] = est
+            self.contact[leg] = checking and est.contact
+            if self.contact[leg]:
+                self._hold(leg, q.copy(), "contact")
+                continue
+            sw.index += 1
+            if sw.index >= len(sw.path):
+                self._hold(leg, self.goals[i : i + 3].copy(), "final" if adaptive else "open_loop")
+                continue
+            if sw.path.descending[sw.index]:
+                self.leg_states[leg] = LegState.SWING_DOWN
+                if sw.descend_tick < 0:
+                    sw.descend_tick = self.tick
+            self.goals[i : i + 3] = sw.joints[sw.index]
+        if len(self._held) == len(self._swing):
+            self._begin_body()
+
+    def _hold(self, leg: int, q: np.ndarray, reason: str) -> None:
+        sw = self._swing[leg]
+        i = 3 * leg
+        self.goals[i : i + 3] = q
+        self._held[leg] = q
+        self._held_reason[leg] = reason
+        self.leg_states[leg] = LegState.HOLD
+        td = sw.start_tick + sw.path.touchdown_index
+        self.swings.append(SwingRecord(leg, sw.start_tick, sw.descend_tick, td, self.tick, reason))
+        self.swing_count += 1
+
+    def _begin_body(self) -> None:
+        for leg, q in self._held.items():
+            self.feet[leg] = self.kin[leg].fk_body(q)
+        adaptive = self.settings.mode is GaitMode.ADAPTIVE
+        footholds = None
+        if adaptive:
+            footholds = np.array([
+                self.kin[k].fk_body(self.measured[3 * k : 3 * k + 3]) for k in range(6)
+            ])
+        tf = self.frame_duration()
+        v = self.velocity
+        transform = body_step(
+            footholds, stand_height=self.g.stand_height, max_tilt=self.g.max_level_tilt,
+            max_lift=self.g.search_depth, displacement=np.array([v.vx, v.vy]) * tf,
+            yaw=v.yaw_rate * tf,
+        )
+        ticks = max(1, round(self.g.body_duration / DT))
+        self._body = (transform, self.feet.copy(), ticks, 0)
+        self.phase = FramePhase.BODY
+        self.leg_states = [LegState.STANCE] * 6
+        self.contact[:] = False
+
+    def _step_body(self) -> None:
+        transform, start, ticks, k = self._body
+        k += 1
+        u = k / ticks
+        s = u * u * (3.0 - 2.0 * u)
+        self.feet = transform.apply(start, s)
+        self.goals = self._ik_all(self.feet)
+        self._body = (transform, start, ticks, k)
+        if k >= ticks:
+            self._body = None
+            self.frame += 1
+            self._begin_frame()
+
+    # --- introspection -----------------------------------------------------------------------
+    def snapshot(self) -> dict:
+        """Plain-data view of the controller state for telemetry (no numpy objects)."""
+        return {
+            "tick": self.tick,
+            "state": self.state.value,
+            "gait": self.settings.gait.name,
+            "mode": self.settings.mode.value,
+            "swing": self.settings.shape.value,
+            "phase": self.phase.value,
+            "frame": self.frame,
+            "velocity": [self.velocity.vx, self.velocity.vy, self.velocity.yaw_rate],
+            "legs": {
+                LEG_NAMES[k]: {
+                    "state": self.leg_states[k].value,
+                    "contact": bool(self.contact[k]),
+                    "expected": None if self.estimates[k] is None else self.estimates[k].expected.tolist(),
+                    "error": None if self.estimates[k] is None else self.estimates[k].error.tolist(),
+                }
+                for k in range(6)
+            },
+            "goals": self.goals.tolist(),
+            "measured": self.measured.tolist(),
+            "estimator": getattr(self.estimator, "name", type(self.estimator).__name__),
+            "swings": self.swing_count,
+        }

@@ -1,0 +1,137 @@
+"""Cartesian foot trajectories: swing shapes as polylines, resampled per control tick.
+
+The seed thesis interpolates the foot in Cartesian space with a fixed step (0.4 mm for its
+datasets) and converts each sample with IK; joint-space steps then vary slightly, which is what
+the robot really executes. Shapes are built as waypoint polylines (curves as fine polylines) and
+resampled at equal arc length, either by step length or by duration.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+
+def polyline_length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+
+
+def _resample(points: np.ndarray, n_segments: int) -> np.ndarray:
+    """n_segments + 1 points at equal arc length along the polyline, both ends included."""
+    points = np.asarray(points, dtype=float)
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = cum[-1]
+    if total <= 0.0 or n_segments < 1:
+        return np.repeat(points[-1:], max(n_segments, 0) + 1, axis=0)
+    s = np.linspace(0.0, total, n_segments + 1)
+    return np.stack([np.interp(s, cum, points[:, k]) for k in range(points.shape[1])], axis=1)
+
+
+def interpolate_by_step(points: np.ndarray, step: float) -> np.ndarray:
+    """Samples no more than `step` apart along the path (the seed's fixed Cartesian step)."""
+    if not step > 0:
+        raise ValueError(f"interpolation step must be > 0, got {step}")
+    n = max(1, math.ceil(polyline_length(points) / step - 1e-9))
+    return _resample(points, n)
+
+
+def interpolate_by_duration(points: np.ndarray, duration: float, dt: float) -> np.ndarray:
+    """Samples at every dt of a constant-speed traversal taking `duration` seconds."""
+    if not (duration > 0 and dt > 0):
+        raise ValueError(f"duration and dt must be > 0, got {duration}, {dt}")
+    return _resample(points, max(1, round(duration / dt)))
+
+
+def interpolate_by_density(points: np.ndarray, points_per_cm: float) -> np.ndarray:
+    """Each segment of the polyline gets `points_per_cm` samples per cm (seed section 5.11.1)."""
+    if not points_per_cm > 0:
+        raise ValueError(f"points per cm must be > 0, got {points_per_cm}")
+    out = [np.asarray(points[:1], dtype=float)]
+    for a, b in zip(points[:-1], points[1:]):
+        n = max(1, round(np.linalg.norm(b - a) * 100.0 * points_per_cm))
+        out.append(_resample(np.stack([a, b]), n)[1:])
+    return np.concatenate(out)
+
+
+class SwingShape(str, Enum):
+    TRIANGLE = "triangle"
+    RECTANGLE = "rectangle"
+    HALF_ELLIPSE = "half-ellipse"
+
+
+@dataclass(frozen=True)
+class SwingPath:
+    """Sampled swing: foot positions per tick and where the contact check is active."""
+
+    points: np.ndarray  # (N, 3), first sample is one step after the start point
+    descending: np.ndarray  # (N,) bool: past the apex and moving down -> check for contact
+    touchdown_index: int  # sample where the nominal foothold (expected ground) is reached
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def swing_waypoints(
+    shape: SwingShape, start, end, *, height: float, depth: float, circumradius: float
+) -> tuple[np.ndarray, int]:
+    """Waypoints of a swing from `start` to the nominal foothold `end`, then `depth` below it.
+
+    Returns (waypoints, index of the waypoint at the nominal foothold).
+    * triangle: up to an apex above the midpoint, 1.5 * circumradius above the start (the seed's
+      equilateral deployment triangle when the stride equals circumradius * sqrt 3), down to end;
+    * rectangle: straight up by `height`, forward, straight down (the baseline controller);
+    * half-ellipse: a half ellipse of semi-axes stride/2 and `height` in the vertical plane.
+    """
+    start = np.asarray(start, dtype=float)
+    end = np.asarray(end, dtype=float)
+    top = max(start[2], end[2])
+    if shape is SwingShape.TRIANGLE:
+        apex = (start + end) / 2.0
+        apex[2] = top + 1.5 * circumradius
+        pts = [start, apex, end]
+    elif shape is SwingShape.RECTANGLE:
+        pts = [start, np.array([*start[:2], top + height]), np.array([*end[:2], top + height]), end]
+    elif shape is SwingShape.HALF_ELLIPSE:
+        a = np.linspace(math.pi, 0.0, 33)
+        frac = (1.0 - np.cos(a)) / 2.0  # 0 -> 1 along the chord
+        chord = start[None, :] + frac[:, None] * (end - start)[None, :]
+        # Lift so the apex is `height` above the higher end whatever the chord's slope.
+        chord[:, 2] += np.sin(a) * (top + height - chord[:, 2])
+        chord[0], chord[-1] = start, end
+        pts = list(chord)
+    else:  # pragma: no cover - Enum exhausts the cases
+        raise ValueError(f"unknown swing shape {shape!r}")
+    touchdown = len(pts) - 1
+    if depth > 0:
+        pts.append(end - np.array([0.0, 0.0, depth]))
+    return np.array(pts), touchdown
+
+
+def plan_swing(
+    shape: SwingShape,
+    start,
+    end,
+    *,
+    step: float,
+    height: float,
+    depth: float,
+    circumradius: float,
+) -> SwingPath:
+    """A swing resampled by fixed Cartesian step, with the descending (contact-check) mask."""
+    waypoints, td = swing_waypoints(
+        shape, start, end, height=height, depth=depth, circumradius=circumradius
+    )
+    upto_td = interpolate_by_step(waypoints[: td + 1], step)
+    parts = [upto_td[1:]]
+    if len(waypoints) > td + 1:
+        parts.append(interpolate_by_step(waypoints[td:], step)[1:])
+    points = np.concatenate(parts)
+    touchdown_index = len(upto_td) - 2
+    z = points[:, 2]
+    apex = int(np.flatnonzero(z >= z.max() - 1e-9)[-1])
+    descending = np.zeros(len(points), dtype=bool)
+    descending[apex + 1 :] = True
+    return SwingPath(points, descending, max(touchdown_index, 0))

@@ -1,0 +1,63 @@
+"""Shared command-line plumbing: one-line errors with exit 2, atomic outputs, progress."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+class UserError(Exception):
+    """A mistake in the user's input: reported as one line on stderr, exit status 2."""
+
+
+def write_json_atomic(path: str | Path, data: dict) -> None:
+    """Write JSON through a temporary file and a rename, so no partial file is ever left."""
+    path = Path(path)
+    if path.parent and not path.parent.exists():
+        raise UserError(f"{path}: directory {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, allow_nan=False, default=_plain)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _plain(obj):
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+class Progress:
+    """A bar on a terminal, a line every few seconds otherwise."""
+
+    def __init__(self, label: str, stream=sys.stderr, every: float = 5.0):
+        self.label, self.stream, self.every = label, stream, every
+        self.tty = stream.isatty()
+        self._last = 0.0
+
+    def __call__(self, fraction: float) -> None:
+        now = time.monotonic()
+        if self.tty:
+            n = int(30 * fraction)
+            self.stream.write(f"\r{self.label} [{'#' * n}{'.' * (30 - n)}] {100 * fraction:3.0f}%")
+            self.stream.flush()
+        elif now - self._last >= self.every:
+            self.stream.write(f"{self.label}: {100 * fraction:.0f}%\n")
+            self.stream.flush()
+            self._last = now
+
+    def done(self) -> None:
+        if self.tty:
+            self.stream.write("\n")

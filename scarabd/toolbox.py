@@ -1,0 +1,95 @@
+"""`scarab`: the offline toolbox, one subcommand per job (DESIGN section 5.2)."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from scarabd.cliutil import Progress, UserError, write_json_atomic
+
+
+def _cmd_walk(args) -> int:
+    from gait.patterns import GAIT_NAMES
+    from hal.emulator.effects import parse_effect
+    from scarabd.simulation import WalkConfig, run_walk
+
+    if args.distance <= 0 or args.distance > 50:
+        raise UserError(f"--distance must be in (0, 50] m, got {args.distance}")
+    try:
+        effects = tuple(parse_effect(s) for s in args.effect)
+    except ValueError as exc:
+        raise UserError(f"--effect: {exc}") from None
+    cfg = WalkConfig(
+        terrain=args.terrain, gait=args.gait, mode=args.mode, swing=args.swing,
+        distance=args.distance, seed=args.seed, speed=args.speed, effects=effects,
+    )
+    progress = Progress(f"walk {args.terrain}/{args.gait}/{args.mode}")
+    result = run_walk(cfg, progress=progress)
+    progress.done()
+    td = result["touchdowns"]
+    recall = "n/a" if td["recall"] is None else f"{100 * td['recall']:.1f} %"
+    print(
+        f"{result['gait']} {result['mode']} on {result['terrain']}: walked {result['distance_m']:.2f} m "
+        f"in {result['walk_time_s']:.1f} s ({100 * result['mean_speed_m_s']:.1f} cm/s), "
+        f"{'FELL: ' + result['fall'] if result['fell'] else 'no fall'}\n"
+        f"  touchdowns {td['touchdowns']}, detected within {td['detected_within']} ticks {recall}, "
+        f"late {td['late']}, missed {td['missed']}, premature {td['premature']}\n"
+        f"  trunk tilt mean {result['tilt_rad']['mean']:.3f} rad, max {result['tilt_rad']['max']:.3f} rad; "
+        f"real-time factor {result['real_time_factor']:.1f}x"
+    )
+    if args.json:
+        write_json_atomic(args.json, result)
+    return 0 if result["reached"] else 1
+
+
+def _cmd_bench(args) -> int:
+    if args.what == "world":
+        from hal.emulator.bench import bench_world
+
+        result = bench_world(seconds=args.seconds)
+        print(f"world real-time factor: {result['real_time_factor']:.1f}x (median of {len(result['runs'])} runs)")
+    else:  # argparse restricts the choices
+        raise UserError(f"unknown benchmark {args.what!r}")
+    if args.json:
+        write_json_atomic(args.json, result)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from gait.patterns import GAIT_NAMES
+
+    p = argparse.ArgumentParser(prog="scarab", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    w = sub.add_parser("walk", help="walk the simulated robot and score the run")
+    w.add_argument("--terrain", choices=["flat", "steps", "rough"], default="flat")
+    w.add_argument("--gait", choices=list(GAIT_NAMES), default="tripod")
+    w.add_argument("--mode", choices=["adaptive", "regular"], default="adaptive")
+    w.add_argument("--swing", choices=["triangle", "rectangle", "half-ellipse"], default="triangle")
+    w.add_argument("--distance", type=float, default=1.0, help="m along +x")
+    w.add_argument("--speed", type=float, default=None, help="m/s (default: the gait's fastest)")
+    w.add_argument("--seed", type=int, default=0, help="terrain seed")
+    w.add_argument("--effect", action="append", default=[], help="leg modification, e.g. payload:tibia:+0.031")
+    w.add_argument("--json", metavar="PATH", help="write the scarab-walk/1 result")
+    w.set_defaults(func=_cmd_walk)
+
+    b = sub.add_parser("bench", help="benchmarks that write JSON")
+    b.add_argument("what", choices=["world"])
+    b.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per run")
+    b.add_argument("--json", metavar="PATH")
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except UserError as exc:
+        print(f"scarab {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""FK/IK in the DESIGN section 4 convention."""
+import math
+
+import numpy as np
+import pytest
+
+from gait.kinematics import UnreachableError, robot_kinematics
+from gait.robot import load_robot
+
+KIN = robot_kinematics(load_robot())
+
+
+def test_fk_matches_the_design_formula_at_known_angles():
+    k = KIN[0]
+    # All joints at zero: femur horizontal, tibia straight down.
+    assert np.allclose(k.fk([0, 0, 0]), [0.052 + 0.066, 0, -0.132])
+    # Femur up 90 deg, tibia perpendicular: tibia points outward horizontally.
+    assert np.allclose(k.fk([0, math.pi / 2, 0]), [0.052 + 0.132, 0, 0.066])
+    # Coxa +90 deg (counter-clockwise seen from above) turns the foot to leg-frame +y.
+    assert np.allclose(k.fk([math.pi / 2, 0, 0]), [0, 0.118, -0.132])
+
+
+@pytest.mark.parametrize("leg", range(6))
+def test_ik_fk_round_trip_over_the_workspace(leg):
+    k = KIN[leg]
+    rng = np.random.default_rng(leg)
+    checked = 0
+    for _ in range(3000):
+        q = rng.uniform(k.lower, k.upper)
+        q[2] = rng.uniform(max(k.lower[2], -1.5), min(k.upper[2], 1.5))  # knee-up branch
+        p = k.fk(q)
+        if p[0] * math.cos(q[0]) + p[1] * math.sin(q[0]) < 0.07:
+            continue  # foot folded back over the coxa: not part of the leg's workspace
+        try:
+            q2 = k.ik(p)
+        except UnreachableError:
+            continue  # the solution of a pose near a limit may wrap outside; checked below
+        checked += 1
+        assert np.allclose(q2, q, atol=1e-9)
+        assert np.allclose(k.fk(q2), p, atol=1e-12)
+    assert checked > 1500
+
+
+def test_body_frame_round_trip():
+    for k in KIN:
+        p = np.array([0.2, -0.05, -0.1])
+        assert np.allclose(k.leg_to_body(k.body_to_leg(p)), p)
+        q = k.ik_body(k.leg_to_body([0.15, 0.0, -0.09]))
+        assert np.allclose(k.fk_body(q), k.leg_to_body([0.15, 0.0, -0.09]))
+
+
+@pytest.mark.parametrize(
+    "target, why",
+    [
+        ((0.5, 0.0, -0.1), "too far"),
+        ((0.06, 0.0, 0.0), "too close"),
+        ((0.0, 0.0, -0.1), "coxa axis"),
+        ((float("nan"), 0.0, -0.1), "not finite"),
+        ((-0.15, 0.01, -0.09), "coxa"),  # behind the mount: coxa limit
+    ],
+)
+def test_unreachable_targets_raise_a_clear_error(target, why):
+    with pytest.raises(UnreachableError, match=why):
+        KIN[0].ik(target)
+
+
+def test_ik_nearest_never_returns_nan():
+    k = KIN[0]
+    for target in [(0.5, 0, -0.1), (0.06, 0, 0), (0.0, 0.0, -0.1), (-0.2, 0.0, -0.1)]:
+        q = k.ik_nearest(target)
+        assert np.isfinite(q).all()
+        assert (q >= k.lower).all() and (q <= k.upper).all()
