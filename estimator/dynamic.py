@@ -1,0 +1,441 @@
+"""The analytic leg model of Faigl & Cizek (seed eqs. 5-9, Tables 1-2) as a contact estimator.
+
+Leg (seed eq. 7):  D(q) qdd + C(q, qd) qd + G(q) = tau, three links, Euler-Lagrange.
+  Links are point masses at the Table 1 centres of mass (`rods=True` adds the rotational
+  inertia of thin rods of the link lengths about those centres, the seed's other option).
+  Frames and signs (DESIGN section 4): leg frame z up, gravity g = 9.81 m/s^2 along -z (the
+  body is assumed level; its tilt is ignored, as in the seed); q = (coxa, femur, tibia), coxa
+  about +z, femur 0 = horizontal and + = tip up, tibia 0 = perpendicular to the femur pointing
+  down and + = swinging outward/up. The centres of mass in the leg plane (rho radial, z up):
+      coxa  rho = a_cc
+      femur rho = a_c + a_cf cos f,                  z = a_cf sin f
+      tibia rho = a_c + a_f cos f + a_ct sin(f+t),   z = a_f sin f - a_ct cos(f+t)
+  The coxa's inertia does not couple to femur and tibia (D is block diagonal), and vertical
+  gravity loads only femur and tibia.
+
+Actuator (seed eq. 8, written at the output shaft, q = q_M R with R = 1/N):
+      J N^2 qdd + B N^2 qd + F N sgn(qd) + tau = k_v (V - k_e qd),  V = clip(k_p (goal - q), +-V_s)
+  (eq. 9 for V). k_e (`back_emf`) is 0 by default, the seed's form, where B stands for all the
+  damping; set one to model a motor with back-EMF (as the emulator's is).
+  J, B, F, N, K come from the robot description (`Servo.reflected_*`). k_v = N K / R_a is the
+  torque per volt; R_a defaults to the value that makes the model stall at the datasheet stall
+  torque at 12 V (R_a = N K 12 V / tau_stall ~ 7.9 ohm), the seed's eq. 8 leaving it implicit.
+  k_p defaults to V_s / (S * rad_per_tick) with S the compliance slope the firmware uses: the
+  AX-12 reaches full drive S ticks past its margin (reference dynamixel-ax12.md 2.3). With the
+  defaults (11.1 V, slope 32) that is 68 V/rad, a stiffness k_v k_p of ~8.5 N m/rad (slope 16:
+  twice that).
+  Coulomb friction sticks when the net torque cannot overcome it (per joint, on the diagonal
+  of the mass matrix). Integration: semi-implicit Euler at 1 kHz, the servo controller rate,
+  10 steps per 10 ms tick with the goal held.
+
+Decision (eqs. 5-6): err = q_des - q_real > e_thld = q_des - q_est + eps  <=>  q_est - q_real > eps;
+  the sign of that difference follows the direction of motion, so the magnitude is compared:
+  contact when |q_est - q_real| > eps_j on a checked joint. The state is reset at swing start
+  from the measurement with zero velocity (a leg starts its swing from rest) and then runs
+  free, driven by the goals only, so a blocked joint keeps its error (it never sees the
+  measurement again until the next swing).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from estimator import model_store
+from estimator.logio import JointLog
+from gait.contact import Estimate
+from gait.robot import JOINT_NAMES, Robot, load_robot
+from hal.ax12 import RAD_PER_TICK
+
+G = 9.81
+DATASHEET_VOLTAGE = 12.0  # V at which Servo.stall_torque is specified (reference 2.4)
+DT = 0.01  # s, controller tick
+SUBSTEPS = 10  # 1 kHz servo controller
+# rad per joint: hand-set like the seed's eps (`fit_dynamic` derives one from data). Emulated
+# walks with the default robot (compliance slope 32; 6 walks of 0.3-0.4 m over flat, rough and
+# steps terrain in tripod, wave and pentapod), touchdowns detected within 3 ticks / late /
+# premature stops: 0.015 153/0/51, 0.02 209/0/0, 0.025 206/3/0 (late by at most 8 ticks),
+# 0.03 167/45/0. 0.025 keeps a distance from the premature edge a real leg will need.
+DEFAULT_MARGIN = 0.025
+KIND = "dynamic"
+
+# AX-12A compliance slope register -> the value the firmware uses (e-Manual, 7 steps).
+_SLOPE_STEPS = ((4, 2), (8, 4), (16, 8), (32, 16), (64, 32), (128, 64), (255, 128))
+
+
+def firmware_slope(register: int) -> int:
+    for bound, used in _SLOPE_STEPS:
+        if register < bound:
+            return used
+    raise ValueError(f"compliance slope {register} outside 0..254")
+
+
+# --- scalar and array arithmetic with one implementation -------------------------------------
+
+_SCALAR = SimpleNamespace(
+    cos=math.cos, sin=math.sin,
+    clip=lambda x, lo, hi: lo if x < lo else hi if x > hi else x,
+    stick=lambda v, d: 0.0 if abs(v) <= d else v - math.copysign(d, v),
+)
+_ARRAY = SimpleNamespace(
+    cos=np.cos, sin=np.sin, clip=np.clip,
+    stick=lambda v, d: np.where(np.abs(v) <= d, 0.0, v - np.copysign(d, v)),
+)
+
+
+# --- the leg -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LegDynamics:
+    """Seed Table 1 link parameters: lengths, centres of mass, masses (coxa, femur, tibia)."""
+
+    a_c: float
+    a_f: float
+    a_t: float
+    com: tuple[float, float, float]
+    mass: tuple[float, float, float]
+    rods: bool = False
+    g: float = G
+
+    @classmethod
+    def from_robot(cls, robot: Robot, rods: bool = False, g: float = G) -> "LegDynamics":
+        links = robot.links
+        return cls(robot.coxa.length, robot.femur.length, robot.tibia.length,
+                   tuple(l.com for l in links), tuple(l.mass for l in links), rods, g)
+
+    def terms(self, q, qd, m=_SCALAR):
+        """(Dcc, Dff, Dft, Dtt, hc, hf, ht, Gf, Gt): the non-zero entries of D(q), of the
+        centrifugal/Coriolis torques h = C(q, qd) qd and of G(q). Scalars or arrays."""
+        c, f, t = q
+        vc, vf, vt = qd
+        (mc, mf, mt), (acc, acf, act) = self.mass, self.com
+        af, g = self.a_f, self.g
+        sf, cf = m.sin(f), m.cos(f)
+        s_ = f + t
+        ss, cs = m.sin(s_), m.cos(s_)
+        vc2 = vc * vc
+        # femur centre: rho = a_c + acf cf, z = acf sf
+        rho2 = self.a_c + acf * cf
+        r2f, z2f = -acf * sf, acf * cf
+        r2ff, z2ff = -acf * cf, -acf * sf
+        # tibia centre: rho = a_c + af cf + act ss, z = af sf - act cs
+        rho3 = self.a_c + af * cf + act * ss
+        r3t, z3t = act * cs, act * ss
+        r3f, z3f = -af * sf + r3t, af * cf + z3t
+        r3ff, z3ff = -af * cf - act * ss, -af * sf + act * cs
+        r3ft = r3tt = -act * ss
+        z3ft = z3tt = act * cs
+
+        dcc = mc * acc * acc + mf * rho2 * rho2 + mt * rho3 * rho3
+        dff = mf * (r2f * r2f + z2f * z2f) + mt * (r3f * r3f + z3f * z3f)
+        dft = mt * (r3f * r3t + z3f * z3t)
+        dtt = mt * (r3t * r3t + z3t * z3t)
+        # velocity-product accelerations of the centres (second derivatives times qd qd)
+        r2v, z2v = r2ff * vf * vf, z2ff * vf * vf
+        r3v = r3ff * vf * vf + 2 * r3ft * vf * vt + r3tt * vt * vt
+        z3v = z3ff * vf * vf + 2 * z3ft * vf * vt + z3tt * vt * vt
+        hc = 2 * vc * (mf * rho2 * (r2f * vf) + mt * rho3 * (r3f * vf + r3t * vt))
+        a2 = r2v - rho2 * vc2  # radial acceleration of the femur centre (velocity part)
+        a3 = r3v - rho3 * vc2
+        hf = mf * (a2 * r2f + z2v * z2f) + mt * (a3 * r3f + z3v * z3f)
+        ht = mt * (a3 * r3t + z3v * z3t)
+        gf = g * (mf * z2f + mt * z3f)
+        gt = g * mt * z3t
+        if self.rods:
+            # thin rods about their centres: KE = 1/2 I0 (phi_dot^2 + vc^2 cos^2 phi), phi the
+            # link's elevation (femur: f; tibia: f + t - pi/2, so cos phi = ss, sin phi = -cs)
+            i_c = mc * self.a_c**2 / 12
+            i_f = mf * af * af / 12
+            i_t = mt * self.a_t**2 / 12
+            dcc = dcc + i_c + i_f * cf * cf + i_t * ss * ss
+            dff = dff + i_f + i_t
+            dft = dft + i_t
+            dtt = dtt + i_t
+            wf, wt = vf, vf + vt
+            hc = hc - 2 * i_f * sf * cf * wf * vc + 2 * i_t * cs * ss * wt * vc
+            hf = hf + i_f * vc2 * sf * cf - i_t * vc2 * cs * ss
+            ht = ht - i_t * vc2 * cs * ss
+        return dcc, dff, dft, dtt, hc, hf, ht, gf, gt
+
+    def inverse(self, q, qd, qdd) -> np.ndarray:
+        """Joint torques (3,) of eq. 7 for a motion q, qd, qdd (the inverse dynamics)."""
+        dcc, dff, dft, dtt, hc, hf, ht, gf, gt = self.terms(tuple(q), tuple(qd))
+        return np.array([
+            dcc * qdd[0] + hc,
+            dff * qdd[1] + dft * qdd[2] + hf + gf,
+            dft * qdd[1] + dtt * qdd[2] + ht + gt,
+        ])
+
+
+# --- the servo ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ServoParams:
+    """The AX-12 actuator of eq. 8 at the output shaft, and its P controller (eq. 9)."""
+
+    inertia: float  # J N^2, kg m^2
+    damping: float  # B N^2, N m s/rad
+    friction: float  # F N, N m
+    volt_to_torque: float  # k_v = N K / R_a, N m / V
+    kp: float  # V/rad
+    supply_voltage: float  # V
+    back_emf: float = 0.0  # V s/rad; 0 = the seed's eq. 8, whose B stands for all damping
+
+    @classmethod
+    def from_robot(cls, robot: Robot, *, kp: float | None = None, supply_voltage: float | None = None,
+                   winding_resistance: float | None = None, back_emf: float = 0.0) -> "ServoParams":
+        s = robot.servo
+        vs = s.supply_voltage if supply_voltage is None else supply_voltage
+        ra = (s.gear_ratio * s.torque_constant * DATASHEET_VOLTAGE / s.stall_torque
+              if winding_resistance is None else winding_resistance)
+        if kp is None:
+            kp = vs / (firmware_slope(s.compliance_slope) * RAD_PER_TICK)
+        p = cls(s.reflected_inertia, s.reflected_damping, s.reflected_friction,
+                s.gear_ratio * s.torque_constant / ra, float(kp), float(vs), float(back_emf))
+        p.validate()
+        return p
+
+    def validate(self) -> None:
+        for name, v in asdict(self).items():
+            if not (math.isfinite(v) and (v > 0 or (v == 0 and name in ("damping", "friction", "back_emf")))):
+                raise ValueError(f"servo parameter {name} = {v!r} must be a positive number")
+
+
+# --- simulation ----------------------------------------------------------------------------------
+
+
+def _advance(leg: LegDynamics, p: ServoParams, q, qd, u, substeps: int, dt: float, m):
+    """Integrate leg + servos over `substeps` steps of `dt` with the goal u held."""
+    c, f, t = q
+    vc, vf, vt = qd
+    uc, uf, ut = u
+    kv, kp, vs, jr, b = p.volt_to_torque, p.kp, p.supply_voltage, p.inertia, p.damping
+    kvke, fdt = kv * p.back_emf, p.friction * dt
+    clip, stick, terms = m.clip, m.stick, leg.terms
+    for _ in range(substeps):
+        dcc, dff, dft, dtt, hc, hf, ht, gf, gt = terms((c, f, t), (vc, vf, vt), m)
+        rc = kv * clip(kp * (uc - c), -vs, vs) - (b + kvke) * vc - hc
+        rf = kv * clip(kp * (uf - f), -vs, vs) - (b + kvke) * vf - hf - gf
+        rt = kv * clip(kp * (ut - t), -vs, vs) - (b + kvke) * vt - ht - gt
+        mcc, mff, mtt = dcc + jr, dff + jr, dtt + jr
+        det = mff * mtt - dft * dft
+        vc = stick(vc + dt * rc / mcc, fdt / mcc)
+        vf = stick(vf + dt * (mtt * rf - dft * rt) / det, fdt / mff)
+        vt = stick(vt + dt * (mff * rt - dft * rf) / det, fdt / mtt)
+        c, f, t = c + dt * vc, f + dt * vf, t + dt * vt
+    return (c, f, t), (vc, vf, vt)
+
+
+@dataclass(eq=False)
+class DynamicModel:
+    """Leg + servo model stepped per 10 ms tick; the offline face of the analytic estimator."""
+
+    leg_dynamics: LegDynamics
+    servo: ServoParams
+    margins: np.ndarray = field(default_factory=lambda: np.full(3, DEFAULT_MARGIN))
+    leg: str | None = None
+    data_sha256: str | None = None
+    training: dict = field(default_factory=dict)
+    dt: float = DT
+    substeps: int = SUBSTEPS
+    kind: str = KIND
+    history: int = 1
+    joints: tuple[str, ...] = JOINT_NAMES
+
+    @classmethod
+    def from_robot(cls, robot: Robot | None = None, *, rods: bool = False, margins=None, **servo) -> "DynamicModel":
+        robot = robot or load_robot()
+        m = np.full(3, DEFAULT_MARGIN) if margins is None else np.asarray(margins, dtype=float)
+        return cls(LegDynamics.from_robot(robot, rods), ServoParams.from_robot(robot, **servo), m)
+
+    def step(self, q, qd, u) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """One tick from state (q, qd) with goal u in force: the scalar fast path."""
+        return _advance(self.leg_dynamics, self.servo, tuple(map(float, q)), tuple(map(float, qd)),
+                        tuple(map(float, u)), self.substeps, self.dt / self.substeps, _SCALAR)
+
+    def step_batch(self, q: np.ndarray, qd: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One tick for M independent states at once: (M, 3) arrays."""
+        qn, qdn = _advance(self.leg_dynamics, self.servo, tuple(q.T), tuple(qd.T), tuple(u.T),
+                           self.substeps, self.dt / self.substeps, _ARRAY)
+        return np.column_stack(qn), np.column_stack(qdn)
+
+    def _velocity(self, meas: np.ndarray, k: int) -> np.ndarray:
+        return (meas[k] - meas[k - 1]) / self.dt if k >= 1 else np.zeros(meas.shape[1])
+
+    def predict_segment(self, goals: np.ndarray, meas: np.ndarray, mode: str = "one_step",
+                        horizon: int | None = None) -> np.ndarray:
+        """Predictions of meas[k] for one contiguous segment (row 0 is NaN).
+
+        one_step: every tick restarts from the measurement, velocity by backward difference.
+        free_run: starts from meas[0] at rest and runs on the goals alone; with `horizon` it
+        restarts from the measurement (backward-difference velocity) every `horizon` ticks.
+        """
+        goals, meas = np.asarray(goals, dtype=float), np.asarray(meas, dtype=float)
+        length = len(meas)
+        pred = np.full(meas.shape, np.nan)
+        if length < 2:
+            return pred
+        if mode == "one_step":
+            qd0 = np.vstack([np.zeros((1, 3)), np.diff(meas[:-1], axis=0) / self.dt])
+            pred[1:], _ = self.step_batch(meas[:-1], qd0, goals[:-1])
+            return pred
+        if mode != "free_run":
+            raise ValueError(f"mode must be 'one_step' or 'free_run', got {mode!r}")
+        if not horizon:
+            q, qd = meas[0], np.zeros(3)
+            for k in range(1, length):
+                q, qd = self.step(q, qd, goals[k - 1])
+                pred[k] = q
+            return pred
+        # restart windows run side by side: window w starts at w*horizon
+        starts = np.arange(0, length - 1, horizon)
+        q = meas[starts].copy()
+        qd = np.array([self._velocity(meas, k) for k in starts])
+        qd[starts == 0] = 0.0
+        for i in range(horizon):
+            k = starts + i
+            live = k + 1 < length
+            if not live.any():
+                break
+            q[live], qd[live] = self.step_batch(q[live], qd[live], goals[k[live]])
+            pred[k[live] + 1] = q[live]
+        return pred
+
+    # --- persistence ---
+    def params(self) -> dict:
+        return {"servo": asdict(self.servo), "leg_dynamics": {**asdict(self.leg_dynamics), "com": list(self.leg_dynamics.com),
+                "mass": list(self.leg_dynamics.mass)}, "dt": self.dt, "substeps": self.substeps}
+
+    def save(self, path: str | Path) -> None:
+        model_store.save_model(path, kind=KIND, arrays={"margins": self.margins}, joints=self.joints,
+                               history=self.history, leg=self.leg, data_sha256=self.data_sha256,
+                               training=self.training, params=self.params())
+
+    @classmethod
+    def load(cls, path: str | Path) -> "DynamicModel":
+        return cls.from_stored(model_store.load_model(path, KIND), str(path))
+
+    @classmethod
+    def from_stored(cls, s: model_store.StoredModel, where: str = "model") -> "DynamicModel":
+        if s.kind != KIND:
+            raise model_store.ModelFormatError(f"{where}: holds a {s.kind!r} model, not {KIND!r}")
+        if tuple(s.joints) != JOINT_NAMES:
+            raise model_store.ModelFormatError(f"{where}: joints {s.joints} are not {JOINT_NAMES}")
+        margins = s.array("margins", (3,), where)
+        try:
+            p = s.params
+            servo = ServoParams(**{k: float(v) for k, v in p["servo"].items()})
+            servo.validate()
+            ld = dict(p["leg_dynamics"])
+            leg = LegDynamics(float(ld["a_c"]), float(ld["a_f"]), float(ld["a_t"]),
+                              tuple(map(float, ld["com"])), tuple(map(float, ld["mass"])),
+                              bool(ld["rods"]), float(ld["g"]))
+            dt, substeps = float(p["dt"]), int(p["substeps"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise model_store.ModelFormatError(f"{where}: bad dynamic-model parameters: {exc}") from None
+        if (margins <= 0).any() or not (dt > 0 and substeps >= 1) or len(leg.com) != 3 or len(leg.mass) != 3:
+            raise model_store.ModelFormatError(f"{where}: dynamic-model parameters out of range")
+        return cls(leg, servo, margins, s.leg, s.data_sha256, s.training, dt, substeps)
+
+
+# --- identification from a contact-free log ---------------------------------------------------------
+
+
+def fit_dynamic(log: JointLog, robot: Robot | None = None, *, leg: str | None = None,
+                horizon: int = 50, fit_gain: bool = True, kp_range: tuple[float, float] = (0.1, 10.0),
+                margin_quantile: float = 0.999, margin_factor: float = 1.5, rods: bool = False) -> DynamicModel:
+    """Calibrate the model on contact-free motion: optionally the controller gain k_p (golden
+    section on log k_p, minimising the `horizon`-tick free-run cRMSE - a swing's length), then
+    the margins from the free-run residuals as for the regressors (quantile x factor, floor)."""
+    from estimator.metrics import prediction_residuals
+    from estimator.regressors import MIN_MARGIN, residual_margins
+
+    legs = log.legs()
+    if leg is None and len(legs) > 1:
+        raise ValueError(f"the log holds legs {', '.join(legs)}; say which one to fit")
+    if leg is not None:
+        log = log.select_leg(leg)
+    elif legs:
+        leg = legs[0]
+    if tuple(log.joints) != JOINT_NAMES:
+        raise ValueError(f"the dynamic model needs joints {JOINT_NAMES}, the log has {log.joints}")
+    model = DynamicModel.from_robot(robot, rods=rods)
+    model.dt = log.period
+    kp0 = model.servo.kp
+
+    def cost(log_kp: float) -> float:
+        trial = replace_servo(model, kp=math.exp(log_kp))
+        r = prediction_residuals(trial, log, "free_run", horizon)
+        return float(np.sum(np.sqrt(np.mean(r * r, axis=0))))
+
+    if fit_gain:
+        lo, hi = math.log(kp0 * kp_range[0]), math.log(kp0 * kp_range[1])
+        model = replace_servo(model, kp=math.exp(_golden_section(cost, lo, hi)))
+    r = prediction_residuals(model, log, "free_run", horizon)
+    model.margins = residual_margins(r, margin_quantile, margin_factor, MIN_MARGIN)
+    model.leg, model.data_sha256 = leg, log.sha256()
+    model.training = {"horizon": horizon, "fit_gain": fit_gain, "kp_initial": kp0, "kp": model.servo.kp,
+                      "samples": int(len(r)), "margin_quantile": margin_quantile, "margin_factor": margin_factor,
+                      "free_run_rmse": np.sqrt(np.mean(r * r, axis=0)).tolist()}
+    return model
+
+
+def replace_servo(model: DynamicModel, **changes) -> DynamicModel:
+    """A copy of `model` with some servo parameters changed."""
+    servo = replace(model.servo, **changes)
+    servo.validate()
+    return DynamicModel(model.leg_dynamics, servo, model.margins.copy(), model.leg, model.data_sha256,
+                        dict(model.training), model.dt, model.substeps)
+
+
+def _golden_section(f, lo: float, hi: float, tol: float = 1e-3) -> float:
+    r = (math.sqrt(5) - 1) / 2
+    a, b = lo, hi
+    c, d = b - r * (b - a), a + r * (b - a)
+    fc, fd = f(c), f(d)
+    while b - a > tol:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - r * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + r * (b - a)
+            fd = f(d)
+    return (a + b) / 2
+
+
+# --- the contact estimator ---------------------------------------------------------------------------
+
+
+class DynamicEstimator:
+    """The analytic model as a `ContactEstimator`: free run from the swing start (module doc)."""
+
+    def __init__(self, model: DynamicModel, margins=None, checked=None, name: str = KIND):
+        self.model = model
+        self.margins = np.array(model.margins if margins is None else margins, dtype=float)
+        self.checked = np.ones(3, dtype=bool) if checked is None else np.array(checked, dtype=bool)
+        if self.margins.shape != (3,) or not (self.margins > 0).all() or self.checked.shape != (3,):
+            raise ValueError("margins must be 3 positive numbers and checked 3 booleans")
+        self.name = name
+        self._state: dict[int, tuple] = {}
+
+    def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
+        self._state[leg] = (tuple(map(float, measured)), (0.0, 0.0, 0.0))
+
+    def update(self, leg: int, goal: np.ndarray, measured: np.ndarray, checking: bool) -> Estimate:
+        if leg not in self._state:
+            self.start_swing(leg, measured, goal)
+        m = self.model
+        q, qd = _advance(m.leg_dynamics, m.servo, *self._state[leg], tuple(np.asarray(goal, dtype=float).tolist()),
+                         m.substeps, m.dt / m.substeps, _SCALAR)  # the state is already in floats
+        self._state[leg] = (q, qd)
+        expected = np.array(q)
+        error = expected - np.asarray(measured, dtype=float)
+        contact = bool(checking and (self.checked & (np.abs(error) > self.margins)).any())
+        return Estimate(expected, error, contact)

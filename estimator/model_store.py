@@ -1,0 +1,244 @@
+"""Estimator model files: a plain `.npz` archive, never a pickle.
+
+Layout (format `scarab-model`, version 1):
+
+    __meta__      uint8 (M,)  UTF-8 JSON, canonical (sorted keys, no NaN):
+                  {"format": "scarab-model", "version": 1, "kind": ..., "history": n,
+                   "joints": [...], "leg": "LF" | null, "data_sha256": hex | null,
+                   "training": {...}, "params": {...}, "libraries": {...},
+                   "arrays": {name: {"dtype": "<f8", "shape": [...]}}}
+    __checksum__  uint8 (64,) hex sha256 over the meta JSON and every array (name, dtype,
+                  shape, bytes), so an edited value or a swapped array is refused
+    <name>        the model's numeric arrays (float64/int64/bool, finite)
+
+Loading never unpickles: `np.load(..., allow_pickle=False)` refuses object arrays and pickled
+files, and everything else (zip damage, a foreign archive, a missing array, a wrong shape or
+dtype, a NaN, a wrong checksum) becomes a `ModelFormatError` naming the file. The checksum
+detects corruption and careless edits; it is not a signature against a deliberate forger.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import platform
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+FORMAT = "scarab-model"
+VERSION = 1
+META_KEY = "__meta__"
+CHECKSUM_KEY = "__checksum__"
+MAX_FILE_BYTES = 256 * 1024 * 1024  # far above any model we make; refuses absurd inputs early
+_DTYPES = {"<f8", "<i8", "|b1"}
+_ZIP_MAGIC = b"PK\x03\x04"
+
+
+class ModelFormatError(ValueError):
+    """A file that is not a usable scarab model; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class StoredModel:
+    kind: str
+    history: int
+    joints: tuple[str, ...]
+    leg: str | None
+    data_sha256: str | None
+    training: dict[str, Any]
+    params: dict[str, Any]
+    libraries: dict[str, str]
+    arrays: dict[str, np.ndarray] = field(repr=False)
+
+    def array(self, name: str, shape: tuple[int | None, ...], where: str = "model") -> np.ndarray:
+        """The named array, checked against `shape` (None = any size on that axis)."""
+        if name not in self.arrays:
+            raise ModelFormatError(f"{where}: array {name!r} missing for a {self.kind!r} model")
+        a = self.arrays[name]
+        if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+            want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+            raise ModelFormatError(f"{where}: array {name!r} has shape {a.shape}, expected {want}")
+        return a
+
+
+def library_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version(), "numpy": np.__version__}
+    try:
+        import sklearn
+
+        versions["scikit-learn"] = sklearn.__version__
+    except ImportError:  # prediction needs no sklearn; training records it when it is there
+        pass
+    return versions
+
+
+def _canonical(meta: Mapping[str, Any]) -> bytes:
+    return json.dumps(meta, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _checksum(meta_json: bytes, arrays: Mapping[str, np.ndarray]) -> str:
+    h = hashlib.sha256(FORMAT.encode() + b"\0" + meta_json)
+    for name in sorted(arrays):
+        a = arrays[name]
+        h.update(f"\0{name}\0{a.dtype.str}\0{list(a.shape)}\0".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _normalise(name: str, a) -> np.ndarray:
+    a = np.asarray(a)
+    if a.dtype.kind == "f":
+        a = a.astype("<f8")
+    elif a.dtype.kind in "iu":
+        a = a.astype("<i8")
+    elif a.dtype.kind == "b":
+        a = a.astype("|b1")
+    else:
+        raise ValueError(f"array {name!r}: dtype {a.dtype} is not numeric")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ValueError(f"array {name!r} holds non-finite values")
+    return np.ascontiguousarray(a)
+
+
+def save_model(
+    path: str | Path,
+    *,
+    kind: str,
+    arrays: Mapping[str, Any],
+    joints: tuple[str, ...],
+    history: int,
+    leg: str | None = None,
+    data_sha256: str | None = None,
+    training: Mapping[str, Any] | None = None,
+    params: Mapping[str, Any] | None = None,
+) -> None:
+    """Write a model atomically (temporary file + rename)."""
+    arrays = {name: _normalise(name, a) for name, a in arrays.items()}
+    for name in arrays:
+        if name.startswith("__") or "/" in name or not name:
+            raise ValueError(f"array name {name!r} is reserved or invalid")
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "kind": str(kind),
+        "history": int(history),
+        "joints": list(joints),
+        "leg": leg,
+        "data_sha256": data_sha256,
+        "training": dict(training or {}),
+        "params": dict(params or {}),
+        "libraries": library_versions(),
+        "arrays": {n: {"dtype": a.dtype.str, "shape": list(a.shape)} for n, a in sorted(arrays.items())},
+    }
+    meta_json = _canonical(meta)
+    checksum = _checksum(meta_json, arrays)
+    payload = {
+        META_KEY: np.frombuffer(meta_json, dtype=np.uint8),
+        CHECKSUM_KEY: np.frombuffer(checksum.encode(), dtype=np.uint8),
+        **arrays,
+    }
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"{path}: directory {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_model(path: str | Path, kind: str | None = None) -> StoredModel:
+    """Read and verify a model file; `kind` (if given) must match the stored kind."""
+    where = str(path)
+    try:
+        data = Path(path).read_bytes() if Path(path).stat().st_size <= MAX_FILE_BYTES else None
+    except OSError as exc:
+        raise ModelFormatError(f"{where}: cannot read: {exc.strerror or exc}") from None
+    if data is None:
+        raise ModelFormatError(f"{where}: larger than {MAX_FILE_BYTES} bytes; not a scarab model")
+    return parse_model(data, where, kind)
+
+
+def parse_model(data: bytes, where: str = "model", kind: str | None = None) -> StoredModel:
+    """Verify and decode the bytes of a model file (pure; `load_model` reads the file)."""
+    if not data.startswith(_ZIP_MAGIC):
+        what = "a pickle" if data[:1] == b"\x80" else "not an .npz archive"
+        raise ModelFormatError(f"{where}: not a {FORMAT} file ({what}); refusing to load it")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            names = list(npz.files)
+            if META_KEY not in names or CHECKSUM_KEY not in names:
+                raise ModelFormatError(f"{where}: not a {FORMAT} file (an .npz without {META_KEY}/{CHECKSUM_KEY})")
+            raw = {n: npz[n] for n in names}
+    except ModelFormatError:
+        raise
+    except Exception as exc:  # any failure to decode means a damaged or foreign file
+        raise ModelFormatError(f"{where}: damaged or foreign model file: {exc}") from None
+
+    meta_arr, sum_arr = raw.pop(META_KEY), raw.pop(CHECKSUM_KEY)
+    if meta_arr.dtype != np.uint8 or meta_arr.ndim != 1 or sum_arr.dtype != np.uint8 or sum_arr.shape != (64,):
+        raise ModelFormatError(f"{where}: malformed {META_KEY}/{CHECKSUM_KEY} entries")
+    meta_json = meta_arr.tobytes()
+    try:
+        meta = json.loads(meta_json.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelFormatError(f"{where}: metadata is not valid JSON: {exc}") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ModelFormatError(f"{where}: not a {FORMAT} file (format {meta.get('format') if isinstance(meta, dict) else None!r})")
+    if meta.get("version") != VERSION:
+        raise ModelFormatError(f"{where}: {FORMAT} version {meta.get('version')!r} is not supported (this reader: {VERSION})")
+    for name, a in raw.items():
+        if a.dtype.str not in _DTYPES:
+            raise ModelFormatError(f"{where}: array {name!r} has dtype {a.dtype.str}, not a model dtype")
+    if _checksum(meta_json, raw) != sum_arr.tobytes().decode("ascii", "replace"):
+        raise ModelFormatError(f"{where}: checksum mismatch: the file was modified or damaged")
+
+    manifest = meta.get("arrays")
+    if not isinstance(manifest, dict) or set(manifest) != set(raw):
+        raise ModelFormatError(f"{where}: arrays {sorted(raw)} do not match the manifest")
+    for name, a in raw.items():
+        spec = manifest[name]
+        if not isinstance(spec, dict) or spec.get("dtype") != a.dtype.str or spec.get("shape") != list(a.shape):
+            raise ModelFormatError(f"{where}: array {name!r} does not match its manifest entry")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise ModelFormatError(f"{where}: array {name!r} holds NaN or infinite values")
+    try:
+        stored = StoredModel(
+            kind=_typed(meta, "kind", str),
+            history=_typed(meta, "history", int),
+            joints=tuple(_typed(meta, "joints", list)),
+            leg=meta.get("leg"),
+            data_sha256=meta.get("data_sha256"),
+            training=_typed(meta, "training", dict),
+            params=_typed(meta, "params", dict),
+            libraries=_typed(meta, "libraries", dict),
+            arrays=raw,
+        )
+    except (KeyError, TypeError) as exc:
+        raise ModelFormatError(f"{where}: metadata {exc.args[0]}") from None
+    if stored.history < 0 or not stored.joints or not all(isinstance(j, str) for j in stored.joints):
+        raise ModelFormatError(f"{where}: metadata has an invalid history or joint list")
+    if stored.leg is not None and not isinstance(stored.leg, str):
+        raise ModelFormatError(f"{where}: metadata leg {stored.leg!r} is not a leg name")
+    if kind is not None and stored.kind != kind:
+        raise ModelFormatError(f"{where}: holds a {stored.kind!r} model, not {kind!r}")
+    return stored
+
+
+def _typed(meta: dict, key: str, typ: type):
+    if key not in meta:
+        raise KeyError(f"lacks {key!r}")
+    value = meta[key]
+    if not isinstance(value, typ) or (typ is int and isinstance(value, bool)):
+        raise TypeError(f"{key!r} should be {typ.__name__}, got {type(value).__name__}")
+    return value
