@@ -64,11 +64,9 @@ def fit_plane(points: np.ndarray) -> tuple[float, float, float]:
     return float(ca), float(cb), float(cc)
 
 
-def levelling_rotation(plane: tuple[float, float, float], max_tilt: float) -> np.ndarray:
-    """Rotation vector turning the plane's normal to +z, limited to `max_tilt` rad."""
-    a, b, _ = plane
-    n = np.array([-a, -b, 1.0])
-    n /= np.linalg.norm(n)
+def levelling_rotation(up: np.ndarray, max_tilt: float) -> np.ndarray:
+    """Rotation vector turning the direction `up` (body frame) to +z, limited to `max_tilt`."""
+    n = np.asarray(up, dtype=float) / np.linalg.norm(up)
     axis = np.cross(n, [0.0, 0.0, 1.0])
     s = float(np.linalg.norm(axis))
     if s < 1e-12:
@@ -77,9 +75,16 @@ def levelling_rotation(plane: tuple[float, float, float], max_tilt: float) -> np
     return axis / s * angle
 
 
+def plane_normal(plane: tuple[float, float, float]) -> np.ndarray:
+    a, b, _ = plane
+    n = np.array([-a, -b, 1.0])
+    return n / np.linalg.norm(n)
+
+
 def body_step(
     footholds: np.ndarray | None,
     *,
+    up: np.ndarray | None = None,
     stand_height: float,
     max_tilt: float,
     max_lift: float,
@@ -89,21 +94,21 @@ def body_step(
     """The stance-feet transform of one body phase: levelling (if footholds) then motion.
 
     footholds: (n, 3) actual foot positions in the body frame, or None for no levelling.
+    up: the world's vertical in the body frame (leg odometry); without it the body is levelled
+        parallel to the plane through the footholds.
     displacement: body translation (x, y) in the levelled frame; yaw: body rotation, rad.
     """
     r_lev = np.eye(3)
     origin = np.zeros(3)
     if footholds is not None and len(footholds) >= 3:
-        plane = fit_plane(footholds)
-        r_lev = rotvec_to_matrix(levelling_rotation(plane, max_tilt))
-        # New body origin: stand_height above the plane, along its normal, from the plane
-        # point under the current origin; the height change per phase is limited.
-        normal = np.array([-plane[0], -plane[1], 1.0])
-        normal /= np.linalg.norm(normal)
-        origin = normal * stand_height
-        origin[2] = float(np.clip(plane[2] + stand_height * normal[2], -max_lift, max_lift))
+        normal = plane_normal(fit_plane(footholds)) if up is None else up
+        r_lev = rotvec_to_matrix(levelling_rotation(normal, max_tilt))
+        # Height above the footholds' plane under the body centre, seen in the levelled frame;
+        # the change per phase is limited.
+        intercept = fit_plane(footholds @ r_lev.T)[2]
+        origin[2] = float(np.clip(intercept + stand_height, -max_lift, max_lift))
     r_move = rot_z(-yaw)
     d = np.array([displacement[0], displacement[1], 0.0])
     rotation = r_move @ r_lev
-    translation = -r_move @ (r_lev @ origin + d)
+    translation = -r_move @ (origin + d)
     return FootTransform(matrix_to_rotvec(rotation), translation)

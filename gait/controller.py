@@ -21,14 +21,20 @@ from enum import Enum
 
 import numpy as np
 
-from gait.body import FootTransform, body_step
+from gait.body import FootTransform, body_step, fit_plane, plane_normal
 from gait.contact import ContactEstimator, Estimate
 from gait.kinematics import LegKinematics, robot_kinematics
+from gait.odometry import LegOdometry
 from gait.patterns import GaitPattern, gait_pattern
 from gait.robot import LEG_NAMES, Robot
 from gait.trajectory import SwingPath, SwingShape, plan_swing
 
 DT = 0.01  # s, the control tick
+# Fraction of the way the odometry's vertical moves toward the foothold plane's normal per body
+# phase: ~10 frames to forget a drift, so one bump under one foot tilts the estimate little.
+# (Levelling itself uses the foothold plane: in simulated walks the odometry's vertical drifted
+# by up to 0.03 rad and levelling on it tilted the trunk more than levelling on the plane.)
+UP_CORRECTION_GAIN = 0.1
 
 
 class RobotState(str, Enum):
@@ -148,6 +154,7 @@ class Controller:
         self._body: tuple[FootTransform, np.ndarray, int, int] | None = None
         self._stop_requested = False
         self._nominal_ticks: dict[SwingShape, int] = {}
+        self.odometry = LegOdometry()
 
     # --- poses ---------------------------------------------------------------------------
     def _pose(self, reach: float, height: float) -> np.ndarray:
@@ -252,7 +259,7 @@ class Controller:
         start = neutral - np.array([stride / 2, 0.0, 0.0])
         path = plan_swing(
             shape, start, end, step=self.g.swing_step, height=self.g.swing_height,
-            depth=0.0, circumradius=self.g.triangle_circumradius,
+            depth=0.0, circumradius=self.g.triangle_circumradius, ramp=self.g.swing_ramp,
         )
         return len(path)
 
@@ -291,6 +298,7 @@ class Controller:
         if self.state in (RobotState.STANDING_UP, RobotState.SITTING_DOWN):
             self._step_motion()
         elif self.state is RobotState.WALKING:
+            self.odometry.update(self._measured_feet())
             if self.phase is FramePhase.SWING:
                 self._step_swing()
             else:
@@ -316,6 +324,8 @@ class Controller:
                 RobotState.STANDING if self.state is RobotState.STANDING_UP else RobotState.SITTING
             )
             self.leg_states = [LegState.STANCE] * 6
+            if self.state is RobotState.STANDING:
+                self.odometry.reset(self._measured_feet())
 
     # --- walking: frames -----------------------------------------------------------------------
     def _begin_frame(self) -> None:
@@ -341,11 +351,12 @@ class Controller:
             path = plan_swing(
                 self.settings.shape, self.feet[leg], target, step=self.g.swing_step,
                 height=self.g.swing_height, depth=self.g.search_depth if adaptive else 0.0,
-                circumradius=self.g.triangle_circumradius,
+                circumradius=self.g.triangle_circumradius, ramp=self.g.swing_ramp,
             )
             joints = np.array([self._ik(leg, p) for p in path.points])
             self._swing[leg] = _Swing(path, joints, self.tick + 1)
             self.leg_states[leg] = LegState.SWING_UP
+            self.odometry.lift(leg)
             i = 3 * leg
             self.estimator.start_swing(leg, self.measured[i : i + 3], self.goals[i : i + 3])
 
@@ -386,15 +397,20 @@ class Controller:
         self.swings.append(SwingRecord(leg, sw.start_tick, sw.descend_tick, td, self.tick, reason))
         self.swing_count += 1
 
+    def _measured_feet(self) -> np.ndarray:
+        return np.array([self.kin[k].fk_body(self.measured[3 * k : 3 * k + 3]) for k in range(6)])
+
     def _begin_body(self) -> None:
+        measured_feet = self._measured_feet()
         for leg, q in self._held.items():
             self.feet[leg] = self.kin[leg].fk_body(q)
+            # A foot that found nothing stays out of the odometry until it lands again.
+            if self._held_reason[leg] != "final":
+                self.odometry.land(leg, measured_feet[leg])
         adaptive = self.settings.mode is GaitMode.ADAPTIVE
-        footholds = None
+        footholds = measured_feet if adaptive else None
         if adaptive:
-            footholds = np.array([
-                self.kin[k].fk_body(self.measured[3 * k : 3 * k + 3]) for k in range(6)
-            ])
+            self.odometry.correct_up(plane_normal(fit_plane(measured_feet)), UP_CORRECTION_GAIN)
         tf = self.frame_duration()
         v = self.velocity
         transform = body_step(

@@ -97,6 +97,7 @@ class GaitDefaults:
     sit_reach: float
     max_stride: float
     swing_step: float
+    swing_ramp: float
     body_duration: float
     stand_duration: float
     search_depth: float

@@ -96,7 +96,7 @@ def swing_waypoints(
         pts = [start, np.array([*start[:2], top + height]), np.array([*end[:2], top + height]), end]
     elif shape is SwingShape.HALF_ELLIPSE:
         a = np.linspace(math.pi, 0.0, 33)
-        frac = (1.0 - np.cos(a)) / 2.0  # 0 -> 1 along the chord
+        frac = (1.0 + np.cos(a)) / 2.0  # 0 -> 1 along the chord
         chord = start[None, :] + frac[:, None] * (end - start)[None, :]
         # Lift so the apex is `height` above the higher end whatever the chord's slope.
         chord[:, 2] += np.sin(a) * (top + height - chord[:, 2])
@@ -106,8 +106,60 @@ def swing_waypoints(
         raise ValueError(f"unknown swing shape {shape!r}")
     touchdown = len(pts) - 1
     if depth > 0:
-        pts.append(end - np.array([0.0, 0.0, depth]))
+        # Keep going in the direction of the descent (no corner at the expected ground, where the
+        # contact check needs a steady motion) until `depth` below the foothold.
+        d = pts[-1] - pts[-2]
+        if d[2] < -1e-9:
+            pts.append(end + d * (depth / -d[2]))
+        else:
+            pts.append(end - np.array([0.0, 0.0, depth]))
     return np.array(pts), touchdown
+
+
+def _corner_arclengths(points: np.ndarray, cum: np.ndarray, angle: float) -> np.ndarray:
+    """Arc lengths of the path start and of interior waypoints turning by more than `angle`."""
+    d = np.diff(points, axis=0)
+    n = np.linalg.norm(d, axis=1)
+    keep = n > 1e-12
+    u = d[keep] / n[keep, None]
+    idx = np.flatnonzero(keep)
+    corners = [0.0]
+    for a, b, i in zip(u[:-1], u[1:], idx[1:]):
+        if math.acos(max(-1.0, min(1.0, float(a @ b)))) > angle:
+            corners.append(cum[i])
+    return np.array(corners)
+
+
+def sample_with_corner_ramps(
+    points: np.ndarray, step: float, ramp: float, min_fraction: float = 0.25,
+    corner_angle: float = math.radians(20.0),
+) -> np.ndarray:
+    """Samples along the path, `step` apart at cruise, slowing down into sharp corners.
+
+    The speed follows v = sqrt(v0^2 + 2 a d) with d the arc length to the nearest corner (or the
+    start), reaching the cruise step `ramp` metres away from it: the constant-acceleration ramps
+    a servo can follow without the overshoot a velocity jump causes at the apex of a swing.
+    """
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = float(cum[-1])
+    if total <= 0.0:
+        return points[-1:].copy()
+    corners = _corner_arclengths(points, cum, corner_angle)
+    v0 = step * min_fraction
+    accel = (step**2 - v0**2) / (2.0 * ramp) if ramp > 0 else math.inf
+    s_values = []
+    s = 0.0
+    while True:
+        d = float(np.min(np.abs(corners - s)))
+        v = step if accel == math.inf else min(step, math.sqrt(v0**2 + 2.0 * accel * d))
+        s += v
+        if s >= total - 1e-12:
+            s_values.append(total)
+            break
+        s_values.append(s)
+    s_arr = np.array(s_values)
+    return np.stack([np.interp(s_arr, cum, points[:, k]) for k in range(points.shape[1])], axis=1)
 
 
 def plan_swing(
@@ -119,19 +171,20 @@ def plan_swing(
     height: float,
     depth: float,
     circumradius: float,
+    ramp: float = 0.0,
 ) -> SwingPath:
-    """A swing resampled by fixed Cartesian step, with the descending (contact-check) mask."""
+    """A swing sampled per tick (cruise step `step`, corner ramps of length `ramp`), with the
+    descending (contact-check) mask and the sample index of the nominal foothold."""
     waypoints, td = swing_waypoints(
         shape, start, end, height=height, depth=depth, circumradius=circumradius
     )
-    upto_td = interpolate_by_step(waypoints[: td + 1], step)
-    parts = [upto_td[1:]]
-    if len(waypoints) > td + 1:
-        parts.append(interpolate_by_step(waypoints[td:], step)[1:])
-    points = np.concatenate(parts)
-    touchdown_index = len(upto_td) - 2
+    points = sample_with_corner_ramps(waypoints, step, ramp)
+    seg = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
+    td_s = float(seg[:td].sum())
+    walked = np.cumsum(np.linalg.norm(np.diff(np.vstack([waypoints[:1], points]), axis=0), axis=1))
+    touchdown_index = int(min(np.searchsorted(walked, td_s - 1e-9), len(points) - 1))
     z = points[:, 2]
     apex = int(np.flatnonzero(z >= z.max() - 1e-9)[-1])
     descending = np.zeros(len(points), dtype=bool)
     descending[apex + 1 :] = True
-    return SwingPath(points, descending, max(touchdown_index, 0))
+    return SwingPath(points, descending, touchdown_index)

@@ -13,6 +13,20 @@ class UserError(Exception):
     """A mistake in the user's input: reported as one line on stderr, exit status 2."""
 
 
+def check_output_path(path: str | Path | None) -> None:
+    """Fail before the work, not after it, when an output cannot be written."""
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path}: is a directory")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise UserError(f"{path}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise UserError(f"{path}: directory {parent} is not writable")
+
+
 def write_json_atomic(path: str | Path, data: dict) -> None:
     """Write JSON through a temporary file and a rename, so no partial file is ever left."""
     path = Path(path)

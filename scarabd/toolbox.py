@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from scarabd.cliutil import Progress, UserError, write_json_atomic
+from scarabd.cliutil import Progress, UserError, check_output_path, write_json_atomic
 
 
 def _cmd_walk(args) -> int:
@@ -12,18 +12,28 @@ def _cmd_walk(args) -> int:
     from hal.emulator.effects import parse_effect
     from scarabd.simulation import WalkConfig, run_walk
 
+    check_output_path(args.json)
     if args.distance <= 0 or args.distance > 50:
         raise UserError(f"--distance must be in (0, 50] m, got {args.distance}")
     try:
         effects = tuple(parse_effect(s) for s in args.effect)
     except ValueError as exc:
         raise UserError(f"--effect: {exc}") from None
+    from estimator.registry import EstimatorSpecError, make_estimator
+    from gait.robot import load_robot
+    from estimator.model_store import ModelFormatError
+
+    robot = load_robot()
+    try:
+        estimator = make_estimator(args.estimator, robot)
+    except (EstimatorSpecError, ModelFormatError, OSError) as exc:
+        raise UserError(f"--estimator: {exc}") from None
     cfg = WalkConfig(
         terrain=args.terrain, gait=args.gait, mode=args.mode, swing=args.swing,
         distance=args.distance, seed=args.seed, speed=args.speed, effects=effects,
     )
     progress = Progress(f"walk {args.terrain}/{args.gait}/{args.mode}")
-    result = run_walk(cfg, progress=progress)
+    result = run_walk(cfg, robot=robot, estimator=estimator, progress=progress)
     progress.done()
     td = result["touchdowns"]
     recall = "n/a" if td["recall"] is None else f"{100 * td['recall']:.1f} %"
@@ -44,9 +54,23 @@ def _cmd_walk(args) -> int:
 def _cmd_bench(args) -> int:
     if args.what == "world":
         from hal.emulator.bench import bench_world
+        from hal.emulator.terrain import parse_terrain
 
-        result = bench_world(seconds=args.seconds)
-        print(f"world real-time factor: {result['real_time_factor']:.1f}x (median of {len(result['runs'])} runs)")
+        check_output_path(args.json)
+        if not 1.0 <= args.seconds <= 600.0:
+            raise UserError(f"--seconds must be in [1, 600], got {args.seconds}")
+        per_terrain = {}
+        for name in ("flat", "rough"):
+            per_terrain[name] = bench_world(seconds=args.seconds, terrain=parse_terrain(name, 0))
+            r = per_terrain[name]
+            print(f"world on {name}: real-time factor {r['real_time_factor']:.1f}x "
+                  f"(median of {len(r['runs'])} runs of {args.seconds:g} s)")
+        result = {
+            "schema": "scarab-bench-world/1",
+            "real_time_factor": min(r["real_time_factor"] for r in per_terrain.values()),
+            "terrains": per_terrain,
+            "machine": per_terrain["flat"].get("machine"),
+        }
     else:  # argparse restricts the choices
         raise UserError(f"unknown benchmark {args.what!r}")
     if args.json:
@@ -54,11 +78,20 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+# Modules that add their own subcommands: each has `register(subparsers)`, and its handlers
+# raise UserError for bad input. Imported lazily so `scarab walk` does not load sklearn.
+SUBCOMMAND_MODULES = ()
+
+
 def build_parser() -> argparse.ArgumentParser:
+    import importlib
+
     from gait.patterns import GAIT_NAMES
 
     p = argparse.ArgumentParser(prog="scarab", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
+    for name in SUBCOMMAND_MODULES:
+        importlib.import_module(name).register(sub)
 
     w = sub.add_parser("walk", help="walk the simulated robot and score the run")
     w.add_argument("--terrain", choices=["flat", "steps", "rough"], default="flat")
@@ -68,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--distance", type=float, default=1.0, help="m along +x")
     w.add_argument("--speed", type=float, default=None, help="m/s (default: the gait's fastest)")
     w.add_argument("--seed", type=int, default=0, help="terrain seed")
+    w.add_argument("--estimator", default="recommended", help="KIND or KIND:MODEL_FILE (default: recommended)")
     w.add_argument("--effect", action="append", default=[], help="leg modification, e.g. payload:tibia:+0.031")
     w.add_argument("--json", metavar="PATH", help="write the scarab-walk/1 result")
     w.set_defaults(func=_cmd_walk)

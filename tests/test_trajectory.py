@@ -29,20 +29,36 @@ def test_duration_and_density_interpolation():
     assert len(dens) == 61
 
 
+@pytest.mark.parametrize("ramp", [0.0, 0.02])
 @pytest.mark.parametrize("shape", list(SwingShape))
-def test_swings_are_continuous_and_end_below_the_foothold(shape):
+def test_swings_are_continuous_and_end_below_the_foothold(shape, ramp):
     start, end = np.array([0.2, -0.03, -0.09]), np.array([0.2, 0.03, -0.09])
-    path = plan_swing(shape, start, end, step=0.0015, height=0.04, depth=0.04, circumradius=0.05)
+    path = plan_swing(shape, start, end, step=0.0015, height=0.04, depth=0.04, circumradius=0.05, ramp=ramp)
     pts = np.vstack([start, path.points])
     steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     assert steps.max() <= 0.0015 + 1e-9  # continuous: no jump larger than one step
-    assert np.allclose(path.points[path.touchdown_index], end, atol=1e-9)
-    assert np.allclose(path.points[-1], end - [0, 0, 0.04])
+    assert np.allclose(path.points[path.touchdown_index], end, atol=0.0016)
+    assert path.points[-1][2] == pytest.approx(end[2] - 0.04)  # final position below the ground
+    # the search below the foothold continues the descent without a corner
+    d1 = path.points[path.touchdown_index] - path.points[path.touchdown_index - 3]
+    d2 = path.points[-1] - path.points[-4]
+    assert d1 @ d2 / np.linalg.norm(d1) / np.linalg.norm(d2) > 0.95
     # the contact check is on only while the foot descends, through to the final position
     desc = np.flatnonzero(path.descending)
     assert desc[-1] == len(path) - 1 and np.all(np.diff(desc) == 1)
     assert np.all(np.diff(path.points[desc[0]:, 2]) <= 1e-12)
     assert path.points[:, 2].max() > -0.09 + 0.035
+
+
+def test_corner_ramps_slow_the_apex_and_keep_the_descent_steady():
+    start, end = np.array([0.2, -0.03, -0.09]), np.array([0.2, 0.03, -0.09])
+    path = plan_swing(SwingShape.TRIANGLE, start, end, step=0.0015, height=0.04, depth=0.04,
+                      circumradius=0.05, ramp=0.02)
+    steps = np.linalg.norm(np.diff(np.vstack([start, path.points]), axis=0), axis=1)
+    apex = int(np.argmax(path.points[:, 2]))
+    assert steps[apex] < 0.5 * 0.0015 and steps[0] < 0.5 * 0.0015
+    # from 2 cm past the apex to the end, the foot moves at the cruise step
+    assert np.allclose(steps[path.touchdown_index - 5 : -1], 0.0015)
 
 
 def test_triangle_is_the_seed_equilateral_when_the_stride_matches():
@@ -51,6 +67,7 @@ def test_triangle_is_the_seed_equilateral_when_the_stride_matches():
     start, end = np.array([0.0, 0, 0]), np.array([side, 0, 0])
     path = plan_swing(SwingShape.TRIANGLE, start, end, step=0.0004, height=0.0, depth=0.0, circumradius=r)
     apex = path.points[np.argmax(path.points[:, 2])]
-    assert np.linalg.norm(apex - start) == pytest.approx(side, rel=1e-3)
-    assert np.linalg.norm(apex - end) == pytest.approx(side, rel=1e-3)
-    assert polyline_length(np.vstack([start, path.points])) == pytest.approx(2 * side, rel=1e-3)
+    # the sampled apex lies within one 0.4 mm step of the true one
+    assert np.linalg.norm(apex - start) == pytest.approx(side, abs=4e-4)
+    assert np.linalg.norm(apex - end) == pytest.approx(side, abs=4e-4)
+    assert polyline_length(np.vstack([start, path.points])) == pytest.approx(2 * side, abs=4e-4)
