@@ -1,18 +1,22 @@
 # Two entry points do all the set-up on a fresh machine (they create .venv themselves):
-#   make walk   - the simulated SCARAB walks 1 m over rough terrain (no hardware needed)
+#   make demo   - scarabd runs the emulated SCARAB in real time; scarabctl makes it walk and turn
 #   make test   - the whole test suite, slow simulation tests included
+# Also: make walk (a scored lockstep walk over rough terrain), make fast-test.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: walk test fast-test clean
+.PHONY: demo walk test fast-test clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
+
+demo: $(STAMP)
+	bash scripts/demo.sh
 
 walk: $(STAMP)
 	$(VENV)/bin/scarab walk --terrain rough --gait tripod --distance 1.0 --seed 1

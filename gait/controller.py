@@ -92,7 +92,6 @@ class SwingRecord:
 @dataclass
 class _Swing:
     path: SwingPath
-    joints: np.ndarray  # (N, 3) IK of the path
     start_tick: int
     index: int = -1
     descend_tick: int = -1
@@ -353,8 +352,9 @@ class Controller:
                 height=self.g.swing_height, depth=self.g.search_depth if adaptive else 0.0,
                 circumradius=self.g.triangle_circumradius, ramp=self.g.swing_ramp,
             )
-            joints = np.array([self._ik(leg, p) for p in path.points])
-            self._swing[leg] = _Swing(path, joints, self.tick + 1)
+            # IK of one path point per tick (in _step_swing), not of the whole path here: some
+            # 600 IK solutions in the frame's first tick cost more than the 10 ms tick.
+            self._swing[leg] = _Swing(path, self.tick + 1)
             self.leg_states[leg] = LegState.SWING_UP
             self.odometry.lift(leg)
             i = 3 * leg
@@ -382,7 +382,7 @@ class Controller:
                 self.leg_states[leg] = LegState.SWING_DOWN
                 if sw.descend_tick < 0:
                     sw.descend_tick = self.tick
-            self.goals[i : i + 3] = sw.joints[sw.index]
+            self.goals[i : i + 3] = self._ik(leg, sw.path.points[sw.index])
         if len(self._held) == len(self._swing):
             self._begin_body()
 

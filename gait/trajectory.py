@@ -147,18 +147,19 @@ def sample_with_corner_ramps(
         return points[-1:].copy()
     corners = _corner_arclengths(points, cum, corner_angle)
     v0 = step * min_fraction
-    accel = (step**2 - v0**2) / (2.0 * ramp) if ramp > 0 else math.inf
-    s_values = []
-    s = 0.0
-    while True:
-        d = float(np.min(np.abs(corners - s)))
-        v = step if accel == math.inf else min(step, math.sqrt(v0**2 + 2.0 * accel * d))
-        s += v
-        if s >= total - 1e-12:
-            s_values.append(total)
-            break
-        s_values.append(s)
-    s_arr = np.array(s_values)
+    # Time along the path, t(s) = integral of ds / v(s), on a fine arc-length grid (vectorised:
+    # this runs in the control tick that starts a gait frame), then one sample per tick.
+    grid = np.linspace(0.0, total, max(2, int(total / step * 8) + 2))
+    if ramp > 0:
+        accel = (step**2 - v0**2) / (2.0 * ramp)
+        dist = np.min(np.abs(grid[:, None] - corners[None, :]), axis=1)
+        v = np.minimum(step, np.sqrt(v0**2 + 2.0 * accel * dist))
+    else:
+        v = np.full_like(grid, step)
+    ticks = np.concatenate([[0.0], np.cumsum(np.diff(grid) / (0.5 * (v[1:] + v[:-1])))])
+    n = max(1, math.ceil(ticks[-1] - 1e-9))
+    s_arr = np.interp(np.arange(1, n + 1, dtype=float), ticks, grid)
+    s_arr[-1] = total
     return np.stack([np.interp(s_arr, cum, points[:, k]) for k in range(points.shape[1])], axis=1)
 
 

@@ -1,3 +1,486 @@
-"""`scarab`: the offline toolbox (placeholder until the subcommands land)."""
-def main() -> int:
-    raise SystemExit("scarab: not built yet")
+"""`scarabd`: the controller daemon.
+
+Threads:
+    control  (scarabd.loop.ControlLoop) the 10 ms loop, SCHED_FIFO when allowed; the only
+             code touching the HAL and the controller.
+    main     asyncio: the ZeroMQ ROUTER (commands) and PUB (telemetry), logging, signals.
+Hand-offs: commands -> SimpleQueue inbox (applied at the next tick, answered through a
+future); ticks -> single-slot Mailbox (latest wins); events -> bounded EventQueue.
+
+SIGTERM / SIGINT / the `shutdown` command: stop walking, sit down, torque off, exit 0.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import gc
+import os
+import signal
+import socket
+import sys
+import time
+from dataclasses import replace
+
+import msgpack
+import zmq
+import zmq.asyncio
+
+from gait.controller import Controller, GaitMode, Velocity
+from gait.patterns import GAIT_NAMES
+from gait.robot import load_robot
+from gait.trajectory import SwingShape
+from scarabd import commands as proto
+from scarabd import telemetry as tel
+from scarabd.commands import Code, CommandError, Limits, ReplyCache, Rules
+from scarabd.config import ConfigError, DaemonConfig, build_estimator, estimator_kind, estimator_names, load_config
+from scarabd.endpoints import ipc_path, prepare_ipc
+from scarabd.lifecycle import Lifecycle, Supervisor
+from scarabd.logging_setup import configure_logging, get_logger
+from scarabd.loop import ControlLoop
+from scarabd.realtime_hal import HalError, open_hal
+
+VERSION = "0.1.0"
+MAX_INFLIGHT = 64  # commands waiting for the control loop; more get "busy"
+COMMAND_TIMEOUT_S = 1.0  # the loop answers within a tick; this only guards a stuck loop
+MAX_FRAME_BYTES = 65536  # zmq drops the peer beyond this; up to it, oversized = error reply
+STATUS_TICKS = 100  # the status topic: once a second
+
+
+def velocity_limits(ctl: Controller) -> Limits:
+    """Per-axis limits of the fastest gait and swing shape (the controller scales combined
+    commands to the current gait; beyond these no gait can go)."""
+    best = [0.0, 0.0, 0.0]
+    for gait in GAIT_NAMES:
+        for shape in SwingShape:
+            ctl.set_gait(gait)
+            ctl.set_swing(shape.value)
+            for axis, probe in enumerate((Velocity(10, 0, 0), Velocity(0, 10, 0), Velocity(0, 0, 10))):
+                v = ctl.clamp_velocity(probe)
+                best[axis] = max(best[axis], abs((v.vx, v.vy, v.yaw_rate)[axis]))
+    return Limits(*best)
+
+
+def sd_notify(state: str) -> None:
+    """systemd readiness/stopping notification; a no-op outside systemd (reference 2.2)."""
+    addr = os.environ.get("NOTIFY_SOCKET")
+    if not addr:
+        return
+    if addr[0] == "@":
+        addr = "\0" + addr[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+            s.connect(addr)
+            s.sendall(state.encode())
+    except OSError:
+        pass
+
+
+def another_daemon_answers(address: str, timeout_ms: int = 300) -> bool:
+    """Binding an ipc path that exists would steal it from a running daemon: ask it first."""
+    path = ipc_path(address)
+    if path is None or not path.exists():
+        return False
+    ctx = zmq.Context.instance()
+    s = ctx.socket(zmq.DEALER)
+    s.linger = 0
+    try:
+        s.connect(address)
+        s.send_multipart([b"", proto.request("scarabd-probe", 0, "status")])
+        return bool(s.poll(timeout_ms))
+    finally:
+        s.close()
+
+
+class Daemon:
+    def __init__(self, cfg: DaemonConfig, stats_capacity: int = 6000):
+        self.cfg = cfg
+        self.stats_capacity = stats_capacity
+        self.log = get_logger()
+        self.t0_ns = time.monotonic_ns()
+        self.counters = {"requests": 0, "errors": 0, "retries": 0, "telemetry_dropped": 0}
+        self.cache = ReplyCache()
+        self.inflight: dict[tuple[str, int], asyncio.Task] = {}
+        self.latest: tel.TickFrame | None = None
+        self.exit_code = 0
+        self._overrun_log_ns = 0
+        self._stop = asyncio.Event()
+        self._wake = asyncio.Event()
+
+    # --- start-up ---------------------------------------------------------------------------
+    def _build(self) -> None:
+        cfg = self.cfg
+        robot = self.robot = load_robot(cfg.robot_description)
+
+        def make_controller() -> Controller:
+            ctl = Controller(robot, build_estimator(cfg.estimator, robot), gait=cfg.gait, mode=cfg.mode,
+                             swing=cfg.swing)
+            ctl.max_speed()  # plans and caches the nominal swing now, not in the first walk tick
+            return ctl
+
+        probe = make_controller()  # a throwaway: the control thread gets its own below
+        sit_joints = probe.sit_joints()
+        self.rules = Rules(
+            limits=velocity_limits(probe),
+            gaits=GAIT_NAMES,
+            modes=tuple(m.value for m in GaitMode),
+            check_estimator=estimator_kind,
+        )
+        self.hal = open_hal(cfg.hal, robot, sit_joints, terrain=cfg.terrain, seed=cfg.seed)
+        self.events = tel.EventQueue()
+        self.sup = Supervisor(make_controller, self.hal.torque, self.events.post,
+                              int(cfg.deadman_timeout * 1e9))
+        self.sup.configure()
+        self.loop = ControlLoop(
+            self.hal, self.sup, self.events, fifo=cfg.fifo, rt_priority=cfg.rt_priority,
+            rt_cpu=cfg.rt_cpu, mlock=cfg.mlock, timer_slack_ns=cfg.timer_slack_ns,
+            max_consecutive_overruns=cfg.max_consecutive_overruns, stats_capacity=self.stats_capacity,
+        )
+
+    def _bind(self) -> None:
+        cfg = self.cfg
+        for address in (cfg.command_endpoint, cfg.telemetry_endpoint):
+            prepare_ipc(address)
+        self.zctx = zmq.Context()
+        actx = zmq.asyncio.Context.shadow(self.zctx)
+        self.router = actx.socket(zmq.ROUTER)
+        self.router.linger = 0
+        self.router.setsockopt(zmq.MAXMSGSIZE, MAX_FRAME_BYTES)
+        # The PUB is a plain socket used from the asyncio thread only: a NOBLOCK send on a
+        # PUB never waits (a slow subscriber just loses messages past the HWM).
+        self.pub = self.zctx.socket(zmq.PUB)
+        self.pub.linger = 0
+        self.pub.sndhwm = cfg.telemetry_hwm
+        for sock, address in ((self.router, cfg.command_endpoint), (self.pub, cfg.telemetry_endpoint)):
+            try:
+                sock.bind(address)
+            except zmq.ZMQError as exc:
+                raise HalError(f"cannot bind {address}: {exc}") from None
+
+    async def run(self) -> int:
+        cfg = self.cfg
+        aloop = asyncio.get_running_loop()
+        try:
+            if another_daemon_answers(cfg.command_endpoint):  # before the (slow) world is built
+                raise HalError(f"another scarabd is already running at {cfg.command_endpoint}")
+            self._build()
+            self._bind()
+        except HalError as exc:  # the HAL or the endpoints are not usable
+            self.log.error("startup_failed", error=str(exc))
+            if hasattr(self, "hal"):
+                self.hal.close()
+            return 1
+        except ValueError as exc:  # the robot description or estimator named by the config
+            print(f"scarabd: {exc}", file=sys.stderr)
+            return 2
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                aloop.add_signal_handler(sig, self._on_signal, sig)
+            except (ValueError, RuntimeError):  # not the main thread (in-process benches)
+                pass
+        sys.setswitchinterval(cfg.switch_interval)
+        # Everything allocated so far is permanent: keep it out of every later collection. Done
+        # before the control thread starts, as a full pass holds the GIL for 10-25 ms.
+        gc.collect()
+        gc.freeze()
+        self.loop.mailbox.set_waker(lambda: aloop.call_soon_threadsafe(self._wake.set))
+        self.loop.start()
+        while not self.loop.started.is_set():
+            await asyncio.sleep(0.005)
+        tasks = [aloop.create_task(c) for c in (self._serve_commands(), self._publish_ticks(),
+                                                self._watch_loop())]
+        self._log_events()
+        rt = self.loop.rt
+        if cfg.fifo is True and not rt.fifo:
+            self.log.error("realtime_required", reason=rt.reason)
+            self.exit_code = 1
+            self._stop.set()
+        self.log.info("ready", hal=self.hal.kind, command=cfg.command_endpoint,
+                      telemetry=cfg.telemetry_endpoint, fifo=rt.fifo, pid=os.getpid())
+        sd_notify("READY=1\nSTATUS=inactive")
+        await self._stop.wait()
+        await self._shutdown()
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        self._log_events()
+        # A short linger lets the last replies and the exit event reach local peers.
+        self.router.close(linger=200)
+        self.pub.close(linger=200)
+        self.zctx.term()
+        self.log.info("exit", code=self.exit_code)
+        return self.exit_code
+
+    def _on_signal(self, sig) -> None:
+        if self._stop.is_set():
+            self.log.warning("already_stopping", signal=signal.Signals(sig).name)
+            return
+        self.log.info("signal", signal=signal.Signals(sig).name)
+        self._stop.set()
+
+    async def _shutdown(self) -> None:
+        """Sit down, torque off. Telemetry and commands keep running until the robot is seated."""
+        sd_notify("STOPPING=1")
+        self.log.info("stopping", lifecycle=self.sup.state.value)
+        if self.loop.alive:
+            self.loop.submit("shutdown", {}, time.monotonic_ns())
+            deadline = time.monotonic() + self.cfg.shutdown_timeout
+            while not self.loop.finished.is_set() and time.monotonic() < deadline and self.loop.alive:
+                await asyncio.sleep(0.02)
+            if not self.loop.finished.is_set():
+                self.log.error("sit_timeout", timeout_s=self.cfg.shutdown_timeout)
+                self.exit_code = 1
+        self.loop.stop()
+        self.loop.mailbox.set_waker(None)
+        self.hal.close()  # torque off (again): never leave the servos powered behind us
+        self._publish(tel.TOPIC_EVENT, tel.event_message(time.monotonic_ns(), self.t0_ns, "exit",
+                                                         {"torque": False, "code": self.exit_code}))
+
+    # --- commands --------------------------------------------------------------------------------
+    async def _serve_commands(self) -> None:
+        while True:
+            frames = await self.router.recv_multipart()
+            rx_ns = time.monotonic_ns()
+            self.counters["requests"] += 1
+            try:
+                envelope, payload = proto.split_envelope(frames)
+                req = proto.parse_request(payload, self.rules)
+            except CommandError as exc:
+                self._reply(proto.error_envelope(frames), proto.error_reply(exc.seq, exc.code, exc.message))
+                continue
+            cached = self.cache.get(req.client, req.seq)
+            if cached is not None:
+                self.counters["retries"] += 1
+                self._send(envelope, cached)
+                continue
+            key = (req.client, req.seq)
+            if key in self.inflight:  # a retry of a request still executing: answer both
+                self.counters["retries"] += 1
+                asyncio.get_running_loop().create_task(self._answer_later(key, envelope))
+                continue
+            if len(self.inflight) >= MAX_INFLIGHT:
+                self._reply(envelope, proto.error_reply(req.seq, Code.BUSY, "too many commands in flight"))
+                continue
+            task = asyncio.get_running_loop().create_task(self._execute(req, rx_ns))
+            self.inflight[key] = task
+            task.add_done_callback(lambda t, key=key, env=envelope: self._finish(key, env, t))
+
+    def _finish(self, key, envelope, task: asyncio.Task) -> None:
+        del self.inflight[key]
+        if task.cancelled():
+            return
+        exc = task.exception()
+        reply = task.result() if exc is None else proto.error_reply(key[1], Code.INTERNAL, f"{type(exc).__name__}: {exc}")
+        data = proto.encode(reply)
+        self.cache.put(key[0], key[1], data)
+        self._send(envelope, data)
+        if not reply["ok"]:
+            self.counters["errors"] += 1
+
+    async def _answer_later(self, key, envelope) -> None:
+        task = self.inflight.get(key)
+        if task is not None:
+            await asyncio.wait([task])
+        data = self.cache.get(*key)
+        if data is not None:
+            self._send(envelope, data)
+
+    async def _execute(self, req: proto.Request, rx_ns: int) -> dict:
+        if req.cmd == "status":
+            return proto.ok_reply(req.seq, self.status())
+        if req.cmd == "shutdown":
+            self.log.info("shutdown_requested", client=req.client)
+            self._stop.set()
+            return proto.ok_reply(req.seq, {"lifecycle": self.sup.state.value, "stopping": True})
+        args = dict(req.args)
+        if req.cmd == "estimator":
+            try:  # built here, off the control thread: it may read a model file
+                args["estimator"] = build_estimator(args["name"], self.robot)
+            except (ValueError, OSError) as exc:
+                return proto.error_reply(req.seq, Code.BAD_ARGS, str(exc))
+        fut = self.loop.submit(req.cmd, args, rx_ns)
+        try:
+            outcome, value = await asyncio.wait_for(asyncio.wrap_future(fut), COMMAND_TIMEOUT_S)
+        except asyncio.TimeoutError:
+            fut.cancel()
+            return proto.error_reply(req.seq, Code.TIMEOUT, "the control loop did not answer")
+        if outcome != "ok":
+            return proto.error_reply(req.seq, outcome, value)
+        result = {**value, "lifecycle": self.sup.state.value, "robot": self.sup.ctl.state.value}
+        # Walk refreshes arrive at 10 Hz: not a log line each.
+        (self.log.debug if req.cmd == "walk" else self.log.info)("command", cmd=req.cmd, client=req.client, seq=req.seq)
+        return proto.ok_reply(req.seq, result)
+
+    def _reply(self, envelope, reply: dict) -> None:
+        self.counters["errors"] += 1
+        self._send(envelope, proto.encode(reply))
+
+    def _send(self, envelope, data: bytes) -> None:
+        try:  # ROUTER drops replies to vanished peers; NOBLOCK so it can never wait
+            self.router.send_multipart([*envelope, data], flags=zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass
+
+    # --- telemetry ------------------------------------------------------------------------------
+    def _publish(self, topic: str, msg: dict) -> None:
+        try:
+            self.pub.send_multipart([topic.encode(), msgpack.packb(msg)], flags=zmq.NOBLOCK)
+        except zmq.Again:
+            self.counters["telemetry_dropped"] += 1
+
+    async def _publish_ticks(self) -> None:
+        seen = 0
+        mailbox = self.loop.mailbox
+        dec = self.cfg.telemetry_decimation
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            frame = mailbox.take()
+            if frame is not None and frame.seq != seen:
+                seen = frame.seq
+                self.latest = frame
+                data = msgpack.packb(tel.tick_message(frame, self.t0_ns))
+                self._send_raw(tel.TOPIC_TICK, data)
+                if frame.tick % dec == 0:
+                    self._send_raw(tel.TOPIC_STATE, data)
+                if frame.tick % STATUS_TICKS == 0:
+                    # Right after a tick, so the ~1 ms of statistics never overlaps a deadline
+                    # (the control thread would wait for the GIL).
+                    self._publish(tel.TOPIC_STATUS, self.status())
+            self._log_events()
+
+    def _send_raw(self, topic: str, data: bytes) -> None:
+        try:
+            self.pub.send_multipart([topic.encode(), data], flags=zmq.NOBLOCK)
+        except zmq.Again:
+            self.counters["telemetry_dropped"] += 1
+
+    async def _watch_loop(self) -> None:
+        """The control thread must stay alive; without ticks, status still goes out at 1 Hz."""
+        last = None
+        while True:
+            await asyncio.sleep(1.0)
+            seq = self.latest.seq if self.latest is not None else None
+            if seq == last:
+                self._publish(tel.TOPIC_STATUS, self.status())
+            last = seq
+            if not self.loop.alive and not self._stop.is_set():
+                self.log.critical("control_thread_died")
+                self.exit_code = 1
+                self._stop.set()
+
+    def status(self) -> dict:
+        f, loop, sup, st = self.latest, self.loop, self.sup, self.loop.stats
+        now = time.monotonic_ns()
+        robot = None
+        if f is not None:
+            s = f.snapshot
+            robot = {k: s[k] for k in ("state", "gait", "mode", "swing", "phase", "estimator", "swings")}
+            # The latest frame may predate a command just answered: the state itself is read live
+            # (one attribute read, safe across threads), so a status after a reply never lags it.
+            robot["state"] = sup.ctl.state.value
+        return {
+            "schema": tel.SCHEMA,
+            "type": "status",
+            "t": (now - self.t0_ns) / 1e9,
+            "version": VERSION,
+            "pid": os.getpid(),
+            "hal": self.hal.kind,
+            "lifecycle": sup.state.value,
+            "torque": sup.torque_on,
+            "error": sup.error,
+            "shutting_down": self._stop.is_set(),
+            "robot": robot,
+            "command": f.command if f is not None else None,
+            "pose": tel.pose_dict(f.pose) if f is not None else None,
+            "realtime": loop.rt.as_dict() if loop.rt else None,
+            "loop": {
+                "ticks": loop.tick,
+                "overruns": st.overruns,
+                "skipped": st.skipped,
+                "max_consecutive_overruns": st.max_consecutive,
+                "last_second": st.summary(st.count - 100),
+            },
+            "counters": {**self.counters, "deadman_stops": sup.deadman_stops,
+                         "events_dropped": self.events.dropped},
+            "limits": self.rules.limits.as_dict(),
+            "deadman_timeout_s": self.cfg.deadman_timeout,
+            "gaits": list(GAIT_NAMES),
+            "modes": list(self.rules.modes),
+            "estimators": estimator_names(),
+            "endpoints": {"command": self.cfg.command_endpoint, "telemetry": self.cfg.telemetry_endpoint},
+        }
+
+    # --- events from the control thread -> log lines and the event topic ----------------------------
+    def _log_events(self) -> None:
+        for t_ns, name, fields in self.events.drain():
+            self._publish(tel.TOPIC_EVENT, tel.event_message(t_ns, self.t0_ns, name, fields))
+            if name == "realtime":
+                if fields["fifo"]:
+                    self.log.info("realtime", **fields)
+                elif self.cfg.fifo is False:
+                    self.log.info("realtime_disabled", **fields)
+                else:  # the one warning of a degraded run
+                    self.log.warning("rt_unavailable", **fields)
+            elif name == "overrun":
+                if t_ns - self._overrun_log_ns > 1_000_000_000:  # at most one line a second
+                    self._overrun_log_ns = t_ns
+                    self.log.warning("overrun", total=self.loop.stats.overruns, **fields)
+            elif name in ("deadman_stop", "overrun_stop"):
+                self.log.warning(name, **fields)
+            elif name == "lifecycle" and fields["new"] == Lifecycle.ERROR.value:
+                self.log.error("lifecycle", **fields)
+            else:
+                self.log.info(name, **fields)
+
+
+# --- command line -------------------------------------------------------------------------------------
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(prog="scarabd", description="SCARAB controller daemon")
+    p.add_argument("--config", metavar="FILE", help="TOML configuration (default: built-in defaults)")
+    p.add_argument("--hal", choices=("mock", "emulator"), help="servo backend (default: emulator)")
+    p.add_argument("--terrain", help="emulator world terrain: flat, steps, rough")
+    p.add_argument("--command-endpoint", metavar="ADDR", help="ROUTER address (ipc:// or loopback tcp://)")
+    p.add_argument("--telemetry-endpoint", metavar="ADDR", help="PUB address (ipc:// or loopback tcp://)")
+    p.add_argument("--allow-remote", action="store_true", help="allow binding non-loopback addresses")
+    p.add_argument("--deadman", type=float, metavar="S", help="walk command timeout, s (default 0.5)")
+    p.add_argument("--fifo", choices=("auto", "on", "off"),
+                   help="SCHED_FIFO for the control thread: auto = try and degrade, on = required")
+    p.add_argument("--log-format", choices=("auto", "json", "console"))
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    return p.parse_args(argv)
+
+
+def config_from_args(args) -> DaemonConfig:
+    cfg = load_config(args.config)
+    overrides = {
+        "hal": args.hal, "terrain": args.terrain, "command_endpoint": args.command_endpoint,
+        "telemetry_endpoint": args.telemetry_endpoint, "log_format": args.log_format,
+        "log_level": args.log_level,
+    }
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    if args.allow_remote:
+        overrides["allow_remote"] = True
+    if args.deadman is not None:
+        if not 0.05 <= args.deadman <= 10.0:
+            raise ConfigError(f"--deadman: expected 0.05-10 s, got {args.deadman}")
+        overrides["deadman_timeout"] = args.deadman
+    if args.fifo is not None:
+        overrides["fifo"] = {"auto": None, "on": True, "off": False}[args.fifo]
+    return replace(cfg, **overrides).check()
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+    except ConfigError as exc:
+        print(f"scarabd: {exc}", file=sys.stderr)
+        return 2
+    configure_logging(cfg.log_level, cfg.log_format)
+    return asyncio.run(Daemon(cfg).run())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -71,6 +71,15 @@ def _cmd_bench(args) -> int:
             "terrains": per_terrain,
             "machine": per_terrain["flat"].get("machine"),
         }
+    elif args.what == "loop":
+        from scarabd.bench_loop import format_row, run_all
+
+        check_output_path(args.json)
+        if not 5.0 <= args.seconds <= 3600.0:
+            raise UserError(f"--seconds must be in [5, 3600], got {args.seconds}")
+        result = run_all(args.seconds, progress=lambda line: print(line, file=sys.stderr))
+        for run in result["runs"]:
+            print(format_row(run))
     else:  # argparse restricts the choices
         raise UserError(f"unknown benchmark {args.what!r}")
     if args.json:
@@ -107,8 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=_cmd_walk)
 
     b = sub.add_parser("bench", help="benchmarks that write JSON")
-    b.add_argument("what", choices=["world"])
-    b.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per run")
+    b.add_argument("what", choices=["world", "loop"])
+    b.add_argument("--seconds", type=float, default=20.0,
+                   help="world: simulated seconds per run; loop: seconds per configuration (60 for the targets)")
     b.add_argument("--json", metavar="PATH")
     b.set_defaults(func=_cmd_bench)
     return p

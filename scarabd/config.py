@@ -1,0 +1,236 @@
+"""The daemon's TOML configuration: defaults, validation with clear errors, estimator names.
+
+Every key has a default, so `scarabd` with no file runs the emulator world on the default ipc
+endpoints. Unknown sections and keys are errors (a typo must not silently become a default).
+
+    [robot]      description = "path/to/robot.toml"          # default: the packaged SCARAB
+    [hal]        kind = "emulator" | "mock"                   # "dynamixel" comes later
+                 terrain = "flat" | "steps" | "rough"; seed = 0   (emulator world only)
+    [endpoints]  command = "ipc://..."; telemetry = "ipc://..."; allow_remote = false
+    [safety]     deadman_timeout_s = 0.5; max_consecutive_overruns = 25; shutdown_timeout_s = 20
+    [gait]       gait = "tripod"; mode = "adaptive"; swing = "triangle"
+    [estimator]  name = "recommended"
+    [realtime]   fifo = "auto" | true | false; priority = 45; cpu = -1 (no pinning)
+                 mlock = false; timer_slack_ns = 1000; switch_interval_s = 0.0005
+    [telemetry]  decimation = 10; hwm = 20
+    [log]        level = "info"; format = "auto" | "json" | "console"
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+from gait.controller import GaitMode
+from gait.patterns import GAIT_NAMES
+from gait.trajectory import SwingShape
+from scarabd.endpoints import EndpointError, check_endpoint, default_command_endpoint, default_telemetry_endpoint
+
+HAL_KINDS = ("emulator", "mock")  # "dynamixel" once the driver lands
+LOG_LEVELS = ("debug", "info", "warning", "error")
+LOG_FORMATS = ("auto", "json", "console")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message names the file, key and problem."""
+
+
+# --- estimators by name (DESIGN 5.2: KIND or KIND:MODEL_FILE), from estimator.registry ---------
+
+
+def estimator_names() -> list[str]:
+    from estimator.registry import ALIASES, KINDS
+
+    return sorted([*KINDS, *ALIASES])
+
+
+def estimator_kind(spec: str) -> str:
+    """Check `KIND[:MODEL_FILE]` without loading anything; ValueError with one clear line."""
+    from estimator.registry import parse_spec
+
+    return parse_spec(spec).kind
+
+
+def build_estimator(spec: str, robot):
+    """Build the estimator (may read model files: keep it off the control thread)."""
+    from estimator.registry import make_estimator
+
+    return make_estimator(spec, robot)
+
+
+# --- the configuration -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    robot_description: str | None = None
+    hal: str = "emulator"
+    terrain: str = "flat"
+    seed: int = 0
+    command_endpoint: str = field(default_factory=default_command_endpoint)
+    telemetry_endpoint: str = field(default_factory=default_telemetry_endpoint)
+    allow_remote: bool = False
+    deadman_timeout: float = 0.5
+    max_consecutive_overruns: int = 25
+    shutdown_timeout: float = 20.0
+    gait: str = "tripod"
+    mode: str = "adaptive"
+    swing: str = "triangle"
+    estimator: str = "recommended"
+    fifo: bool | None = None  # None = try, degrade with a warning if refused
+    rt_priority: int = 45  # below the kernel's threaded IRQs at 50 (reference 2.1)
+    rt_cpu: int | None = None
+    mlock: bool = False
+    timer_slack_ns: int = 1000
+    switch_interval: float = 0.0005  # s; bounds how long the asyncio thread can hold the GIL
+    telemetry_decimation: int = 10
+    telemetry_hwm: int = 20
+    log_level: str = "info"
+    log_format: str = "auto"
+
+    def check(self) -> "DaemonConfig":
+        """Cross-field checks that apply after command-line overrides too."""
+        try:
+            check_endpoint(self.command_endpoint, allow_remote=self.allow_remote, what="command endpoint")
+            check_endpoint(self.telemetry_endpoint, allow_remote=self.allow_remote, what="telemetry endpoint")
+        except EndpointError as exc:
+            raise ConfigError(str(exc)) from None
+        if self.command_endpoint == self.telemetry_endpoint:
+            raise ConfigError(f"command and telemetry endpoints are both {self.command_endpoint!r}")
+        if self.hal not in HAL_KINDS:
+            raise ConfigError(f"hal {self.hal!r}: expected one of {', '.join(HAL_KINDS)}")
+        return self
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _choice(options):
+    def check(v):
+        if v not in options:
+            return f"expected one of {', '.join(map(str, options))}"
+    return check
+
+
+def _number(lo, hi):
+    def check(v):
+        if not _is_number(v) or not lo <= v <= hi:
+            return f"expected a number in [{lo}, {hi}]"
+    return check
+
+
+def _integer(lo, hi):
+    def check(v):
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            return f"expected an integer in [{lo}, {hi}]"
+    return check
+
+
+def _string(v):
+    if not isinstance(v, str) or not v:
+        return "expected a non-empty string"
+
+
+def _boolean(v):
+    if not isinstance(v, bool):
+        return "expected true or false"
+
+
+def _fifo(v):
+    if v != "auto" and not isinstance(v, bool):
+        return 'expected "auto", true or false'
+
+
+def _estimator(v):
+    if not isinstance(v, str):
+        return "expected a string KIND or KIND:MODEL_FILE"
+    try:
+        estimator_kind(v)
+    except ValueError as exc:
+        return str(exc)
+
+
+# section -> key -> (DaemonConfig field, check, converter)
+_KEYS: dict[str, dict[str, tuple[str, Callable, Callable]]] = {
+    "robot": {"description": ("robot_description", _string, str)},
+    "hal": {
+        "kind": ("hal", _choice(HAL_KINDS), str),
+        "terrain": ("terrain", _string, str),
+        "seed": ("seed", _integer(0, 2**31 - 1), int),
+    },
+    "endpoints": {
+        "command": ("command_endpoint", _string, str),
+        "telemetry": ("telemetry_endpoint", _string, str),
+        "allow_remote": ("allow_remote", _boolean, bool),
+    },
+    "safety": {
+        "deadman_timeout_s": ("deadman_timeout", _number(0.05, 10.0), float),
+        "max_consecutive_overruns": ("max_consecutive_overruns", _integer(1, 10_000), int),
+        "shutdown_timeout_s": ("shutdown_timeout", _number(1.0, 300.0), float),
+    },
+    "gait": {
+        "gait": ("gait", _choice(GAIT_NAMES), str),
+        "mode": ("mode", _choice([m.value for m in GaitMode]), str),
+        "swing": ("swing", _choice([s.value for s in SwingShape]), str),
+    },
+    "estimator": {"name": ("estimator", _estimator, str)},
+    "realtime": {
+        "fifo": ("fifo", _fifo, lambda v: None if v == "auto" else v),
+        "priority": ("rt_priority", _integer(1, 98), int),
+        "cpu": ("rt_cpu", _integer(-1, 1023), lambda v: None if v < 0 else v),
+        "mlock": ("mlock", _boolean, bool),
+        "timer_slack_ns": ("timer_slack_ns", _integer(1, 10_000_000), int),
+        "switch_interval_s": ("switch_interval", _number(0.0001, 0.1), float),
+    },
+    "telemetry": {
+        "decimation": ("telemetry_decimation", _integer(1, 1000), int),
+        "hwm": ("telemetry_hwm", _integer(1, 100_000), int),
+    },
+    "log": {
+        "level": ("log_level", _choice(LOG_LEVELS), str),
+        "format": ("log_format", _choice(LOG_FORMATS), str),
+    },
+}
+
+
+def parse_config(data: dict, where: str = "config") -> DaemonConfig:
+    values = {}
+    for section, table in data.items():
+        keys = _KEYS.get(section)
+        if keys is None:
+            raise ConfigError(f"{where}: unknown section [{section}]; sections are {', '.join(_KEYS)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{where}: {section}: expected a [{section}] table")
+        for key, value in table.items():
+            if key not in keys:
+                raise ConfigError(f"{where}: {section}.{key}: unknown key; keys are {', '.join(keys)}")
+            name, check, convert = keys[key]
+            problem = check(value)
+            if problem:
+                raise ConfigError(f"{where}: {section}.{key}: {problem}, got {value!r}")
+            values[name] = convert(value)
+    cfg = DaemonConfig(**values)
+    if cfg.robot_description is not None:
+        # Relative to the config file, so a config and its robot travel together.
+        base = Path(where).parent if where != "config" else Path(".")
+        cfg = replace(cfg, robot_description=str(base / cfg.robot_description))
+    return cfg  # cross-field check() runs after the command-line overrides
+
+
+
+
+def load_config(path: str | Path | None) -> DaemonConfig:
+    if path is None:
+        return DaemonConfig()
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return parse_config(data, str(path))

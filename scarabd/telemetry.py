@@ -1,0 +1,167 @@
+"""Telemetry `scarab-telemetry/1`: the hand-off from the control thread and the messages.
+
+The control thread never touches a socket (pyzmq sockets are not thread-safe, and a send must
+never delay a tick). Each tick it puts a `TickFrame` of plain, copied data into a single-slot
+`Mailbox` (latest wins, never blocks) and transitions into a bounded `EventQueue`; the asyncio
+side turns them into messages and publishes them.
+
+Every message is a msgpack map sent as `[topic, payload]` with "schema": "scarab-telemetry/1"
+and "type". Topics (none is a prefix of another, so SUB prefix filters stay exact):
+    tick    every control tick (100 Hz)            type "tick"
+    state   every `decimation`-th tick (10 Hz)     type "tick", the same message
+    status  once a second                          type "status" (also the `status` reply)
+    event   lifecycle changes, faults, deadman     type "event"
+Within schema 1 keys are only added; readers ignore unknown keys (reference 3.3).
+"""
+from __future__ import annotations
+
+from collections import deque
+from typing import Any, Callable
+
+from gait.robot import LEG_NAMES
+
+SCHEMA = "scarab-telemetry/1"
+TOPIC_TICK, TOPIC_STATE, TOPIC_STATUS, TOPIC_EVENT = "tick", "state", "status", "event"
+TOPICS = (TOPIC_TICK, TOPIC_STATE, TOPIC_STATUS, TOPIC_EVENT)
+PHASES = ("read", "control", "write", "world")
+POSE_GROUND_TRUTH = "simulator_ground_truth"  # the emulator world's trunk pose (no IMU on SCARAB)
+POSE_ODOMETRY = "commanded_odometry"  # the commanded velocity integrated while walking
+
+
+# --- hand-off from the control thread -----------------------------------------------------------
+
+
+class TickFrame:
+    """What one tick hands to the asyncio side: plain data, owned by the reader once posted."""
+
+    __slots__ = ("seq", "t_ns", "tick", "lifecycle", "torque", "snapshot", "measured", "hal_time",
+                 "pose", "command", "loop")
+
+    def __init__(self, seq, t_ns, tick, lifecycle, torque, snapshot, measured, hal_time, pose, command, loop):
+        self.seq, self.t_ns, self.tick, self.lifecycle, self.torque = seq, t_ns, tick, lifecycle, torque
+        self.snapshot, self.measured, self.hal_time = snapshot, measured, hal_time
+        self.pose, self.command, self.loop = pose, command, loop
+
+
+class Mailbox:
+    """Single slot, latest wins. put() never blocks and wakes the reader at most once per
+    take(), so a reader that falls behind costs the writer nothing and queues nothing."""
+
+    def __init__(self):
+        self._value: Any = None
+        self._armed = False
+        self._wake: Callable[[], None] | None = None
+
+    def set_waker(self, wake: Callable[[], None] | None) -> None:
+        self._wake = wake
+        self._armed = wake is not None
+
+    def put(self, value: Any) -> None:
+        self._value = value  # one reference store: atomic under the GIL
+        if self._armed:
+            self._armed = False
+            wake = self._wake
+            if wake is not None:
+                wake()
+
+    def take(self) -> Any:
+        """The latest value (possibly one already taken: compare its seq). Arms the waker
+        before reading, so a put racing with this call still wakes the reader."""
+        self._armed = self._wake is not None
+        return self._value
+
+
+class EventQueue:
+    """Bounded FIFO of (t_ns, name, fields) from the control thread; drops (and counts) when full."""
+
+    def __init__(self, maxlen: int = 256, clock: Callable[[], int] | None = None):
+        import time
+
+        self._q: deque = deque()
+        self.maxlen = maxlen
+        self.dropped = 0
+        self._clock = clock or time.monotonic_ns
+
+    def post(self, name: str, **fields) -> None:
+        if len(self._q) >= self.maxlen:
+            self.dropped += 1
+            return
+        self._q.append((self._clock(), name, fields))
+
+    def drain(self) -> list:
+        out = []
+        q = self._q
+        while q:
+            out.append(q.popleft())
+        return out
+
+
+# --- messages -------------------------------------------------------------------------------------
+
+
+def _leg(snap_leg: dict, measured: list, goal: list, k: int) -> dict:
+    i = 3 * k
+    return {
+        "state": snap_leg["state"],
+        "contact": snap_leg["contact"],
+        "measured": measured[i : i + 3],
+        "goal": goal[i : i + 3],
+        "expected": snap_leg["expected"],
+        "error": snap_leg["error"],
+    }
+
+
+def pose_dict(pose: tuple | None) -> dict | None:
+    """(source, x, y, z, yaw, tilt) -> the message's pose map; z and tilt may be None."""
+    if pose is None:
+        return None
+    source, x, y, z, yaw, tilt = pose
+    return {"source": source, "position": [x, y, z], "yaw": yaw, "tilt": tilt}
+
+
+def tick_message(f: TickFrame, t0_ns: int) -> dict:
+    s = f.snapshot
+    goal = s["goals"]
+    legs = s["legs"]
+    period, late, overruns, skipped, read, control, write, world, cpu, fifo = f.loop
+    return {
+        "schema": SCHEMA,
+        "type": "tick",
+        "t": (f.t_ns - t0_ns) / 1e9,
+        "t_mono_ns": f.t_ns,
+        "tick": f.tick,
+        "hal_time": f.hal_time,
+        "lifecycle": f.lifecycle,
+        "torque": f.torque,
+        "robot": {
+            "state": s["state"], "gait": s["gait"], "mode": s["mode"], "swing": s["swing"],
+            "phase": s["phase"], "frame": s["frame"], "estimator": s["estimator"],
+            "ctl_tick": s["tick"], "swings": s["swings"],
+        },
+        "command": f.command,
+        "legs": {name: _leg(legs[name], f.measured, goal, k) for k, name in enumerate(LEG_NAMES)},
+        "contact": [legs[name]["contact"] for name in LEG_NAMES],
+        "pose": pose_dict(f.pose),
+        "loop": {
+            "period_us": period / 1e3, "late_us": late / 1e3, "overruns": overruns,
+            "skipped": skipped, "fifo": fifo, "control_cpu_us": cpu / 1e3,
+            "phase_us": {"read": read / 1e3, "control": control / 1e3, "write": write / 1e3,
+                         "world": world / 1e3},
+        },
+    }
+
+
+def event_message(t_ns: int, t0_ns: int, name: str, fields: dict) -> dict:
+    return {"schema": SCHEMA, "type": "event", "t": (t_ns - t0_ns) / 1e9, "event": name, **fields}
+
+
+def distribution(samples_ns) -> dict:
+    """p50/p99/p99.9/max/mean in microseconds of a sample window (None when empty)."""
+    import numpy as np  # here, so that scarabctl (which needs the topic names) starts fast
+
+    if samples_ns.size == 0:
+        return {"n": 0, "mean": None, "p50": None, "p99": None, "p999": None, "max": None}
+    us = samples_ns / 1e3
+    p50, p99, p999 = np.percentile(us, (50, 99, 99.9))
+    return {"n": int(us.size), "mean": float(us.mean()), "p50": float(p50), "p99": float(p99),
+            "p999": float(p999), "max": float(us.max())}

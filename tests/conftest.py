@@ -1,0 +1,180 @@
+"""Shared fixtures. Daemon fixtures: scarabd as a subprocess on unique ipc endpoints in a tmp
+dir, driven only through ZeroMQ (scarabd.ctl.Client) or the scarabctl executable, and always
+killed at teardown."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+VENV_BIN = Path(sys.executable).parent
+
+
+def _world_available() -> bool:
+    try:
+        from hal.emulator.world import World  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+DAEMON_HAL = "emulator" if _world_available() else "mock"
+
+
+class DaemonProcess:
+    """A running scarabd and the ways to talk to it."""
+
+    def __init__(self, tmp: Path, hal: str, extra: list[str]):
+        self.command = f"ipc://{tmp}/command.ipc"
+        self.telemetry = f"ipc://{tmp}/telemetry.ipc"
+        self.hal = hal
+        self.stderr_path = tmp / "scarabd.stderr"
+        self._stderr = open(self.stderr_path, "wb")
+        args = [str(VENV_BIN / "scarabd"), "--hal", hal, "--command-endpoint", self.command,
+                "--telemetry-endpoint", self.telemetry, "--log-format", "json", *extra]
+        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=self._stderr)
+        from scarabd.ctl import Client
+
+        self.client = Client(self.command, timeout=1.0, retries=3)
+
+    def wait_ready(self, timeout: float = 30.0) -> None:
+        from scarabd.ctl import Client, DaemonUnavailable
+
+        probe = Client(self.command, timeout=0.2, retries=1)
+        deadline = time.monotonic() + timeout
+        try:
+            while time.monotonic() < deadline:
+                if self.proc.poll() is not None:
+                    raise AssertionError(f"scarabd exited with {self.proc.returncode}:\n{self.log()}")
+                try:
+                    probe.call("status")
+                    return
+                except DaemonUnavailable:
+                    time.sleep(0.05)
+        finally:
+            probe.close()
+        raise AssertionError(f"scarabd not ready after {timeout} s:\n{self.log()}")
+
+    def call(self, cmd: str, **args) -> dict:
+        return self.client.call(cmd, **args)
+
+    def status(self) -> dict:
+        return self.call("status")
+
+    def wait_for(self, predicate, timeout: float = 20.0, what: str = "condition") -> dict:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            s = self.status()
+            if predicate(s):
+                return s
+            time.sleep(0.05)
+        raise AssertionError(f"timed out waiting for {what}; last status: {s}")
+
+    def stand(self) -> dict:
+        self.call("stand")
+        return self.wait_for(lambda s: s["robot"]["state"] == "standing", what="standing")
+
+    def ctl(self, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
+        cmd = [str(VENV_BIN / "scarabctl"), "--command-endpoint", self.command,
+               "--telemetry-endpoint", self.telemetry, *args]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+
+    def log(self) -> str:
+        self._stderr.flush()
+        return self.stderr_path.read_text(errors="replace")
+
+    def stop(self) -> None:
+        self.client.close()
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+        self._stderr.close()
+
+
+class WalkRefresher:
+    """Keeps the deadman fed from its own client (own socket, own thread) while a test
+    does something else on the command socket."""
+
+    def __init__(self, endpoint: str, vx: float = 0.0, vy: float = 0.0, yaw_rate: float = 0.0):
+        from scarabd.ctl import Client
+
+        self.client = Client(endpoint, timeout=1.0, retries=3)
+        self.args = {"vx": vx, "vy": vy, "yaw_rate": yaw_rate}
+        self._stop = threading.Event()
+        self.errors: list[Exception] = []
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.1):
+            try:
+                self.client.call("walk", **self.args)
+            except Exception as exc:  # reported by the test
+                self.errors.append(exc)
+
+    def __enter__(self):
+        self.client.call("walk", **self.args)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(5)
+        self.client.close()
+
+
+@pytest.fixture
+def start_daemon(tmp_path):
+    """Factory: start_daemon(*extra_args, hal=DAEMON_HAL) -> a ready DaemonProcess."""
+    started: list[DaemonProcess] = []
+
+    def start(*extra: str, hal: str = DAEMON_HAL, ready: bool = True) -> DaemonProcess:
+        d = DaemonProcess(tmp_path, hal, list(extra))
+        started.append(d)
+        if ready:
+            d.wait_ready()
+        return d
+
+    yield start
+    for d in started:
+        d.stop()
+
+
+@pytest.fixture
+def daemon(start_daemon) -> DaemonProcess:
+    return start_daemon()
+
+
+@pytest.fixture
+def walk_refresher():
+    return WalkRefresher
+
+
+def telemetry_subscriber(endpoint: str, topics=("state",)):
+    import zmq
+
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.linger = 0
+    sub.rcvhwm = 100000
+    sub.connect(endpoint)
+    for t in topics:
+        sub.subscribe(t.encode())
+    return sub
+
+
+@pytest.fixture
+def subscribe():
+    socks = []
+
+    def make(endpoint: str, topics=("state",)):
+        s = telemetry_subscriber(endpoint, topics)
+        socks.append(s)
+        return s
+
+    yield make
+    for s in socks:
+        s.close()
+
