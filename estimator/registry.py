@@ -1,7 +1,8 @@
 """Estimators by name (DESIGN section 5.2): `KIND` or `KIND:MODEL_FILE[,MODEL_FILE...]`.
 
 Kinds: threshold (no model file), dynamic (optional calibrated file from `fit_dynamic`),
-linear (alias ols), poly, relu (a model file is required). A model file belongs to one leg;
+linear (alias ols), poly, relu (the seed's regressors), oe (our free-run estimator,
+`estimator.oe`); a model file is required for the last four. A model file belongs to one leg;
 give one file to use it for all six legs (the seed trained on one leg and found the legs alike),
 or six files, one per leg, each naming its leg in its metadata.
 """
@@ -14,19 +15,20 @@ import numpy as np
 
 from estimator import model_store
 from estimator.dynamic import DynamicEstimator, DynamicModel
+from estimator.oe import FreeRunEstimator, FreeRunModel
 from estimator.regressors import OneStepRegressor, RegressorEstimator
 from estimator.threshold import ThresholdEstimator
 from gait.contact import ContactEstimator, Estimate
 from gait.robot import LEG_NAMES, Robot
 
-KINDS = ("threshold", "dynamic", "linear", "poly", "relu")
+KINDS = ("threshold", "dynamic", "linear", "poly", "relu", "oe")
 ALIASES = {
     "ols": "linear",
     # The estimator the project recommends. For now the seed's analytic baseline; to be pointed
     # at our own output-error estimator once it exists and beats it.
     "recommended": "dynamic",
 }
-NEEDS_MODEL = ("linear", "poly", "relu")
+NEEDS_MODEL = ("linear", "poly", "relu", "oe")
 NO_MODEL = ("threshold",)
 
 
@@ -90,6 +92,8 @@ def _load(kind: str, path: Path):
             raise EstimatorSpecError(f"{path}: holds a {stored.kind!r} model, not {kind!r}")
         if kind == "dynamic":
             return DynamicModel.from_stored(stored, str(path))
+        if kind == "oe":
+            return FreeRunModel.from_stored(stored, str(path))
         return OneStepRegressor.from_stored(stored, str(path))
     except model_store.ModelFormatError as exc:
         raise EstimatorSpecError(str(exc)) from None
@@ -99,6 +103,8 @@ def _leg_estimator(kind: str, model) -> ContactEstimator:
     try:
         if kind == "dynamic":
             return DynamicEstimator(model)
+        if kind == "oe":
+            return FreeRunEstimator(model)
         return RegressorEstimator(model)
     except ValueError as exc:
         raise EstimatorSpecError(f"{kind} model: {exc}") from None

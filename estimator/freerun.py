@@ -1,0 +1,158 @@
+"""A free-run (output-error) model of one leg's collision-free motion, driven by the goals only.
+
+Why: the seed's one-step regressors are fed the last measured position and learn "next = last";
+once a foot is blocked, the measurement carries the blockage into the prediction and the
+residual vanishes after a sample or two. This model never sees a measurement between swing
+start and the decision: its state (position, per-tick velocity) is reset from the measurement
+at swing start and then runs free on the commanded goals, so a blocked joint keeps a residual
+that grows for as long as the goal keeps moving (reference contact-and-gap.md section B).
+
+Structure, per joint j and 10 ms tick (grey box: the servo's P loop, its friction and the
+leg's gravity load enter as features; their weights are learned):
+    e      = u(k-1) - th(k-1)                         position error the servo sees
+    w(k)   = p . [w(k-1), clip(e, +-E_SMALL), clip(e, +-E_FULL), g_j(th(k-1)),
+                  tanh(w(k-1)/W_FRIC), th(k-1), 1]
+    th(k)  = th(k-1) + w(k)
+g_j is the gravity moment shape on joint j from the link masses of the robot description
+(femur and tibia; the coxa turns about the vertical and has none). `th` as a feature lets a
+spring (a rubber band) be learned; the two clipped errors the punch and dead band near the goal
+and the saturated drive far from it (the compliance slope's end); `tanh(w)` Coulomb friction. Trained by minimising the free-run (simulation) error over swing-length windows,
+each started from the measured state (multiple shooting), starting from the one-step
+least-squares solution. Adapted online by recursive least squares on the same regressor built
+from the model's own state (pseudo-linear regression), so adaptation never learns "next = last".
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gait.robot import Robot
+
+FEATURES = ("velocity", "error_small", "error", "gravity", "friction", "position", "bias")
+N_FEATURES = len(FEATURES)
+E_SMALL = 0.02  # rad: the AX-12 dead band and punch ramp live inside this
+E_FULL = 0.16  # rad: margin + slope (1 + 32 ticks): beyond it the drive is saturated
+W_FRIC = 0.002  # rad per tick: the velocity scale of the Coulomb term's smooth sign
+G = 9.81
+
+
+@dataclass(frozen=True)
+class GravityShape:
+    """Gravity moment shapes on femur and tibia for a level body (leg frame z up)."""
+
+    femur_near: float  # m_f a_cf + m_t a_f  (kg m), multiplies cos(femur)
+    tibia_far: float  # m_t a_ct (kg m), multiplies sin(femur + tibia)
+
+    @classmethod
+    def from_robot(cls, robot: Robot) -> "GravityShape":
+        f, t = robot.femur, robot.tibia
+        return cls(f.mass * f.com + t.mass * f.length, t.mass * t.com)
+
+    def features(self, th: np.ndarray) -> np.ndarray:
+        """(..., 3) joint angles -> (..., 3) moment shapes in N m (coxa 0)."""
+        out = np.zeros_like(th)
+        s = np.sin(th[..., 1] + th[..., 2])
+        out[..., 1] = -G * (self.femur_near * np.cos(th[..., 1]) + self.tibia_far * s)
+        out[..., 2] = -G * self.tibia_far * s
+        return out
+
+
+def regressors(th: np.ndarray, w: np.ndarray, u: np.ndarray, grav: GravityShape) -> np.ndarray:
+    """(..., 3) state and goal -> (..., 3, N_FEATURES) regressor rows."""
+    e = u - th
+    return np.stack(
+        [w, np.clip(e, -E_SMALL, E_SMALL), np.clip(e, -E_FULL, E_FULL), grav.features(th),
+         np.tanh(w / W_FRIC), th, np.ones_like(th)],
+        axis=-1,
+    )
+
+
+def step(th, w, u, params, grav: GravityShape):
+    """One tick of the free-run model. params (3, N_FEATURES). Returns (th, w, regressors)."""
+    phi = regressors(th, w, u, grav)
+    w_new = np.einsum("...jf,jf->...j", phi, params)
+    return th + w_new, w_new, phi
+
+
+def state_jacobians(th, w, u, params, grav: GravityShape) -> tuple[np.ndarray, np.ndarray]:
+    """d w(k) / d th(k-1) and d w(k) / d w(k-1) per joint (own joint only: the gravity coupling
+    between femur and tibia is left out of the sensitivity, a small term)."""
+    e = u - th
+    d_err = -(params[:, 1] * (np.abs(e) < E_SMALL) + params[:, 2] * (np.abs(e) < E_FULL))
+    s = th[1] + th[2]
+    dg = np.array([0.0, -G * (-grav.femur_near * np.sin(th[1]) + grav.tibia_far * np.cos(s)),
+                   -G * grav.tibia_far * np.cos(s)])
+    d_th = d_err + params[:, 3] * dg + params[:, 5]
+    d_w = params[:, 0] + params[:, 4] * (1.0 - np.tanh(w / W_FRIC) ** 2) / W_FRIC
+    return d_th, d_w
+
+
+def simulate(params, goals, th0, w0, grav: GravityShape) -> np.ndarray:
+    """Free run over windows. goals (T, S, 3) = goal in force during each tick; th0, w0 (S, 3)
+    the measured state before the first tick. Returns (T, S, 3) predicted positions."""
+    th, w = np.asarray(th0, dtype=float), np.asarray(w0, dtype=float)
+    out = np.empty_like(goals, dtype=float)
+    for k in range(len(goals)):
+        th, w, _ = step(th, w, goals[k], params, grav)
+        # a diverging candidate must give a large but finite error to the optimiser
+        np.clip(th, -math.pi, math.pi, out=th)
+        np.clip(w, -0.5, 0.5, out=w)
+        out[k] = th
+    return out
+
+
+ADAPTED = np.array([True, False, False, True, True, True, True])  # velocity, gravity, friction,
+# position, bias: what a changed leg alters (inertia and damping, load, friction, a spring and its
+# rest angle). The servo-loop gains on the error stay as trained: the servo did not change.
+
+
+class RecursivePredictionError:
+    """Online adaptation of an output-error model: recursive prediction-error method (RPEM).
+
+    The error is in position, the parameters act on the per-tick velocity, so the regressor of
+    the update is the sensitivity of the predicted position to the parameters, propagated through
+    the model's own dynamics (psi), not the instantaneous regressor (that would read a lasting
+    position offset as a velocity bias). Exponential forgetting; the prior covariance is that of
+    `prior_samples` samples with the training data's sensitivity scale, so the trained parameters
+    count as that much data: a few seconds of motion move them, a handful of ticks cannot."""
+
+    def __init__(self, params: np.ndarray, psi_rms: np.ndarray | None = None, *,
+                 forgetting: float = 0.998, prior_samples: float = 300.0, max_error: float = 0.01):
+        self.params = np.array(params, dtype=float)
+        self.forgetting = forgetting
+        rms = np.ones_like(self.params) if psi_rms is None else np.asarray(psi_rms, dtype=float)
+        scale = np.where((rms > 1e-12) & ADAPTED[None, :], 1.0 / np.maximum(rms, 1e-12) ** 2, 0.0)
+        self.p = np.stack([np.diag(row / prior_samples) for row in scale])
+        self.max_error = max_error
+        self.updates = 0
+        self.reset_sensitivity()
+
+    def reset_sensitivity(self) -> None:
+        """The state was re-anchored on a measurement: it no longer depends on the parameters."""
+        self.s_th = np.zeros_like(self.params)
+        self.s_w = np.zeros_like(self.params)
+
+    def propagate(self, phi: np.ndarray, d_th: np.ndarray, d_w: np.ndarray) -> None:
+        """After a model step with regressor phi (3, F) and state Jacobians (3,) each."""
+        self.s_w = phi + d_th[:, None] * self.s_th + d_w[:, None] * self.s_w
+        self.s_th = self.s_th + self.s_w
+
+    def update(self, error: np.ndarray) -> None:
+        """error (3,): measured - predicted position at this tick."""
+        lam = self.forgetting
+        for j in range(self.params.shape[0]):
+            x = self.s_th[j]
+            px = self.p[j] @ x
+            denom = lam + x @ px
+            if not np.any(px) or denom <= 0:
+                continue
+            gain = px / denom
+            # a single bad sample (a scuff of the ground) must not throw the model away
+            self.params[j] += gain * float(np.clip(error[j], -self.max_error, self.max_error))
+            self.p[j] = (self.p[j] - np.outer(gain, px)) / lam
+            tr = np.trace(self.p[j])
+            if tr > 1e6:  # keep P bounded when the excitation is poor (forgetting inflates it)
+                self.p[j] *= 1e6 / tr
+        self.updates += 1

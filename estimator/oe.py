@@ -1,0 +1,213 @@
+"""Our contact estimator: the free-run model, a CUSUM decision on its own error statistics, and
+online adaptation of each leg's model during free motion.
+
+Decision (per joint j, during the descent). The free-run residual r = expected - measured is
+signed along the model's own motion, d = r * sign(w): a blocked joint stays behind the model, so
+d grows positive; in free motion d is small (with a little bias where the model leads or lags).
+A one-sided CUSUM accumulates what exceeds the free-motion level:
+    S_j(k) = max(0, S_j(k-1) + d_j(k) - drift_j)
+Contact when S_j > h_j on a checked joint, or when |r_j| exceeds the largest free-motion
+residual r_max_j (a blow that needs no accumulation). drift_j, h_j and r_max_j all come from the
+model's free-run residuals on free motion of the same kind as the decision is made on (the
+descents of swings in the air, `calibrate`), never from a hand-set constant: drift_j is a high
+quantile of d_j, h_j the largest CUSUM the free data produced times a safety factor.
+
+Adaptation. While a leg swings up (the contact check is off, the foot has left the ground)
+its model's parameters follow recursive least squares on the model's own regressor. A leg that
+changed since training (mud, a rubber band, a damaged link) is re-learned from a few swings.
+The adapted parameters stay per leg and can be reset or saved.
+
+State. Reset from the measurement (at rest) at swing start, as the gait requires; the position is
+re-anchored on the measurement twice more, never the velocity: after the lift-off ticks (a loaded
+leg springs back as its foot unloads, which no free-motion model knows) and at the first tick of
+the descent, the last instant known to be free. The decision then sees only what the descent
+itself does.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from estimator import model_store
+from estimator.freerun import N_FEATURES, GravityShape, RecursivePredictionError, state_jacobians, step
+from gait.contact import Estimate
+from gait.robot import JOINT_NAMES, Robot
+from hal.ax12 import RAD_PER_TICK
+
+KIND = "oe"
+DRIFT_QUANTILE = 0.99  # free-motion d below this level does not accumulate
+H_SAFETY = 1.5  # h_j = H_SAFETY x the largest free-motion CUSUM, and at least H_MIN
+H_MIN = 2 * RAD_PER_TICK
+R_MAX_SAFETY = 1.3
+LIFT_OFF_TICKS = 25  # swing ticks before adaptation starts: the foot is still unloading
+MOVING = 1e-4  # rad per tick: below this the model is "at rest" and |r| is used unsigned
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Decision statistics per joint, from free-run residuals on held-out free motion."""
+
+    drift: np.ndarray  # (3,) rad
+    cusum_h: np.ndarray  # (3,) rad
+    r_max: np.ndarray  # (3,) rad
+    checked: np.ndarray  # (3,) bool
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        return {"drift": self.drift, "cusum_h": self.cusum_h, "r_max": self.r_max, "checked": self.checked}
+
+
+def directional(r: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Residual signed along the model's motion; unsigned where the model is at rest."""
+    return np.where(np.abs(w) > MOVING, r * np.sign(w), np.abs(r))
+
+
+def cusum_peaks(d_segments: list[np.ndarray], drift: np.ndarray) -> np.ndarray:
+    """Largest one-sided CUSUM of each joint over segments of directional residuals (T_i, J)."""
+    peak = np.zeros(len(drift))
+    for d in d_segments:
+        s = np.zeros(len(drift))
+        for row in d:
+            s = np.maximum(0.0, s + row - drift)
+            peak = np.maximum(peak, s)
+    return peak
+
+
+def calibrate(residuals: list[np.ndarray], velocities: list[np.ndarray],
+              checked=(False, True, True)) -> Calibration:
+    """Decision statistics from free-motion segments: residuals (expected - measured) and the
+    model's velocities, each a list of (T_i, 3) arrays over the checked part of a swing."""
+    d = [directional(r, w) for r, w in zip(residuals, velocities)]
+    d_all = np.concatenate(d)
+    drift = np.maximum(np.quantile(d_all, DRIFT_QUANTILE, axis=0), 0.0)
+    h = np.maximum(H_SAFETY * cusum_peaks(d, drift), H_MIN)
+    r_max = np.maximum(R_MAX_SAFETY * np.abs(np.concatenate(residuals)).max(axis=0), H_MIN)
+    return Calibration(drift, h, r_max, np.asarray(checked, dtype=bool))
+
+
+@dataclass
+class _LegState:
+    th: np.ndarray
+    w: np.ndarray
+    last_measured: np.ndarray
+    cusum: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    ticks: int = 0
+    checking: bool = False
+
+
+class FreeRunModel:
+    """Parameters, gravity shape and calibration: what a model file holds."""
+
+    def __init__(self, params: np.ndarray, grav: GravityShape, calibration: Calibration | None,
+                 meta: dict | None = None, psi_rms: np.ndarray | None = None, leg: str | None = None):
+        if params.shape != (3, N_FEATURES) or not np.isfinite(params).all():
+            raise ValueError(f"free-run parameters must be finite (3, {N_FEATURES})")
+        self.params = params
+        self.leg = leg  # the leg it was trained on (None: any)
+        # RMS of the position sensitivities on training motion: the adaptation's prior scale
+        self.psi_rms = np.ones_like(params) if psi_rms is None else psi_rms
+        self.grav = grav
+        self.calibration = calibration
+        self.meta = dict(meta or {})
+
+    def save(self, path: str | Path, *, data_sha256: str | None = None) -> None:
+        model_store.save_model(
+            path, kind=KIND, history=1, joints=JOINT_NAMES, leg=self.leg, data_sha256=data_sha256,
+            arrays={"params": self.params, "psi_rms": self.psi_rms, **self.calibration.as_arrays(),
+                    "gravity": np.array([self.grav.femur_near, self.grav.tibia_far])},
+            training=self.meta,
+            params={"drift_quantile": DRIFT_QUANTILE, "h_safety": H_SAFETY,
+                    "r_max_safety": R_MAX_SAFETY, "lift_off_ticks": LIFT_OFF_TICKS},
+        )
+
+    @classmethod
+    def from_stored(cls, s: model_store.StoredModel, where: str = "model") -> "FreeRunModel":
+        if s.kind != KIND:
+            raise model_store.ModelFormatError(f"{where}: a {s.kind!r} model, not {KIND!r}")
+        if tuple(s.joints) != JOINT_NAMES:
+            raise model_store.ModelFormatError(f"{where}: joints {s.joints}, expected {JOINT_NAMES}")
+        g = s.array("gravity", (2,), where)
+        cal = Calibration(
+            s.array("drift", (3,), where), s.array("cusum_h", (3,), where),
+            s.array("r_max", (3,), where), s.array("checked", (3,), where).astype(bool),
+        )
+        if (cal.drift < 0).any() or (cal.cusum_h <= 0).any() or (cal.r_max <= 0).any():
+            raise model_store.ModelFormatError(f"{where}: decision statistics must be positive")
+        psi_rms = s.array("psi_rms", (3, N_FEATURES), where)
+        if (psi_rms < 0).any():
+            raise model_store.ModelFormatError(f"{where}: psi_rms must be >= 0")
+        return cls(s.array("params", (3, N_FEATURES), where), GravityShape(float(g[0]), float(g[1])),
+                   cal, s.training, psi_rms, s.leg)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "FreeRunModel":
+        return cls.from_stored(model_store.load_model(path, KIND), str(path))
+
+
+class FreeRunEstimator:
+    """ContactEstimator over a FreeRunModel, with per-leg online adaptation."""
+
+    def __init__(self, model: FreeRunModel, *, adapt: bool = True, name: str = KIND):
+        self.model = model
+        self.name = name
+        self.adapt = adapt
+        self._legs: dict[int, _LegState] = {}
+        self._rls: dict[int, RecursivePredictionError] = {}
+
+    def params(self, leg: int) -> np.ndarray:
+        rls = self._rls.get(leg)
+        return self.model.params if rls is None else rls.params
+
+    def reset_adaptation(self) -> None:
+        self._rls.clear()
+
+    def adaptation_updates(self, leg: int) -> int:
+        rls = self._rls.get(leg)
+        return 0 if rls is None else rls.updates
+
+    def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
+        # A swing starts from rest: the state is the measurement with zero velocity.
+        m = np.array(measured, dtype=float)
+        self._legs[leg] = _LegState(m.copy(), np.zeros(3), m)
+
+    def update(self, leg: int, goal: np.ndarray, measured: np.ndarray, checking: bool) -> Estimate:
+        st = self._legs.get(leg)
+        if st is None:
+            self.start_swing(leg, measured, goal)
+            st = self._legs[leg]
+        cal = self.model.calibration
+        adapting = self.adapt and not checking and st.ticks >= LIFT_OFF_TICKS
+        rpe = self._rpe(leg) if adapting else None
+        if st.ticks == LIFT_OFF_TICKS or (checking and not st.checking):
+            # Re-anchor the position on the last measurement known to be free of contact: once
+            # the foot has unloaded (the lift-off transient of a loaded leg is not in the model)
+            # and when the descent begins. The velocity stays the model's own: no measured
+            # derivative (10-bit, noisy) enters the free run.
+            st.th = st.last_measured.copy()
+            if rpe is not None:
+                rpe.reset_sensitivity()
+        st.checking = checking
+        u = np.asarray(goal, dtype=float)
+        params = self.params(leg)
+        if rpe is not None:
+            d_th, d_w = state_jacobians(st.th, st.w, u, params, self.model.grav)
+        th, w, phi = step(st.th, st.w, u, params, self.model.grav)
+        st.th, st.w, st.ticks = th, w, st.ticks + 1
+        st.last_measured = np.array(measured, dtype=float)
+        r = th - measured
+        contact = False
+        if checking:
+            st.cusum = np.maximum(0.0, st.cusum + directional(r, w) - cal.drift)
+            hit = (st.cusum > cal.cusum_h) | (np.abs(r) > cal.r_max)
+            contact = bool((hit & cal.checked).any())
+        elif rpe is not None:
+            rpe.propagate(phi, d_th, d_w)
+            rpe.update(measured - th)
+        return Estimate(th.copy(), r, contact)
+
+    def _rpe(self, leg: int) -> RecursivePredictionError:
+        rpe = self._rls.get(leg)
+        if rpe is None:
+            rpe = self._rls[leg] = RecursivePredictionError(self.model.params, self.model.psi_rms)
+        return rpe
