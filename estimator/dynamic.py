@@ -48,7 +48,7 @@ from estimator import model_store
 from estimator.logio import JointLog
 from gait.contact import Estimate
 from gait.robot import JOINT_NAMES, Robot, load_robot
-from hal.ax12 import RAD_PER_TICK
+from hal.ax12 import RAD_PER_TICK, quantize_slope
 
 G = 9.81
 DATASHEET_VOLTAGE = 12.0  # V at which Servo.stall_torque is specified (reference 2.4)
@@ -62,15 +62,11 @@ SUBSTEPS = 10  # 1 kHz servo controller
 DEFAULT_MARGIN = 0.025
 KIND = "dynamic"
 
-# AX-12A compliance slope register -> the value the firmware uses (e-Manual, 7 steps).
-_SLOPE_STEPS = ((4, 2), (8, 4), (16, 8), (32, 16), (64, 32), (128, 64), (255, 128))
-
-
 def firmware_slope(register: int) -> int:
-    for bound, used in _SLOPE_STEPS:
-        if register < bound:
-            return used
-    raise ValueError(f"compliance slope {register} outside 0..254")
+    """The slope the AX-12A firmware applies for a Compliance Slope register value."""
+    if not 0 <= register <= 254:
+        raise ValueError(f"compliance slope {register} outside 0..254")
+    return int(quantize_slope(register))
 
 
 # --- scalar and array arithmetic with one implementation -------------------------------------

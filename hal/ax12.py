@@ -178,3 +178,13 @@ class JointMap:
 
     def to_joint(self, ticks) -> np.ndarray:
         return ticks_to_joint(ticks, self.sign, self.offset)
+
+
+# Compliance Slope register -> the value the AX-12A firmware uses (7 steps, e-Manual table).
+_SLOPE_BOUNDS = np.array([4, 8, 16, 32, 64, 128])
+_SLOPE_USED = np.array([2, 4, 8, 16, 32, 64, 128])
+
+
+def quantize_slope(raw):
+    """Compliance Slope register value(s) 0..254 -> the slope the firmware applies."""
+    return _SLOPE_USED[np.searchsorted(_SLOPE_BOUNDS, np.asarray(raw), side="right")]

@@ -12,7 +12,7 @@ from gait.kinematics import robot_kinematics
 from gait.robot import LEG_NAMES, load_robot
 from hal.ax12 import RAD_PER_TICK, JointMap
 from hal.emulator.bench import SCHEMA, bench_world
-from hal.emulator.servo_model import quantize_slope
+from hal.ax12 import quantize_slope
 from hal.emulator.terrain import Flat, Obstacle, Rough, Steps, parse_terrain
 from hal.emulator.world import World
 

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gait.robot import Servo
-from hal.ax12 import CENTER_TICK, MAX_TICK, RAD_PER_TICK, SPEED_UNIT
+from hal.ax12 import CENTER_TICK, MAX_TICK, RAD_PER_TICK, SPEED_UNIT, quantize_slope
 
 V_REF = 12.0  # V at which the datasheet stall torque and no-load speed are given
 AMBIENT = 25.0  # C
@@ -62,13 +62,6 @@ ERR_INSTRUCTION = 0x40
 DEFAULT_ALARM_SHUTDOWN = ERR_OVERHEAT | ERR_OVERLOAD  # 0x24
 
 _SPAN = 2 * MAX_TICK + 1  # integer errors -1023..1023
-_SLOPE_BOUNDS = np.array([4, 8, 16, 32, 64, 128])
-_SLOPE_USED = np.array([2, 4, 8, 16, 32, 64, 128])
-
-
-def quantize_slope(raw):
-    """Compliance Slope register -> the value the AX-12A firmware uses (7 steps, e-Manual)."""
-    return _SLOPE_USED[np.searchsorted(_SLOPE_BOUNDS, np.asarray(raw), side="right")]
 
 
 def compliance_duty(error, cw_margin, ccw_margin, cw_slope, ccw_slope, punch, torque_limit):
