@@ -4,7 +4,8 @@ Every key has a default, so `scarabd` with no file runs the emulator world on th
 endpoints. Unknown sections and keys are errors (a typo must not silently become a default).
 
     [robot]      description = "path/to/robot.toml"          # default: the packaged SCARAB
-    [hal]        kind = "emulator" | "mock"                   # "dynamixel" comes later
+    [hal]        kind = "emulator" | "mock" | "dynamixel"
+                 ports = { left = "/dev/...", right = "/dev/..." }  (dynamixel; default: the robot's buses)
                  terrain = "flat" | "steps" | "rough"; seed = 0   (emulator world only)
     [endpoints]  command = "ipc://..."; telemetry = "ipc://..."; allow_remote = false
     [safety]     deadman_timeout_s = 0.5; max_consecutive_overruns = 25; shutdown_timeout_s = 20
@@ -28,7 +29,7 @@ from gait.patterns import GAIT_NAMES
 from gait.trajectory import SwingShape
 from scarabd.endpoints import EndpointError, check_endpoint, default_command_endpoint, default_telemetry_endpoint
 
-HAL_KINDS = ("emulator", "mock")  # "dynamixel" once the driver lands
+HAL_KINDS = ("emulator", "mock", "dynamixel")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 LOG_FORMATS = ("auto", "json", "console")
 
@@ -67,6 +68,7 @@ def build_estimator(spec: str, robot):
 class DaemonConfig:
     robot_description: str | None = None
     hal: str = "emulator"
+    ports: tuple = ()  # ((bus, device path), ...) for the dynamixel HAL; () = the robot description's
     terrain: str = "flat"
     seed: int = 0
     command_endpoint: str = field(default_factory=default_command_endpoint)
@@ -153,6 +155,23 @@ def _estimator(v):
         return str(exc)
 
 
+def _ports(v):
+    if not isinstance(v, dict) or not v:
+        return "expected a table of bus = device path"
+    for bus, path in v.items():
+        if not isinstance(path, str) or not path.startswith("/"):
+            return f"bus {bus!r}: expected an absolute device path, got {path!r}"
+    return None
+
+
+def parse_port(text: str) -> tuple[str, str]:
+    """--port BUS=PATH -> (bus, path)."""
+    bus, sep, path = text.partition("=")
+    if not sep or not bus or not path.startswith("/"):
+        raise ConfigError(f"--port {text!r}: expected BUS=/dev/PATH, e.g. left=/dev/ttyUSB0")
+    return bus, path
+
+
 # section -> key -> (DaemonConfig field, check, converter)
 _KEYS: dict[str, dict[str, tuple[str, Callable, Callable]]] = {
     "robot": {"description": ("robot_description", _string, str)},
@@ -160,6 +179,7 @@ _KEYS: dict[str, dict[str, tuple[str, Callable, Callable]]] = {
         "kind": ("hal", _choice(HAL_KINDS), str),
         "terrain": ("terrain", _string, str),
         "seed": ("seed", _integer(0, 2**31 - 1), int),
+        "ports": ("ports", _ports, lambda v: tuple(sorted(v.items()))),
     },
     "endpoints": {
         "command": ("command_endpoint", _string, str),

@@ -32,7 +32,8 @@ from gait.trajectory import SwingShape
 from scarabd import commands as proto
 from scarabd import telemetry as tel
 from scarabd.commands import Code, CommandError, Limits, ReplyCache, Rules
-from scarabd.config import ConfigError, DaemonConfig, build_estimator, estimator_kind, estimator_names, load_config
+from scarabd.config import (ConfigError, DaemonConfig, build_estimator, estimator_kind, estimator_names,
+                            load_config, parse_port)
 from scarabd.endpoints import ipc_path, prepare_ipc
 from scarabd.lifecycle import Lifecycle, Supervisor
 from scarabd.logging_setup import configure_logging, get_logger
@@ -125,7 +126,8 @@ class Daemon:
             modes=tuple(m.value for m in GaitMode),
             check_estimator=estimator_kind,
         )
-        self.hal = open_hal(cfg.hal, robot, sit_joints, terrain=cfg.terrain, seed=cfg.seed)
+        self.hal = open_hal(cfg.hal, robot, sit_joints, terrain=cfg.terrain, seed=cfg.seed,
+                            ports=dict(cfg.ports))
         self.events = tel.EventQueue()
         self.sup = Supervisor(make_controller, self.hal.torque, self.events.post,
                               int(cfg.deadman_timeout * 1e9))
@@ -439,7 +441,9 @@ class Daemon:
 def parse_args(argv):
     p = argparse.ArgumentParser(prog="scarabd", description="SCARAB controller daemon")
     p.add_argument("--config", metavar="FILE", help="TOML configuration (default: built-in defaults)")
-    p.add_argument("--hal", choices=("mock", "emulator"), help="servo backend (default: emulator)")
+    p.add_argument("--hal", choices=("mock", "emulator", "dynamixel"), help="servo backend (default: emulator)")
+    p.add_argument("--port", action="append", default=[], metavar="BUS=PATH",
+                   help="serial device of a bus for --hal dynamixel (default: the robot description's)")
     p.add_argument("--terrain", help="emulator world terrain: flat, steps, rough")
     p.add_argument("--command-endpoint", metavar="ADDR", help="ROUTER address (ipc:// or loopback tcp://)")
     p.add_argument("--telemetry-endpoint", metavar="ADDR", help="PUB address (ipc:// or loopback tcp://)")
@@ -462,6 +466,8 @@ def config_from_args(args) -> DaemonConfig:
     overrides = {k: v for k, v in overrides.items() if v is not None}
     if args.allow_remote:
         overrides["allow_remote"] = True
+    if args.port:
+        overrides["ports"] = tuple(sorted(parse_port(p) for p in args.port))
     if args.deadman is not None:
         if not 0.05 <= args.deadman <= 10.0:
             raise ConfigError(f"--deadman: expected 0.05-10 s, got {args.deadman}")

@@ -30,6 +30,9 @@ class Lifecycle(str, Enum):
     ERROR = "error"
 
 
+LOST_AFTER_TICKS = 3  # as the Dynamixel HAL marks a servo lost
+
+
 class Supervisor:
     def __init__(
         self,
@@ -51,6 +54,8 @@ class Supervisor:
         self._walk_expires_ns: int | None = None
         self.deadman_stops = 0
         self.last_walk_rx_ns: int | None = None
+        self.lost_joints: frozenset[int] = frozenset()
+        self._bad_ticks = np.zeros(18, dtype=np.int32)
 
     # --- transitions -----------------------------------------------------------------------
     def _torque(self, enabled: bool) -> None:
@@ -195,6 +200,25 @@ class Supervisor:
             self._enter(Lifecycle.INACTIVE, reason=self.stop_reason or "stopped")
             return None
         return ctl.step(measured)
+
+    def joints_lost(self, ok: np.ndarray) -> None:
+        """Per tick, from the HAL's sample: a servo that stops answering (or answers again) is
+        announced the tick it counts as lost, and while active the robot stops safely (sits down,
+        torque off) - walking on five legs is a later layer. One failed read is not a loss (a
+        dropped or corrupt reply happens): LOST_AFTER_TICKS failed ticks in a row are."""
+        bad = ~np.asarray(ok, dtype=bool)
+        self._bad_ticks = np.where(bad, self._bad_ticks + 1, 0)
+        lost = frozenset(int(i) for i in np.flatnonzero(self._bad_ticks >= LOST_AFTER_TICKS))
+        if lost == self.lost_joints:
+            return
+        new, back = lost - self.lost_joints, self.lost_joints - lost
+        self.lost_joints = lost
+        if new:
+            self._emit("servo_lost", joints=sorted(new), lost=sorted(lost))
+            if self.state is Lifecycle.ACTIVE:
+                self.begin_stop("servo lost")
+        if back:
+            self._emit("servo_found", joints=sorted(back), lost=sorted(lost))
 
     def overruns_exceeded(self, count: int) -> None:
         if self.state is Lifecycle.ACTIVE:

@@ -19,7 +19,7 @@ from concurrent.futures import Future
 
 import numpy as np
 
-from gait.controller import CommandRejected, RobotState
+from gait.controller import CommandRejected, LegState, RobotState
 from scarabd.clock import PERIOD_NS, DeadlineSleeper, RealtimeStatus, make_realtime, next_deadline
 from scarabd.lifecycle import Lifecycle, Supervisor
 from scarabd.telemetry import POSE_ODOMETRY, EventQueue, Mailbox, TickFrame, distribution
@@ -89,6 +89,13 @@ class Odometry:
         return (POSE_ODOMETRY, float(self.x), float(self.y), None, float(self.yaw), None)
 
 
+_SWINGING = (LegState.SWING_UP, LegState.SWING_DOWN)
+
+
+def swinging_legs(ctl) -> set[int]:
+    return {k for k, s in enumerate(ctl.leg_states) if s in _SWINGING}
+
+
 class ControlLoop:
     def __init__(
         self,
@@ -126,6 +133,7 @@ class ControlLoop:
         self._running = True
         self._thread = threading.Thread(target=self._run, name="scarabd-control", daemon=True)
         self._pose = getattr(hal, "pose", lambda: None)
+        self._set_swinging = getattr(hal, "set_swinging", lambda legs: None)
         self._advance = getattr(hal, "advance", lambda: None)
 
     # --- used from other threads --------------------------------------------------------------
@@ -191,7 +199,10 @@ class ControlLoop:
         sample = None
         if sup.state is not Lifecycle.ERROR:
             try:
+                # The bus schedule reads the joints of swinging legs every tick (last tick's states).
+                self._set_swinging(swinging_legs(sup.ctl))
                 sample = hal.read()
+                sup.joints_lost(sample.ok)
             except Exception as exc:  # the bus failed: stop writing, let the operator decide
                 sup.fail(f"hal read: {type(exc).__name__}: {exc}")
         t1 = clock()
@@ -260,6 +271,8 @@ class ControlLoop:
         period, late, read, control, write, world, cpu = times
         loop = (period, late, st.overruns, st.skipped, read, control, write, world, cpu,
                 bool(self.rt and self.rt.fifo))
+        age = sample.age.tolist() if sample is not None else None
+        ok = sample.ok.tolist() if sample is not None else None
         self.mailbox.put(TickFrame(self.tick, now, self.tick, sup.state.value, sup.torque_on,
                                    ctl.snapshot(), measured, hal_time, pose, sup.command_state(now),
-                                   loop))
+                                   loop, age, ok))

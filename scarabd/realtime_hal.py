@@ -96,8 +96,25 @@ class RealtimeWorldHAL:
         return (POSE_GROUND_TRUTH, x, y, z, float(w.trunk_yaw()), float(w.trunk_tilt()))
 
 
-def open_hal(kind: str, robot, sit_joints: np.ndarray, *, terrain: str = "flat", seed: int = 0):
+def open_hal(kind: str, robot, sit_joints: np.ndarray, *, terrain: str = "flat", seed: int = 0,
+             ports: dict | None = None):
     """Build and open the HAL named by `kind`; HalError with one clear line when it cannot."""
+    if kind == "dynamixel":
+        from hal.bus_schedule import FTDI, PTY
+        from hal.dynamixel_hal import DynamixelHAL, DynamixelHALError
+
+        ports = dict(ports or {b.name: b.port for b in robot.buses})
+        unknown = set(ports) - {b.name for b in robot.buses}
+        if unknown:
+            raise HalError(f"--port: unknown bus {sorted(unknown)}; the robot has {[b.name for b in robot.buses]}")
+        # A pseudo-terminal (the wire-level emulator) answers faster than an FTDI adapter.
+        timing = PTY if all(p.startswith("/dev/pts/") for p in ports.values()) else FTDI
+        try:
+            hal = DynamixelHAL(robot, ports, timing=timing)
+            hal.open()
+        except (DynamixelHALError, ValueError, OSError) as exc:
+            raise HalError(str(exc)) from None
+        return hal
     if kind == "mock":
         hal = MirrorHAL(sit_joints)
     elif kind == "emulator":
@@ -116,6 +133,6 @@ def open_hal(kind: str, robot, sit_joints: np.ndarray, *, terrain: str = "flat",
         world.reset(sit_joints, body_height=robot.gait.sit_height + robot.foot_radius + 0.002)
         hal = RealtimeWorldHAL(MockHAL(world, dt=DT))
     else:
-        raise HalError(f"unknown HAL {kind!r}; choose mock or emulator")
+        raise HalError(f"unknown HAL {kind!r}; choose mock, emulator or dynamixel")
     hal.open()
     return hal

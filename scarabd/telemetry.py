@@ -35,12 +35,15 @@ class TickFrame:
     """What one tick hands to the asyncio side: plain data, owned by the reader once posted."""
 
     __slots__ = ("seq", "t_ns", "tick", "lifecycle", "torque", "snapshot", "measured", "hal_time",
-                 "pose", "command", "loop")
+                 "pose", "command", "loop", "age", "ok")
 
-    def __init__(self, seq, t_ns, tick, lifecycle, torque, snapshot, measured, hal_time, pose, command, loop):
+    def __init__(self, seq, t_ns, tick, lifecycle, torque, snapshot, measured, hal_time, pose, command, loop,
+                 age=None, ok=None):
         self.seq, self.t_ns, self.tick, self.lifecycle, self.torque = seq, t_ns, tick, lifecycle, torque
         self.snapshot, self.measured, self.hal_time = snapshot, measured, hal_time
         self.pose, self.command, self.loop = pose, command, loop
+        # per joint: ticks since the sample was read (0 = fresh) and False for a lost servo
+        self.age, self.ok = age, ok
 
 
 class Mailbox:
@@ -99,12 +102,14 @@ class EventQueue:
 # --- messages -------------------------------------------------------------------------------------
 
 
-def _leg(snap_leg: dict, measured: list, goal: list, k: int) -> dict:
+def _leg(snap_leg: dict, measured: list, goal: list, k: int, age: list | None, ok: list | None) -> dict:
     i = 3 * k
     return {
         "state": snap_leg["state"],
         "contact": snap_leg["contact"],
         "measured": measured[i : i + 3],
+        "age": None if age is None else age[i : i + 3],
+        "ok": None if ok is None else ok[i : i + 3],
         "goal": goal[i : i + 3],
         "expected": snap_leg["expected"],
         "error": snap_leg["error"],
@@ -139,7 +144,9 @@ def tick_message(f: TickFrame, t0_ns: int) -> dict:
             "ctl_tick": s["tick"], "swings": s["swings"],
         },
         "command": f.command,
-        "legs": {name: _leg(legs[name], f.measured, goal, k) for k, name in enumerate(LEG_NAMES)},
+        "legs": {name: _leg(legs[name], f.measured, goal, k, f.age, f.ok) for k, name in enumerate(LEG_NAMES)},
+        "stale": None if f.age is None else sum(1 for a in f.age if a > 0),
+        "lost": None if f.ok is None else sum(1 for o in f.ok if not o),
         "contact": [legs[name]["contact"] for name in LEG_NAMES],
         "pose": pose_dict(f.pose),
         "loop": {

@@ -80,6 +80,12 @@ def _cmd_bench(args) -> int:
         result = run_all(args.seconds, progress=lambda line: print(line, file=sys.stderr))
         for run in result["runs"]:
             print(format_row(run))
+    elif args.what == "bus":
+        from scarabd.bench_bus import bench_bus, format_summary
+
+        check_output_path(args.json)
+        result = bench_bus()
+        print(format_summary(result))
     else:  # argparse restricts the choices
         raise UserError(f"unknown benchmark {args.what!r}")
     if args.json:
@@ -89,7 +95,7 @@ def _cmd_bench(args) -> int:
 
 # Modules that add their own subcommands: each has `register(subparsers)`, and its handlers
 # raise UserError for bad input. Imported lazily so `scarab walk` does not load sklearn.
-SUBCOMMAND_MODULES = ()
+SUBCOMMAND_MODULES = ("scarabd.cmd_emulate",)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -116,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=_cmd_walk)
 
     b = sub.add_parser("bench", help="benchmarks that write JSON")
-    b.add_argument("what", choices=["world", "loop"])
+    b.add_argument("what", choices=["world", "loop", "bus"])
     b.add_argument("--seconds", type=float, default=20.0,
                    help="world: simulated seconds per run; loop: seconds per configuration (60 for the targets)")
     b.add_argument("--json", metavar="PATH")

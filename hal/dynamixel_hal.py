@@ -1,0 +1,670 @@
+"""The HAL over the real servo buses: one `DynamixelBus` per bus, each served by its own thread.
+
+    hal = DynamixelHAL(robot, {"left": "/dev/scarab-left", "right": "/dev/scarab-right"})
+    hal.open()                  # self-check of every bus; refuses a robot not fit to start
+    hal.torque(True)
+    while running:
+        hal.set_swinging(legs)  # which legs swing this tick: they are read every tick
+        sample = hal.read()     # both buses read in parallel, per the tick schedule
+        hal.write(goals)        # one SYNC_WRITE per bus, queued on the bus thread
+    hal.close()                 # torque off
+
+Per tick each bus thread performs the reads `hal.bus_schedule.BusSchedule` plans (swinging
+legs every tick, stance legs round-robin, a health read now and then) and the HAL assembles
+the 18 joints: `age` = ticks since that joint's last good read, `ok` = False for a joint whose
+servo is lost, did not answer its latest read, or was never read. Stale values are the last
+good ones.
+
+Recovery, without stopping the bus:
+* alarm shutdown (overload/overheat zero the Torque Limit): detected from the status error
+  byte of any read, reported in `health()`; after `RecoveryPolicy.cooldown_s`, and for overheat
+  once the temperature is below `resume_below_c`, the Torque Limit is written again;
+* brown-out (RAM back to defaults, torque off): detected by a health read whose RAM state is
+  not what was set; the RAM settings (and torque, if on) are re-sent to every bus;
+* lost servo (`lost_after` timeouts in a row): skipped, re-probed every `reprobe_every` ticks.
+"""
+from __future__ import annotations
+
+import enum
+import queue
+import threading
+import time
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import dataclass
+from typing import Callable, Collection, Mapping
+
+import numpy as np
+
+from gait.robot import JOINT_NAMES, LEG_NAMES, Robot
+from hal.ax12 import CENTER_TICK, JointMap, ticks_to_load
+from hal.bus_schedule import FTDI, HEALTH, POSITION, BusSchedule, BusTiming, ReadKind
+from hal.dynamixel import Comm, DriverError, DynamixelBus, RamSettings, Reply, SelfCheckReport
+from hal.interface import N_JOINTS, JointSample
+from hal.protocol1 import ErrorBit, decode_error
+
+__all__ = [
+    "BusStats", "DynamixelHAL", "DynamixelHALError", "RecoveryPolicy", "SelfCheckFailed", "ServoHealth",
+    "angle_limit_ticks", "ram_settings",
+]
+
+SHUTDOWN_MASK = int(ErrorBit.OVERHEAT | ErrorBit.OVERLOAD)  # factory Alarm Shutdown (18) = 0x24
+NEVER = np.iinfo(np.int32).max  # the age of a joint never read
+
+
+class DynamixelHALError(RuntimeError):
+    """The servo buses cannot be used (port, self-check, dead adapter); the message says why."""
+
+
+class SelfCheckFailed(DynamixelHALError):
+    """The robot is not fit to start; `reports` holds each bus's self-check."""
+
+    def __init__(self, message: str, reports: Mapping[str, SelfCheckReport]):
+        super().__init__(message)
+        self.reports = dict(reports)
+
+
+@dataclass(frozen=True)
+class RecoveryPolicy:
+    cooldown_s: float = 5.0  # after an alarm shutdown, before the Torque Limit is rewritten
+    resume_below_c: float = 65.0  # overheat: and not before the servo is this cool
+    max_attempts: int = 5  # automatic recoveries per servo; then it stays off (health shows it)
+    reapply_interval_s: float = 0.5  # at most one RAM re-send per this interval (brown-out)
+
+
+@dataclass(frozen=True)
+class ServoHealth:
+    """What the HAL last heard from one servo (telemetry)."""
+
+    joint: str  # "LF.coxa"
+    bus: str
+    id: int
+    voltage: float | None  # V
+    temperature: int | None  # C
+    load: float | None  # signed fraction of the maximum drive output (+ = counter-clockwise)
+    error: int  # error byte of the latest status
+    errors: tuple[str, ...]
+    shutdown: bool  # alarm shutdown in effect (Torque Limit 0), awaiting recovery
+    lost: bool
+    age: int | None  # ticks since the last health read
+    recoveries: int  # automatic shutdown recoveries so far
+
+
+@dataclass(frozen=True)
+class BusStats:
+    bus: str
+    port: str
+    ticks: int
+    reads: int
+    timeouts: int
+    corrupt: int  # a reply came, but not a valid status for the request
+    refused: int  # the servo answered with an instruction/range error and no data
+    failed: int  # the port itself failed (serial error)
+    lost: tuple[int, ...]  # servo IDs marked lost now
+    reprobes: int
+    deferred: int  # swinging-joint reads that did not fit a tick's budget
+    shutdowns: int  # alarm shutdowns detected
+    recoveries: int  # Torque Limit rewrites after a shutdown
+    ram_reapplied: int  # RAM re-sends after a brown-out
+    last_read_s: float  # the latest tick's reads on this bus
+    last_write_s: float  # its goal write
+    last_cycle_s: float  # reads + goal write of the latest tick that wrote goals
+    max_cycle_s: float
+    over_budget: int  # ticks whose cycle exceeded the schedule's budget
+    estimated_cycle_s: float  # the schedule's estimate of the latest tick
+
+
+def ram_settings(robot: Robot) -> RamSettings:
+    """The RAM configuration of the robot description's servo table."""
+    s = robot.servo
+    return RamSettings(s.compliance_margin, s.compliance_margin, s.compliance_slope, s.compliance_slope,
+                       0, s.torque_limit, s.punch)
+
+
+def angle_limit_ticks(joint_map: JointMap) -> list[tuple[int, int]]:
+    """(CW, CCW) Angle Limit in ticks per joint (canonical order): the joint limits through
+    each joint's sign and offset. What commissioning writes into the servos' EEPROM."""
+    lo, hi = joint_map.to_ticks(joint_map.lower), joint_map.to_ticks(joint_map.upper)
+    return [(int(min(a, b)), int(max(a, b))) for a, b in zip(lo, hi)]
+
+
+# --------------------------------------------------------------------------------------------
+# One servo as the HAL knows it (pure bookkeeping)
+
+
+class Outcome(enum.Enum):
+    OK = "ok"
+    TIMEOUT = "timeout"
+    CORRUPT = "corrupt"
+    REFUSED = "refused"
+    FAILED = "failed"
+
+
+@dataclass
+class _Track:
+    joint: int
+    servo_id: int
+    bus: str
+    position: int | None = None  # ticks, last good
+    good_tick: int | None = None
+    answered: bool = False  # the latest read got a reply
+    timeouts: int = 0  # consecutive
+    lost: bool = False
+    error: int = 0
+    voltage: int | None = None  # 0.1 V
+    temperature: int | None = None
+    load: int | None = None  # register value, bit 10 = CW
+    torque_enable: int | None = None
+    torque_limit: int | None = None
+    compliance: bytes | None = None  # registers 26..29
+    moving_speed: int | None = None
+    health_tick: int | None = None
+    health_at: float | None = None  # clock time of the latest health read
+    shutdown_since: float | None = None
+    recoveries: int = 0
+
+    def record(self, reply: Reply, kind: ReadKind, tick: int, now: float, lost_after: int) -> tuple[Outcome, bool]:
+        """Take in the reply to a READ of `kind`; returns (outcome, came_back) where came_back
+        means the servo answers again after timing out."""
+        if reply.comm in (Comm.TIMEOUT, Comm.FAILED):
+            self.timeouts += 1
+            self.answered = False
+            self.lost = self.lost or self.timeouts >= lost_after
+            return (Outcome.TIMEOUT if reply.comm is Comm.TIMEOUT else Outcome.FAILED), False
+        came_back = self.timeouts > 0 or self.lost
+        self.timeouts, self.lost, self.answered = 0, False, True
+        if reply.comm is not Comm.OK:
+            return Outcome.CORRUPT, came_back
+        self.error = reply.error
+        if len(reply.data) != kind.length:
+            return Outcome.REFUSED, came_back
+        d = reply.data
+        if kind is POSITION:
+            self.position = d[0] | d[1] << 8
+        else:  # HEALTH, registers 24..43
+            self.torque_enable = d[0]
+            self.compliance = bytes(d[2:6])
+            self.moving_speed = d[8] | d[9] << 8
+            self.torque_limit = d[10] | d[11] << 8
+            self.position = d[12] | d[13] << 8
+            self.load = d[16] | d[17] << 8
+            self.voltage, self.temperature = d[18], d[19]
+            self.health_tick, self.health_at = tick, now
+        self.good_tick = tick
+        return Outcome.OK, came_back
+
+    def ram_reset(self, ram: RamSettings, torque_on: bool) -> bool:
+        """The latest health read shows RAM not as set: the servo lost power since."""
+        if self.torque_enable is None:
+            return False
+        wanted = bytes((ram.cw_compliance_margin, ram.ccw_compliance_margin, ram.cw_compliance_slope,
+                        ram.ccw_compliance_slope))
+        return (self.torque_enable != int(torque_on) or self.compliance != wanted
+                or self.moving_speed != ram.moving_speed)
+
+
+# --------------------------------------------------------------------------------------------
+# A thread per bus
+
+
+class _BusThread:
+    """Runs submitted calls one after the other on its own thread (the bus is used from it only)."""
+
+    def __init__(self, name: str):
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    @property
+    def native_id(self) -> int | None:
+        return self._thread.native_id
+
+    def submit(self, fn: Callable, *args) -> Future:
+        future: Future = Future()
+        self._queue.put((future, fn, args))
+        return future
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            future, fn, args = item
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(fn(*args))
+            except BaseException as exc:  # handed to whoever waits on the future
+                future.set_exception(exc)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout)
+
+
+@dataclass
+class _Counters:
+    ticks: int = 0
+    reads: int = 0
+    timeouts: int = 0
+    corrupt: int = 0
+    refused: int = 0
+    failed: int = 0
+    reprobes: int = 0
+    deferred: int = 0
+    shutdowns: int = 0
+    recoveries: int = 0
+    ram_reapplied: int = 0
+    last_read_s: float = 0.0
+    last_write_s: float = 0.0
+    last_cycle_s: float = 0.0
+    max_cycle_s: float = 0.0
+    over_budget: int = 0
+    estimated_cycle_s: float = 0.0
+    failed_ticks: int = 0  # consecutive ticks in which every transaction failed at the port
+
+
+class _BusWorker:
+    """One bus: its driver, schedule and servo tracks. Every method runs on the bus thread."""
+
+    def __init__(self, name: str, bus: DynamixelBus, tracks: list[_Track], schedule: BusSchedule,
+                 hal: "DynamixelHAL"):
+        self.name = name
+        self.bus = bus
+        self.tracks = {t.joint: t for t in tracks}
+        self.schedule = schedule
+        self.hal = hal
+        self.stats = _Counters()
+        self.urgent: set[int] = set()
+        self.brownout_suspected = False
+        self.thread = _BusThread(f"servo bus {name}")
+
+    # ---- set-up ----------------------------------------------------------------------------
+
+    def open_and_check(self, angle_limits: Mapping[int, tuple[int, int]], fix_return_delay: bool,
+                       check_timeout_ms: float) -> SelfCheckReport:
+        # The self-check runs on its own, patient connection: with the tick's few-ms timeout a
+        # reply delayed by a busy host would arrive after the retry and pass for a duplicate ID.
+        # A failed check is confirmed by a second one: a wrong ID or an absent servo stays, a
+        # reply late beyond even that timeout does not.
+        with DynamixelBus(self.bus.port_name, self.bus.ids, packet_timeout_ms=check_timeout_ms,
+                          ram=self.bus.ram) as checker:
+            report = checker.self_check(fix_return_delay=fix_return_delay, angle_limits=angle_limits)
+            if not report.ok:
+                time.sleep(0.05)  # let stragglers arrive; the SDK clears them before the next packet
+                report = checker.self_check(fix_return_delay=fix_return_delay, angle_limits=angle_limits)
+        self.bus.open()
+        return report
+
+    def prime(self, now: float) -> None:
+        """RAM settings out, then one health read of every servo: each joint starts with a value."""
+        self.write_ram(torque_on=False)
+        for t in self.tracks.values():
+            self._read(t, HEALTH, 0, now, reprobe=False)
+
+    # ---- the tick --------------------------------------------------------------------------
+
+    def cycle(self, tick: int, swinging: frozenset[int], now: float, reapply: bool) -> None:
+        t0 = time.perf_counter()
+        hal = self.hal
+        if reapply:
+            self.write_ram(hal.torque_on)
+            self.stats.ram_reapplied += 1
+        if hal.torque_on:
+            self._recover(now)
+        lost = [j for j, t in self.tracks.items() if t.lost]
+        plan = self.schedule.plan(tick, swinging, lost, self.urgent)
+        failed = 0
+        for r in plan.reads:
+            if self._read(self.tracks[r.joint], r.kind, tick, now, r.reprobe) is Outcome.FAILED:
+                failed += 1
+        s = self.stats
+        s.ticks += 1
+        s.deferred += len(plan.deferred)
+        s.estimated_cycle_s = plan.estimated_s
+        s.failed_ticks = s.failed_ticks + 1 if plan.reads and failed == len(plan.reads) else 0
+        s.last_read_s = time.perf_counter() - t0
+        s.max_cycle_s = max(s.max_cycle_s, s.last_read_s)
+
+    def _read(self, t: _Track, kind: ReadKind, tick: int, now: float, reprobe: bool) -> Outcome:
+        reply = self.bus.read(t.servo_id, kind.address, kind.length)
+        outcome, came_back = t.record(reply, kind, tick, now, self.hal.lost_after)
+        s = self.stats
+        s.reads += 1
+        s.reprobes += reprobe
+        if outcome is Outcome.TIMEOUT:
+            s.timeouts += 1
+        elif outcome is Outcome.CORRUPT:
+            s.corrupt += 1
+        elif outcome is Outcome.REFUSED:
+            s.refused += 1
+        elif outcome is Outcome.FAILED:
+            s.failed += 1
+        if outcome in (Outcome.TIMEOUT, Outcome.FAILED, Outcome.CORRUPT):
+            return outcome
+        if came_back:
+            self.urgent.add(t.joint)  # back after a silence: was it a brown-out?
+        health = kind is HEALTH and outcome is Outcome.OK
+        self._watch_alarm(t, now, health)
+        if health:
+            self.urgent.discard(t.joint)
+            if t.ram_reset(self.hal.ram, self.hal.torque_on):
+                self.brownout_suspected = True
+        return outcome
+
+    def _watch_alarm(self, t: _Track, now: float, health: bool) -> None:
+        # AX-12 shutdown: Torque Limit := 0 on an alarm in the Shutdown mask; every status
+        # carries the alarm bits, a health read also shows the zeroed limit
+        alarm = bool(t.error & SHUTDOWN_MASK) or (health and t.torque_limit == 0)
+        if alarm and t.shutdown_since is None:
+            t.shutdown_since = now
+            self.stats.shutdowns += 1
+            self.urgent.add(t.joint)  # its temperature and torque limit, next tick
+        elif not alarm and health and t.torque_limit:
+            t.shutdown_since = None  # healthy again (recovered, or power-cycled)
+
+    def _recover(self, now: float) -> None:
+        """Rewrite the Torque Limit of servos whose shutdown has cooled down long enough."""
+        policy = self.hal.recovery
+        ready = []
+        for t in self.tracks.values():
+            if t.shutdown_since is None or t.lost or t.recoveries >= policy.max_attempts:
+                continue
+            cooled_at = t.shutdown_since + policy.cooldown_s
+            if now < cooled_at:
+                continue
+            if t.health_at is None or t.health_at < cooled_at:
+                self.urgent.add(t.joint)  # a fresh temperature first
+                continue
+            if t.temperature is not None and t.temperature >= policy.resume_below_c:
+                continue
+            ready.append(t)
+        if ready:
+            limit = self.hal.ram.torque_limit.to_bytes(2, "little")
+            self.bus.sync_write(34, 2, {t.servo_id: limit for t in ready})
+            for t in ready:
+                t.recoveries += 1
+                t.shutdown_since = None
+                t.error &= ~SHUTDOWN_MASK
+            self.stats.recoveries += len(ready)
+
+    # ---- writes ----------------------------------------------------------------------------
+
+    def write_goals(self, goals: dict[int, int]) -> None:
+        t0 = time.perf_counter()
+        self.bus.write_goals(goals)
+        s = self.stats
+        s.last_write_s = time.perf_counter() - t0
+        s.last_cycle_s = s.last_read_s + s.last_write_s
+        s.max_cycle_s = max(s.max_cycle_s, s.last_cycle_s)
+        if s.last_cycle_s > self.schedule.budget_s:
+            s.over_budget += 1
+
+    def write_ram(self, torque_on: bool) -> None:
+        """RAM settings by SYNC_WRITE (no replies, no tick-sized cost); torque last."""
+        ram, ids = self.hal.ram, [t.servo_id for t in self.tracks.values()]
+        shut = {t.servo_id for t in self.tracks.values() if t.shutdown_since is not None}
+        for address, data in ram.blocks():
+            # a servo in alarm shutdown keeps Torque Limit 0 until its recovery is due
+            targets = [i for i in ids if not (address == 32 and i in shut)]
+            self.bus.sync_write(address, len(data), {i: data for i in targets})
+        self.bus.sync_write(24, 1, {i: (int(torque_on),) for i in ids})
+
+    def set_torque(self, enabled: bool, hold: bool) -> None:
+        if enabled:
+            self.write_ram(torque_on=False)
+            if hold:  # no goal written yet: hold where the joints are, do not jump to old goals
+                self.bus.write_goals({t.servo_id: t.position for t in self.tracks.values() if t.position is not None})
+        self.bus.set_torque(enabled)
+
+    def close(self, torque_off: bool) -> None:
+        try:
+            if torque_off:
+                self.bus.set_torque(False)
+        except DriverError:
+            pass  # never opened
+        finally:
+            self.bus.close()
+
+    def snapshot(self, port: str) -> BusStats:
+        s = self.stats
+        lost = tuple(sorted(t.servo_id for t in self.tracks.values() if t.lost))
+        return BusStats(self.name, port, s.ticks, s.reads, s.timeouts, s.corrupt, s.refused, s.failed, lost,
+                        s.reprobes, s.deferred, s.shutdowns, s.recoveries, s.ram_reapplied, s.last_read_s,
+                        s.last_write_s, s.last_cycle_s, s.max_cycle_s, s.over_budget, s.estimated_cycle_s)
+
+
+# --------------------------------------------------------------------------------------------
+# The HAL
+
+
+class DynamixelHAL:
+    """The HAL protocol (hal.interface) over the robot's Dynamixel buses; see the module doc.
+
+    robot:            the robot description (legs -> buses, servo IDs, signs, offsets, limits)
+    ports:            bus name -> serial device, one per bus that has legs
+    timing:           the schedule's cost model (FTDI at latency 1 ms by default; PTY for the
+                      emulator); timing.timeout_s should match the packet timeout
+    packet_timeout_ms: the driver's fixed per-packet timeout in the tick (default 3 ms, see
+                      DynamixelBus); the start-up self-check uses check_timeout_ms instead
+    """
+
+    kind = "dynamixel"
+
+    def __init__(self, robot: Robot, ports: Mapping[str, str], *, timing: BusTiming = FTDI,
+                 packet_timeout_ms: float | None = None, tick_s: float = 0.01, budget: float = 0.75,
+                 health_period_s: float = 1.0, lost_after: int = 3, reprobe_every: int = 50,
+                 recovery: RecoveryPolicy = RecoveryPolicy(), ram: RamSettings | None = None,
+                 fix_return_delay: bool = False, check_timeout_ms: float = 50.0, read_timeout_s: float = 1.0,
+                 clock: Callable[[], float] = time.monotonic):
+        self.robot = robot
+        self.joint_map = JointMap.from_robot(robot)
+        legs_by_bus: dict[str, dict[int, list[int]]] = {}
+        for leg in robot.legs:
+            legs_by_bus.setdefault(leg.bus, {})[leg.index] = [leg.index * 3 + j for j in range(len(JOINT_NAMES))]
+        unknown = sorted(set(ports) - set(legs_by_bus))
+        if unknown:
+            raise ValueError(f"ports: no legs on bus(es) {', '.join(unknown)}; buses are {', '.join(legs_by_bus)}")
+        missing = [b for b in legs_by_bus if b not in ports]
+        if missing:
+            b = missing[0]
+            legs = ", ".join(LEG_NAMES[i] for i in legs_by_bus[b])
+            raise ValueError(f"ports: no port for bus {b!r} (legs {legs})")
+        if lost_after < 1 or reprobe_every < 1:
+            raise ValueError("lost_after and reprobe_every must be >= 1")
+        self.ports = dict(ports)
+        self.ram = ram if ram is not None else ram_settings(robot)
+        self.recovery = recovery
+        self.lost_after = lost_after
+        self.fix_return_delay = fix_return_delay
+        self.check_timeout_ms = check_timeout_ms
+        self.read_timeout_s = read_timeout_s
+        self.clock = clock
+        self._legs_by_bus = legs_by_bus
+        self._schedule_args = dict(timing=timing, tick_s=tick_s, budget=budget, health_period_s=health_period_s,
+                                   reprobe_every=reprobe_every)
+        for legs in legs_by_bus.values():  # a timing that cannot fit a tick fails here, not at open()
+            BusSchedule(legs, **self._schedule_args)
+        # lost servos and re-probes are the HAL's business (per tick schedule), not the driver's
+        self._driver_args = dict(packet_timeout_ms=packet_timeout_ms, ram=self.ram)
+        names = JointMap.names()
+        bus_of = {j: leg.bus for leg in robot.legs for j in legs_by_bus[leg.bus][leg.index]}
+        self._tracks = [_Track(j, int(self.joint_map.ids[j]), bus_of[j]) for j in range(N_JOINTS)]
+        self._names = names
+        self._workers: dict[str, _BusWorker] = {}
+        self._writes: list[Future] = []
+        self._swinging: frozenset[int] = frozenset()
+        self._goal_ticks: np.ndarray | None = None
+        self._reapply_pending = False
+        self._last_reapply = -np.inf
+        self.torque_on = False
+        self.tick = 0
+        self.is_open = False
+        self.self_check_reports: dict[str, SelfCheckReport] = {}
+
+    # ---- lifecycle -------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Open every bus, self-check it, send the RAM settings (torque off: the inactive state)
+        and read every servo once.
+
+        Raises DynamixelHALError when a port cannot be used, SelfCheckFailed (with the
+        formatted reports) when a bus is not fit to start; nothing is left open then."""
+        if self.is_open:
+            return
+        limits = angle_limit_ticks(self.joint_map)
+        try:
+            for name, legs in self._legs_by_bus.items():
+                tracks = [t for t in self._tracks if t.bus == name]
+                bus = DynamixelBus(self.ports[name], [t.servo_id for t in tracks], **self._driver_args)
+                self._workers[name] = _BusWorker(name, bus, tracks, BusSchedule(legs, **self._schedule_args), self)
+            checks = {name: w.thread.submit(w.open_and_check, {t.servo_id: limits[t.joint] for t in w.tracks.values()},
+                                            self.fix_return_delay, self.check_timeout_ms)
+                      for name, w in self._workers.items()}
+            for name, f in checks.items():
+                try:
+                    self.self_check_reports[name] = f.result()
+                except DriverError as exc:
+                    raise DynamixelHALError(f"servo bus {name}: {exc}") from None
+            bad = {n: r for n, r in self.self_check_reports.items() if not r.ok}
+            if bad:
+                raise SelfCheckFailed(self._refusal(bad), self.self_check_reports)
+            now = self.clock()
+            for f in [w.thread.submit(w.prime, now) for w in self._workers.values()]:
+                f.result()
+        except BaseException:
+            self._shutdown(torque_off=False)
+            raise
+        self.is_open = True
+
+    def _refusal(self, bad: Mapping[str, SelfCheckReport]) -> str:
+        lines = [f"robot not fit to start: servo self-check failed on bus {', '.join(bad)}"]
+        for name, report in bad.items():
+            lines.append(f"[bus {name} on {self.ports[name]}]")
+            lines += ["  " + line for line in report.format().splitlines()]
+        return "\n".join(lines)
+
+    def close(self) -> None:
+        """Torque off, stop the bus threads, close the ports (safe to call twice)."""
+        self._shutdown(torque_off=self.is_open)
+        self.is_open = False
+        self.torque_on = False
+
+    def _shutdown(self, torque_off: bool) -> None:
+        futures = [w.thread.submit(w.close, torque_off) for w in self._workers.values()]
+        for f in futures:
+            try:
+                f.result(timeout=self.read_timeout_s)
+            except Exception:  # closing: a dead port must not keep the others open
+                pass
+        for w in self._workers.values():
+            w.thread.stop()
+        self._workers.clear()
+
+    def torque(self, enabled: bool) -> None:
+        """Torque on (RAM settings re-sent first; without a goal written yet the joints hold
+        where they are) or off, on every bus."""
+        self._require_open()
+        hold = self._goal_ticks is None
+        self._wait([w.thread.submit(w.set_torque, bool(enabled), hold) for w in self._workers.values()])
+        self.torque_on = bool(enabled)
+
+    # ---- the tick --------------------------------------------------------------------------
+
+    def set_swinging(self, legs: Collection[int]) -> None:
+        """Legs (indices 0..5, LEG_NAMES order) in swing from this tick: read every tick."""
+        legs = frozenset(int(i) for i in legs)
+        if any(not 0 <= i < len(LEG_NAMES) for i in legs):
+            raise ValueError(f"swinging legs must be indices 0..{len(LEG_NAMES) - 1}, got {sorted(legs)}")
+        self._swinging = legs
+
+    def read(self) -> JointSample:
+        self._require_open()
+        self.tick += 1
+        now = self.clock()
+        reapply = self._reapply_pending and now - self._last_reapply >= self.recovery.reapply_interval_s
+        if reapply:
+            self._reapply_pending, self._last_reapply = False, now
+        self._wait(self._writes)  # last tick's goal writes ran before this tick's reads anyway
+        self._writes = []
+        self._wait([w.thread.submit(w.cycle, self.tick, self._swinging, now, reapply) for w in self._workers.values()])
+        for name, w in self._workers.items():
+            if w.stats.failed_ticks >= 3:
+                raise DynamixelHALError(f"servo bus {name} ({self.ports[name]}): the port fails every transaction")
+            if w.brownout_suspected:
+                w.brownout_suspected = False
+                self._reapply_pending = True
+        return self._sample(now)
+
+    def _sample(self, now: float) -> JointSample:
+        ticks = np.empty(N_JOINTS)
+        age = np.empty(N_JOINTS, dtype=np.int32)
+        ok = np.empty(N_JOINTS, dtype=bool)
+        fallback = self._goal_ticks
+        for j, t in enumerate(self._tracks):
+            if t.position is None:
+                ticks[j] = CENTER_TICK if fallback is None else fallback[j]
+                age[j], ok[j] = NEVER, False
+            else:
+                ticks[j] = t.position
+                age[j] = self.tick - t.good_tick
+                ok[j] = t.answered and not t.lost
+        return JointSample(now, self.joint_map.to_joint(ticks), age, ok)
+
+    def write(self, goals: np.ndarray) -> None:
+        """Goals (18,) rad, clipped to the joint limits; one SYNC_WRITE per bus, queued on the
+        bus threads (it goes out before the next tick's reads)."""
+        self._require_open()
+        q = np.asarray(goals, dtype=float)
+        if q.shape != (N_JOINTS,):
+            raise ValueError(f"goals: expected shape ({N_JOINTS},), got {q.shape}")
+        if not np.isfinite(q).all():
+            raise ValueError("goals: contain non-finite values")
+        jm = self.joint_map
+        ticks = jm.to_ticks(np.clip(q, jm.lower, jm.upper))
+        self._goal_ticks = ticks
+        for w in self._workers.values():
+            goals_by_id = {t.servo_id: int(ticks[j]) for j, t in w.tracks.items()}
+            self._writes.append(w.thread.submit(w.write_goals, goals_by_id))
+
+    def _wait(self, futures: list[Future]) -> None:
+        deadline = time.monotonic() + self.read_timeout_s
+        for f in futures:
+            try:
+                f.result(timeout=max(0.0, deadline - time.monotonic()))
+            except FutureTimeout:
+                raise DynamixelHALError(f"servo bus did not finish its transactions within "
+                                        f"{self.read_timeout_s:g} s") from None
+
+    def _require_open(self) -> None:
+        if not self.is_open:
+            raise DynamixelHALError("the Dynamixel HAL is not open")
+
+    # ---- telemetry -------------------------------------------------------------------------
+
+    def health(self) -> tuple[ServoHealth, ...]:
+        """Latest voltage/temperature/load/error bits per servo, canonical joint order. Callable
+        from any thread (values may be a tick apart)."""
+        out = []
+        for t in self._tracks:
+            out.append(ServoHealth(
+                self._names[t.joint], t.bus, t.servo_id,
+                None if t.voltage is None else t.voltage / 10.0, t.temperature,
+                None if t.load is None else float(ticks_to_load(t.load)),
+                t.error, decode_error(t.error), t.shutdown_since is not None, t.lost,
+                None if t.health_tick is None else self.tick - t.health_tick, t.recoveries))
+        return tuple(out)
+
+    def bus_stats(self) -> dict[str, BusStats]:
+        return {name: w.snapshot(self.ports[name]) for name, w in self._workers.items()}
+
+    def bus_thread_ids(self) -> dict[str, int | None]:
+        """Native thread IDs of the bus threads (to give them the control loop's priority)."""
+        return {name: w.thread.native_id for name, w in self._workers.items()}
+
+    def __enter__(self) -> "DynamixelHAL":
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,134 @@
+"""scarabd --hal dynamixel walks the robot served by `scarab emulate`, byte for byte through the
+unmodified dynamixel-sdk on two pseudo-terminals, and says in telemetry which samples were
+stale or lost."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import msgpack
+import pytest
+import zmq
+
+BIN = os.path.dirname(sys.executable)
+
+
+def _start(args, tmp_path, name):
+    log = open(tmp_path / f"{name}.log", "w+")
+    return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, text=True), log
+
+
+def _ports(log, timeout=30.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        log.seek(0)
+        ports = dict(line.split()[:2] for line in log if line.startswith(("left ", "right ")))
+        if {"left", "right"} <= set(ports):
+            return ports
+        time.sleep(0.1)
+    raise AssertionError("scarab emulate printed no pty paths")
+
+
+def _ctl(ep, *args):
+    return subprocess.run([f"{BIN}/scarabctl", "-c", ep["cmd"], "-t", ep["tel"], "--timeout", "2", *args],
+                          capture_output=True, text=True, timeout=60)
+
+
+class Telemetry:
+    def __init__(self, endpoint):
+        self.ctx = zmq.Context.instance()
+        self.sub = self.ctx.socket(zmq.SUB)
+        self.sub.setsockopt(zmq.SUBSCRIBE, b"")
+        self.sub.connect(endpoint)
+
+    def messages(self, seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if self.sub.poll(200):
+                topic, body = self.sub.recv_multipart()
+                yield topic.decode(), msgpack.unpackb(body)
+
+    def close(self):
+        self.sub.close(0)
+
+
+@pytest.fixture
+def robot_on_the_bus(tmp_path, request):
+    faults = request.param
+    emu_args = [f"{BIN}/scarab", "emulate", "--world", "flat"] + (["--faults", faults] if faults else [])
+    emu, emu_log = _start(emu_args, tmp_path, "emulate")
+    daemon = None
+    try:
+        ports = _ports(emu_log)
+        ep = {"cmd": f"ipc://{tmp_path}/c.ipc", "tel": f"ipc://{tmp_path}/t.ipc"}
+        daemon, _ = _start([f"{BIN}/scarabd", "--hal", "dynamixel", "--port", f"left={ports['left']}",
+                            "--port", f"right={ports['right']}", "--command-endpoint", ep["cmd"],
+                            "--telemetry-endpoint", ep["tel"], "--log-format", "json"], tmp_path, "daemon")
+        for _ in range(100):
+            if _ctl(ep, "status").returncode == 0:
+                break
+            time.sleep(0.2)
+        else:
+            raise AssertionError((tmp_path / "daemon.log").read_text())
+        yield ep, daemon
+    finally:
+        for p in (daemon, emu):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot_on_the_bus", ["drop=0.01,corrupt=0.01,seed=3"], indirect=True)
+def test_walks_through_the_real_driver_and_reports_stale_samples(robot_on_the_bus):
+    ep, daemon = robot_on_the_bus
+    tel = Telemetry(ep["tel"])
+    try:
+        assert _ctl(ep, "stand").returncode == 0
+        time.sleep(3)
+        walk = subprocess.Popen([f"{BIN}/scarabctl", "-c", ep["cmd"], "-t", ep["tel"], "walk",
+                                 "--vx", "0.02", "--duration", "6"], stdout=subprocess.DEVNULL)
+        ticks = [m for topic, m in tel.messages(6) if topic == "tick"]
+        walk.wait(30)
+    finally:
+        tel.close()
+    assert ticks, "no telemetry"
+    states = [m["robot"]["state"] for m in ticks]
+    assert "walking" in states
+    ticks = ticks[states.index("walking"):]  # (the socket also queued ticks from before the stand)
+    assert max(m["robot"]["swings"] for m in ticks) > min(m["robot"]["swings"] for m in ticks)
+    assert all(m["lifecycle"] == "active" for m in ticks)  # no safety stop for a few bad replies
+    # 1 % of replies dropped or corrupted: some samples are stale, and telemetry says which
+    assert any(m["stale"] for m in ticks)
+    stale = next(m for m in ticks if m["stale"])
+    assert any(a > 0 for leg in stale["legs"].values() for a in leg["age"])
+    assert daemon.poll() is None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot_on_the_bus", ["missing=7@12"], indirect=True)
+def test_a_servo_lost_mid_walk_is_reported_and_the_robot_stops_safely(robot_on_the_bus):
+    ep, daemon = robot_on_the_bus
+    tel = Telemetry(ep["tel"])
+    events, ticks = [], []
+    try:
+        assert _ctl(ep, "stand").returncode == 0
+        walk = subprocess.Popen([f"{BIN}/scarabctl", "-c", ep["cmd"], "-t", ep["tel"], "walk",
+                                 "--vx", "0.02", "--duration", "25"], stdout=subprocess.DEVNULL)
+        for topic, m in tel.messages(30):
+            (events if topic == "event" else ticks).append(m) if topic in ("event", "tick") else None
+            if topic == "tick" and m["lifecycle"] == "inactive" and any(e["event"] == "servo_lost" for e in events):
+                break
+        walk.kill()
+    finally:
+        tel.close()
+    lost = [e for e in events if e["event"] == "servo_lost"]
+    assert lost and lost[0]["joints"] == [15]  # servo 7 = RR coxa, joint index 5 * 3
+    first_lost_tick = next(m["tick"] for m in ticks if m["lost"])
+    assert not ticks[[m["tick"] for m in ticks].index(first_lost_tick) - 1]["lost"]
+    assert ticks[-1]["lifecycle"] == "inactive" and ticks[-1]["torque"] is False
+    assert daemon.poll() is None
