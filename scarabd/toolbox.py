@@ -95,7 +95,7 @@ def _cmd_bench(args) -> int:
 
 # Modules that add their own subcommands: each has `register(subparsers)`, and its handlers
 # raise UserError for bad input. Imported lazily so `scarab walk` does not load sklearn.
-SUBCOMMAND_MODULES = ("scarabd.cmd_emulate",)
+SUBCOMMAND_MODULES = ("scarabd.cmd_emulate", "scarabd.cmd_estimators")
 
 
 def build_parser() -> argparse.ArgumentParser:
