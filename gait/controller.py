@@ -35,6 +35,9 @@ DT = 0.01  # s, the control tick
 # (Levelling itself uses the foothold plane: in simulated walks the odometry's vertical drifted
 # by up to 0.03 rad and levelling on it tilted the trunk more than levelling on the plane.)
 UP_CORRECTION_GAIN = 0.1
+# The pose is a fit to the standing feet, not an integral: refitting it at 10 Hz (and when feet
+# land) loses nothing and keeps the SVD and six FKs out of nine ticks in ten.
+ODOMETRY_EVERY = 10
 
 
 class RobotState(str, Enum):
@@ -297,7 +300,8 @@ class Controller:
         if self.state in (RobotState.STANDING_UP, RobotState.SITTING_DOWN):
             self._step_motion()
         elif self.state is RobotState.WALKING:
-            self.odometry.update(self._measured_feet())
+            if self.tick % ODOMETRY_EVERY == 0:
+                self.odometry.update(self._measured_feet())
             if self.phase is FramePhase.SWING:
                 self._step_swing()
             else:
@@ -402,6 +406,7 @@ class Controller:
 
     def _begin_body(self) -> None:
         measured_feet = self._measured_feet()
+        self.odometry.update(measured_feet)  # the pose at the instant the feet land
         for leg, q in self._held.items():
             self.feet[leg] = self.kin[leg].fk_body(q)
             # A foot that found nothing stays out of the odometry until it lands again.
