@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from estimator.freerun import N_FEATURES, GravityShape, regressors, simulate
+from estimator.freerun import FEATURES, N_FEATURES, GravityShape, regressors, simulate
 from estimator.logio import JointLog
 from hal.ax12 import RAD_PER_TICK
 
@@ -94,7 +94,7 @@ def free_run_fit(log: JointLog, grav: GravityShape, *, length: int = WINDOW,
     win = make_windows(log, length, max_windows=max_windows)
     p0 = one_step_fit(log, grav)
     mask = np.ones_like(p0, dtype=bool)
-    mask[0, FEATURES_GRAVITY] = False  # the coxa carries no gravity moment
+    mask[0, FEATURES.index("gravity")] = False  # the coxa carries no gravity moment
 
     def unpack(x):
         p = np.zeros_like(p0)
@@ -113,16 +113,6 @@ def free_run_fit(log: JointLog, grav: GravityShape, *, length: int = WINDOW,
     sol = least_squares(residuals, p0[mask], method="trf", x_scale="jac", max_nfev=max_nfev)
     params = unpack(sol.x)
     return FitResult(params, p0, rmse(params), start, time.perf_counter() - t0, len(win))
-
-
-FEATURES_GRAVITY = 3  # index of the gravity feature in freerun.FEATURES
-
-
-def free_run_residuals(params: np.ndarray, log: JointLog, grav: GravityShape,
-                       length: int = WINDOW) -> np.ndarray:
-    """(T, S, 3) free-run residuals expected - measured over every window of the log."""
-    win = make_windows(log, length, stride=length, max_windows=10**9)
-    return simulate(params, win.goals, win.th0, win.w0, grav) - win.meas
 
 
 def model_velocities(pred: np.ndarray, th0: np.ndarray) -> np.ndarray:

@@ -230,7 +230,7 @@ class Controller:
     def set_estimator(self, estimator: ContactEstimator) -> None:
         """Takes effect at the next tick; swings in progress restart the new estimator's state."""
         self.estimator = estimator
-        for leg, sw in self._swing.items():
+        for leg in self._swing:
             i = 3 * leg
             estimator.start_swing(leg, self.measured[i : i + 3], self.goals[i : i + 3])
 
