@@ -68,6 +68,8 @@ class Rules:
     gaits: tuple[str, ...]
     modes: tuple[str, ...]
     check_estimator: Callable[[str], None]  # raises ValueError with a message
+    fault_injection: bool = False  # `inject` accepted (scarabd --fault-injection)
+    faults: tuple[str, ...] = ()  # names `inject` knows (scarabd.fault_injection)
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,7 @@ COMMANDS: dict[str, tuple[tuple[str, str, Any], ...]] = {
     "mode": (("name", NAME, REQUIRED),),
     "estimator": (("name", NAME, REQUIRED),),
     "reset": (),  # error -> inactive
+    "inject": (("fault", NAME, REQUIRED), ("target", NAME, "all"), ("value", NUMBER, 0.0)),  # tests and drills
     "shutdown": (),
 }
 
@@ -212,6 +215,11 @@ def _check_values(cmd: str, args: dict, rules: Rules, seq: int) -> None:
         options = rules.gaits if cmd == "gait" else rules.modes
         if args["name"] not in options:
             raise CommandError(Code.BAD_ARGS, f"unknown {cmd} {_describe(args['name'])}; choose one of {', '.join(options)}", seq)
+    elif cmd == "inject":
+        if not rules.fault_injection:
+            raise CommandError(Code.REJECTED, "fault injection is off; start scarabd with --fault-injection", seq)
+        if args["fault"] not in rules.faults:
+            raise CommandError(Code.BAD_ARGS, f"unknown fault {_describe(args['fault'])}; faults: {', '.join(rules.faults)}", seq)
     elif cmd == "estimator":
         try:
             rules.check_estimator(args["name"])

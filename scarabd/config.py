@@ -91,6 +91,7 @@ class DaemonConfig:
     telemetry_hwm: int = 20
     log_level: str = "info"
     log_format: str = "auto"
+    fault_injection: bool = False  # accept `inject` commands (tests, soak, drills)
 
     def check(self) -> "DaemonConfig":
         """Cross-field checks that apply after command-line overrides too."""
@@ -209,6 +210,7 @@ _KEYS: dict[str, dict[str, tuple[str, Callable, Callable]]] = {
         "decimation": ("telemetry_decimation", _integer(1, 1000), int),
         "hwm": ("telemetry_hwm", _integer(1, 100_000), int),
     },
+    "testing": {"fault_injection": ("fault_injection", _boolean, bool)},
     "log": {
         "level": ("log_level", _choice(LOG_LEVELS), str),
         "format": ("log_format", _choice(LOG_FORMATS), str),

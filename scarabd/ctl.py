@@ -236,6 +236,13 @@ def cmd_named(client: Client, args) -> int:
     return 0
 
 
+def cmd_inject(client: Client, args) -> int:
+    result = client.call("inject", fault=args.fault, target=args.target, value=args.value)
+    extra = {k: v for k, v in result.items() if k not in ("fault", "lifecycle", "robot")}
+    print(f"inject {args.fault}: ok  {json.dumps(_json_safe(extra))}")
+    return 0
+
+
 def cmd_status(client: Client, args) -> int:
     s = client.call("status")
     print(json.dumps(_json_safe(s), indent=2) if args.json else format_status(s))
@@ -389,6 +396,10 @@ def parse_args(argv):
     for name, meta in (("gait", "tripod|wave|pentapod"), ("mode", "adaptive|regular"), ("estimator", "KIND[:MODEL]")):
         g = sub.add_parser(name, help=f"select the {name} ({meta})")
         g.add_argument("name", metavar="NAME")
+    f = sub.add_parser("inject", help="inject a fault (daemon started with --fault-injection only)")
+    f.add_argument("fault", metavar="FAULT", help="e.g. stall_loop; `status` lists what the daemon knows")
+    f.add_argument("--target", default="all", help="what the fault applies to (a leg, LF.femur, ...)")
+    f.add_argument("--value", type=float, default=0.0, help="the fault's magnitude (seconds, degrees C, ...)")
     args = p.parse_args(argv)
     args.command_endpoint = args.command_endpoint or os.environ.get("SCARABD_COMMAND") or default_command_endpoint()
     args.telemetry = args.telemetry_endpoint or os.environ.get("SCARABD_TELEMETRY") or default_telemetry_endpoint()
@@ -409,7 +420,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
     client = Client(args.command_endpoint, args.timeout, args.retries)
     handlers = {"status": cmd_status, "walk": cmd_walk, "teleop": cmd_teleop,
-                "gait": cmd_named, "mode": cmd_named, "estimator": cmd_named}
+                "gait": cmd_named, "mode": cmd_named, "estimator": cmd_named,
+                "inject": cmd_inject}
     try:
         if args.command == "telemetry":
             return cmd_telemetry(args)

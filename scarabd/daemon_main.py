@@ -35,6 +35,7 @@ from scarabd.commands import Code, CommandError, Limits, ReplyCache, Rules
 from scarabd.config import (ConfigError, DaemonConfig, build_estimator, estimator_kind, estimator_names,
                             load_config, parse_port)
 from scarabd.endpoints import ipc_path, prepare_ipc
+from scarabd.fault_injection import FaultContext, apply_fault, fault_names
 from scarabd.lifecycle import Lifecycle, Supervisor
 from scarabd.logging_setup import configure_logging, get_logger
 from scarabd.loop import ControlLoop
@@ -125,6 +126,8 @@ class Daemon:
             gaits=GAIT_NAMES,
             modes=tuple(m.value for m in GaitMode),
             check_estimator=estimator_kind,
+            fault_injection=cfg.fault_injection,
+            faults=fault_names(),
         )
         self.hal = open_hal(cfg.hal, robot, sit_joints, terrain=cfg.terrain, seed=cfg.seed,
                             ports=dict(cfg.ports))
@@ -132,6 +135,8 @@ class Daemon:
         self.sup = Supervisor(make_controller, self.hal.torque, self.events.post,
                               int(cfg.deadman_timeout * 1e9))
         self.sup.configure()
+        if cfg.fault_injection:
+            self.sup.inject = lambda args: apply_fault(FaultContext(self.hal, self.sup, self.loop), args)
         self.loop = ControlLoop(
             self.hal, self.sup, self.events, fifo=cfg.fifo, rt_priority=cfg.rt_priority,
             rt_cpu=cfg.rt_cpu, mlock=cfg.mlock, timer_slack_ns=cfg.timer_slack_ns,
@@ -198,6 +203,8 @@ class Daemon:
             self._stop.set()
         self.log.info("ready", hal=self.hal.kind, command=cfg.command_endpoint,
                       telemetry=cfg.telemetry_endpoint, fifo=rt.fifo, pid=os.getpid())
+        if cfg.fault_injection:
+            self.log.warning("fault_injection_enabled", faults=list(self.rules.faults))
         sd_notify("READY=1\nSTATUS=inactive")
         await self._stop.wait()
         await self._shutdown()
@@ -409,6 +416,7 @@ class Daemon:
             "gaits": list(GAIT_NAMES),
             "modes": list(self.rules.modes),
             "estimators": estimator_names(),
+            "faults": list(self.rules.faults) if self.cfg.fault_injection else [],
             "endpoints": {"command": self.cfg.command_endpoint, "telemetry": self.cfg.telemetry_endpoint},
         }
 
@@ -451,6 +459,8 @@ def parse_args(argv):
     p.add_argument("--deadman", type=float, metavar="S", help="walk command timeout, s (default 0.5)")
     p.add_argument("--fifo", choices=("auto", "on", "off"),
                    help="SCHED_FIFO for the control thread: auto = try and degrade, on = required")
+    p.add_argument("--fault-injection", action="store_true",
+                   help="accept `inject` commands (tests, soak runs, drills; never on by default)")
     p.add_argument("--log-format", choices=("auto", "json", "console"))
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
     return p.parse_args(argv)
@@ -466,6 +476,8 @@ def config_from_args(args) -> DaemonConfig:
     overrides = {k: v for k, v in overrides.items() if v is not None}
     if args.allow_remote:
         overrides["allow_remote"] = True
+    if args.fault_injection:
+        overrides["fault_injection"] = True
     if args.port:
         overrides["ports"] = tuple(sorted(parse_port(p) for p in args.port))
     if args.deadman is not None:

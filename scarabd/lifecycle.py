@@ -56,6 +56,8 @@ class Supervisor:
         self.last_walk_rx_ns: int | None = None
         self.lost_joints: frozenset[int] = frozenset()
         self._bad_ticks = np.zeros(18, dtype=np.int32)
+        # Set by the daemon when started with --fault-injection: args -> result (control thread).
+        self.inject: Callable[[dict], dict] | None = None
 
     # --- transitions -----------------------------------------------------------------------
     def _torque(self, enabled: bool) -> None:
@@ -162,6 +164,11 @@ class Supervisor:
         # args["estimator"] is built off the control thread (it may load a model file).
         self.ctl.set_estimator(args["estimator"])
         return {"estimator": args["name"]}
+
+    def _cmd_inject(self, args, rx_ns):
+        if self.inject is None:
+            raise CommandRejected("fault injection is off")
+        return self.inject(args)
 
     def _cmd_reset(self, args, rx_ns):
         self.reset()
