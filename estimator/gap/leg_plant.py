@@ -1,0 +1,394 @@
+"""The SCARAB leg on its block as a fast numpy plant for the gap diagnosis (`--plant leg`).
+
+Why not replay through the MuJoCo world: diagnosing one log fits ~25 candidate effects with tens
+of replays each; the world runs all 18 joints at 1 kHz in a Python loop (~30x real time), so a
+5-minute log would take hours. This plant is the same physics written for one leg and vectorised
+over the replay segments (every segment advances in the same numpy operation), so a replay of
+the whole log costs as many numpy steps as one segment has physics steps.
+
+What it models, as the world does (hal/emulator/world.py, servo_model.py):
+  * the leg: estimator.dynamic.LegDynamics (point masses at the link centres plus thin-rod
+    inertia about them, gravity -z in the leg frame; the block keeps the trunk level),
+  * each joint's servo: rotor inertia, gear damping and gear (Coulomb) friction reflected to the
+    joint; the AX-12 firmware's compliance curve (margin, slope, punch, Torque Limit) on the
+    integer error between the goal ticks and the 10-bit potentiometer reading, at 1 kHz; the
+    DC motor line tau = k_t/R (d V - k_e w) (MotorConstants),
+  * the DESIGN 5.3 effects at the sites a leg on a block can show them: payload (mass at the
+    link's centre of mass; femur and tibia only - gravity does not load the coxa axis and its
+    inertia change is < 1 % of the rotor's), spring (on the link angle), backlash (a separate
+    motor body and link body with a free play between them; an inelastic tooth contact at the
+    ends), coulomb/viscous friction, gain, torque_limit, delay (goal line in 1 ms steps), offset.
+Coulomb friction sticks when the net torque cannot overcome it (MuJoCo's frictionloss is a soft
+constraint instead: the `friction` calibration parameter absorbs the difference).
+
+Calibration parameters (what `--reference` fits): a torque scale of the servo drive, the gear
+damping and friction, and a transport delay, all global to the leg.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from estimator.dynamic import _ARRAY, LegDynamics
+from estimator.gap.plant import EffectSite, Effects, ParamSpec, Segment
+from gait.robot import JOINT_NAMES, LEG_NAMES, Robot, load_robot
+from hal.ax12 import CENTER_TICK, MAX_TICK, RAD_PER_TICK, quantize_slope
+from hal.emulator.servo_model import MotorConstants
+
+PERIOD = 0.01  # s, the leg logs' sample period
+SUBSTEPS = 5  # 2 ms steps: as accurate as the firmware's 1 kHz against the world (docs/gap.md), half the cost
+MAX_DELAY = 0.1  # s, upper bound of the delay parameters
+
+
+def _stick(v, d):
+    """Coulomb friction over one step: velocity change d (>= 0) removed, never reversing."""
+    return np.where(np.abs(v) <= d, 0.0, v - np.copysign(d, v))
+
+
+@dataclass(frozen=True)
+class _Folded:
+    """Calibration and effects folded into per-joint numbers for one simulate call."""
+
+    leg: LegDynamics
+    inertia: tuple[float, float, float]  # rod inertia about each link's centre, kg m^2
+    drive: np.ndarray  # (3,) N m per V of drive voltage (gain included)
+    brake: np.ndarray  # (3,) N m s/rad back-EMF damping (gain included)
+    cap: np.ndarray  # (3,) N m servo torque cap
+    damping: float  # gear damping on the motor
+    friction: float  # gear Coulomb friction on the motor
+    extra_damping: np.ndarray  # (3,) on the link angle
+    extra_friction: np.ndarray  # (3,)
+    spring_k: np.ndarray  # (3,)
+    spring_moment: np.ndarray  # (3,) sum k * rest
+    play: np.ndarray  # (3,) rad of backlash
+    offset: np.ndarray  # (3,) rad the sensor reads off
+    delay_steps: int
+
+
+class LegPlant:
+    """One SCARAB leg on the block; implements estimator.gap.plant.Plant."""
+
+    joints = JOINT_NAMES
+    period = PERIOD
+
+    def __init__(self, robot: Robot | None = None, leg: str = "LF", substeps: int = SUBSTEPS):
+        if leg not in LEG_NAMES:
+            raise ValueError(f"unknown leg {leg!r}; legs are {', '.join(LEG_NAMES)}")
+        self.robot = robot or load_robot()
+        self.leg_name = leg
+        self.name = f"leg:{leg}"
+        self.substeps = int(substeps)
+        r = self.robot
+        s = r.servo
+        self._base_leg = LegDynamics.from_robot(r)
+        self._rods = tuple(l.mass * l.length ** 2 / 12.0 for l in r.links)
+        self._motor = MotorConstants.from_servo(s)
+        self._armature = s.reflected_inertia
+        spec = r.leg(leg)
+        self._sign = np.array([j.sign for j in spec.joints], dtype=float)
+        self._map_offset = np.array([j.offset for j in spec.joints], dtype=float)
+        # compliance curve as the firmware applies it, drive voltage per integer tick error
+        e = np.arange(-MAX_TICK, MAX_TICK + 1, dtype=float)
+        tl = s.torque_limit / MAX_TICK
+        punch = min(s.punch, s.torque_limit) / MAX_TICK
+        excess = np.abs(e) - s.compliance_margin
+        ramp = punch + (tl - punch) * np.clip(excess / float(quantize_slope(s.compliance_slope)), 0.0, 1.0)
+        self._lut = np.where(excess > 0, ramp, 0.0) * np.sign(e) * s.supply_voltage
+        self._stall = s.stall_torque * s.supply_voltage / 12.0
+
+    def describe(self) -> str:
+        return (f"SCARAB leg {self.leg_name} on its block: analytic 3-link dynamics + AX-12 firmware model, "
+                f"numpy, {self.substeps} steps per {self.period * 1000:g} ms tick")
+
+    # --- the parameter spaces ---------------------------------------------------------------
+    def calibration_params(self) -> tuple[ParamSpec, ...]:
+        s = self.robot.servo
+        return (
+            ParamSpec("torque_scale", 0.5, 2.0, 1.0, ""),
+            ParamSpec("damping", 0.0, 1.0, s.reflected_damping, "N*m*s/rad"),
+            ParamSpec("friction", 0.0, 0.5, s.reflected_friction, "N*m"),
+            ParamSpec("delay", 0.0, MAX_DELAY, 0.0, "s"),
+        )
+
+    def effect_sites(self) -> tuple[EffectSite, ...]:
+        r = self.robot
+        out = []
+        for j, name in enumerate(JOINT_NAMES):
+            if name == "coxa":
+                continue  # module docstring: a coxa payload does not show on the block
+            m = r.links[j].mass
+            out.append(EffectSite("payload", name, (ParamSpec("mass", -0.8 * m, 0.3, 0.0, "kg"),)))
+        for name in JOINT_NAMES:
+            out.append(EffectSite("spring", name, (ParamSpec("stiffness", 0.0, 1.0, 0.2, "N*m/rad"),
+                                                  ParamSpec("rest", -3.0, 3.0, 0.0, "rad"))))
+        for name in JOINT_NAMES:
+            out.append(EffectSite("backlash", name, (ParamSpec("play", 0.002, 0.5, 0.05, "rad"),)))
+        for name in JOINT_NAMES:
+            out.append(EffectSite("coulomb_friction", name, (ParamSpec("friction", -0.05, 0.5, 0.0, "N*m"),)))
+        for name in JOINT_NAMES:
+            out.append(EffectSite("viscous_friction", name, (ParamSpec("damping", -0.15, 1.0, 0.0, "N*m*s/rad"),)))
+        for name in JOINT_NAMES:
+            out.append(EffectSite("gain", name, (ParamSpec("factor", 0.2, 3.0, 1.0, ""),)))
+        for name in JOINT_NAMES:
+            out.append(EffectSite("torque_limit", name, (ParamSpec("torque", 0.05, 1.5, 0.5, "N*m"),)))
+        out.append(EffectSite("delay", "all", (ParamSpec("delay", 0.0, MAX_DELAY, 0.01, "s"),)))
+        for name in JOINT_NAMES:
+            out.append(EffectSite("offset", name, (ParamSpec("offset", -0.5, 0.5, 0.0, "rad"),)))
+        return tuple(out)
+
+    resolution = RAD_PER_TICK  # the potentiometer's quantum; the diagnosis discounts its noise
+
+    def gravity_load(self, q: np.ndarray) -> np.ndarray:
+        """(n, 3) gravity torque on each joint at positions q (N*m), for localisation."""
+        *_, gf, gt = self._base_leg.terms(tuple(np.asarray(q, dtype=float).T), (0.0, 0.0, 0.0), _ARRAY)
+        return np.column_stack([np.zeros(len(q)), gf, gt])
+
+    def check_log(self, log) -> list[str]:
+        warnings = []
+        legs = log.legs() if hasattr(log, "legs") else ()
+        if legs and self.leg_name not in legs:
+            warnings.append(f"the log is of leg {', '.join(legs)}, the plant models {self.leg_name}")
+        return warnings
+
+    # --- folding ------------------------------------------------------------------------------
+    def _fold(self, calibration: Mapping[str, float], effects: Effects) -> _Folded:
+        cal = {p.name: p.start for p in self.calibration_params()}
+        unknown = set(calibration) - set(cal)
+        if unknown:
+            raise ValueError(f"unknown calibration parameter(s) {', '.join(sorted(unknown))}")
+        cal.update({k: float(v) for k, v in calibration.items()})
+        mass = list(self._base_leg.mass)
+        com = list(self._base_leg.com)
+        inertia = list(self._rods)
+        gain = np.ones(3)
+        cap = np.full(3, np.inf)
+        extra_damping, extra_friction = np.zeros(3), np.zeros(3)
+        spring_k, spring_moment = np.zeros(3), np.zeros(3)
+        play, offset = np.zeros(3), np.zeros(3)
+        delay = cal["delay"]
+        for site, values in effects:
+            v = [float(x) for x in values]
+            if len(v) != len(site.params):
+                raise ValueError(f"{site.key}: expected {len(site.params)} value(s), got {len(v)}")
+            if site.effect == "delay":
+                delay += v[0]
+                continue
+            if site.site not in JOINT_NAMES:
+                raise ValueError(f"{site.key}: the leg plant has no site {site.site!r}")
+            j = JOINT_NAMES.index(site.site)
+            e = site.effect
+            if e == "payload":
+                dm = v[0]
+                pos = v[1] if len(v) > 1 else self._base_leg.com[j]
+                total = mass[j] + dm
+                if total <= 1e-4:
+                    raise ValueError(f"{site.key}: the link mass would be {total:g} kg")
+                c = (mass[j] * com[j] + dm * pos) / total
+                inertia[j] = inertia[j] + mass[j] * (com[j] - c) ** 2 + dm * (pos - c) ** 2
+                inertia[j] = max(inertia[j], 1e-9)
+                mass[j], com[j] = total, c
+            elif e == "spring":
+                spring_k[j] += v[0]
+                spring_moment[j] += v[0] * (v[1] if len(v) > 1 else 0.0)
+            elif e == "backlash":
+                play[j] += v[0]
+            elif e == "coulomb_friction":
+                extra_friction[j] += v[0]
+            elif e == "viscous_friction":
+                extra_damping[j] += v[0]
+            elif e == "gain":
+                gain[j] *= v[0]
+            elif e == "torque_limit":
+                cap[j] = min(cap[j], v[0])
+            elif e == "offset":
+                offset[j] += v[0]
+            else:
+                raise ValueError(f"the leg plant does not model effect {e!r}")
+        b = self._base_leg
+        leg = LegDynamics(b.a_c, b.a_f, b.a_t, tuple(com), tuple(mass), False, b.g)
+        drive = self._motor.drive_gain * cal["torque_scale"] * gain
+        return _Folded(leg, tuple(inertia), drive, drive * self._motor.back_emf, cap, cal["damping"],
+                       cal["friction"], extra_damping, extra_friction, spring_k, spring_moment, play, offset,
+                       int(round(min(max(delay, 0.0), 2 * MAX_DELAY) / (self.period / self.substeps))))
+
+    # --- simulation ---------------------------------------------------------------------------
+    def simulate(self, segments: Sequence[Segment], calibration: Mapping[str, float],
+                 effects: Effects) -> list[np.ndarray]:
+        return self.simulate_many(segments, calibration, [effects])[0]
+
+    def simulate_many(self, segments: Sequence[Segment], calibration: Mapping[str, float],
+                      effect_sets: Sequence[Effects]) -> list[list[np.ndarray]]:
+        """`simulate` for several effect sets at once (one numpy pass over sets x segments);
+        the diagnosis uses it when a plant offers it. Result [set][segment]."""
+        return self.simulate_pairs(segments, [(calibration, e) for e in effect_sets])
+
+    def simulate_pairs(self, segments: Sequence[Segment],
+                       pairs: Sequence[tuple[Mapping[str, float], Effects]]) -> list[list[np.ndarray]]:
+        """Like simulate_many, each set with its own calibration (batched calibration fits)."""
+        effect_sets = pairs
+        if not segments or not effect_sets:
+            return [[] for _ in effect_sets]
+        for s in segments:
+            if s.set.ndim != 2 or s.set.shape[1] != 3 or s.meas.shape != s.set.shape or len(s) < 2:
+                raise ValueError("leg plant segments must be (n >= 2, 3) set and meas arrays")
+        M, S = len(effect_sets), len(segments)
+        p = _stack([self._fold(c, e) for c, e in pairs], S)
+        lengths = np.array([len(s) for s in segments])
+        n_max = int(lengths.max())
+        # Pad short segments by holding their last goal; padded rows are dropped at the end.
+        goal_q = np.empty((n_max, S, 3))
+        meas0 = np.empty((S, 3))
+        vel0 = np.empty((S, 3))
+        for i, s in enumerate(segments):
+            n = len(s)
+            goal_q[:n, i] = s.set
+            goal_q[n:, i] = s.set[-1]
+            meas0[i] = s.meas[0]
+            vel0[i] = _initial_velocity(s.meas, self.period)
+        goal_ticks = np.clip(np.rint(CENTER_TICK + self._sign * (goal_q + self._map_offset) / RAD_PER_TICK),
+                             0, MAX_TICK)
+        goal_ticks = np.tile(goal_ticks, (1, M, 1))  # rows: set-major, then segment
+        R = M * S
+        out = np.empty((n_max, R, 3))
+        out[0] = np.tile(meas0, (M, 1))
+        q = out[0] - p.offset  # link angles
+        v = np.tile(vel0, (M, 1))
+        qm, vm = q.copy(), v.copy()  # motor angles where there is play
+        if (p.play > 0).any():
+            # a free link rests on the tooth gravity pushes it against (its own inertia is
+            # tiny next to the rotor's, so gravity decides the side)
+            *_, gf, gt = p.leg.terms(tuple(q.T), tuple(v.T), _ARRAY)
+            load = np.column_stack([np.zeros(R), gf, gt])
+            qm = q + np.sign(load) * (p.play / 2)
+        self._run(p, goal_ticks, q, v, qm, vm, out)
+        return [[out[:n, m * S + i].copy() for i, n in enumerate(lengths)] for m in range(M)]
+
+    def _run(self, p: _Folded, goal_ticks, q, v, qm, vm, out) -> None:
+        n_max, S, _ = goal_ticks.shape
+        dt = self.period / self.substeps
+        jr = self._armature
+        sign = self._sign
+        bias = CENTER_TICK + 0.5 + sign * (self._map_offset + p.offset) / RAD_PER_TICK
+        gain_tick = sign / RAD_PER_TICK
+        lut, lut0 = self._lut, MAX_TICK
+        has_play = p.play > 0
+        any_play = bool(has_play.any())
+        half = p.play / 2
+        # joint coupled to its motor: friction and damping of gear and effect act together;
+        # with play the link side keeps only the positive extras (negative ones act on the
+        # motor, as in the world)
+        fric_rigid = np.maximum(p.friction + p.extra_friction, 0.0)
+        damp_rigid = p.damping + p.extra_damping
+        fric_link = np.maximum(p.extra_friction, 0.0)
+        damp_link = np.maximum(p.extra_damping, 0.0)
+        fric_motor = np.maximum(p.friction + np.minimum(p.extra_friction, 0.0), 0.0)
+        damp_motor = p.damping + np.minimum(p.extra_damping, 0.0)
+        i_c, i_f, i_t = p.inertia
+        terms = p.leg.terms
+        drive, brake, cap = p.drive, p.brake, p.cap
+        capped = bool(np.isfinite(cap).any())
+        spring_k, spring_m = p.spring_k, p.spring_moment
+        m = _ARRAY
+        delay = p.delay_steps  # (R,) physics steps
+        same_delay = bool((delay == delay[0]).all())
+        rows = np.arange(S)
+        rigid0 = ~has_play
+
+        def velocity_step(rigid, tau, v0, dm):
+            """Link velocities after dt; `rigid` joints carry their rotor (no play open)."""
+            dcc, dff, dft, dtt, hc, hf, ht, gf, gt = dm
+            arm = np.where(rigid, jr, 0.0)
+            fric = np.where(rigid, fric_rigid, fric_link)
+            damp = np.where(rigid, damp_rigid, damp_link)
+            link_tau = np.where(rigid, tau, 0.0) - damp * v0 - (spring_k * q - spring_m)
+            rc = link_tau[:, 0] - hc
+            rf = link_tau[:, 1] - hf - gf
+            rt = link_tau[:, 2] - ht - gt
+            mcc, mff, mtt = dcc + arm[:, 0], dff + arm[:, 1], dtt + arm[:, 2]
+            det = mff * mtt - dft * dft
+            vn = np.empty_like(v0)
+            vn[:, 0] = _stick(v0[:, 0] + dt * rc / mcc, fric[:, 0] * dt / mcc)
+            vn[:, 1] = _stick(v0[:, 1] + dt * (mtt * rf - dft * rt) / det, fric[:, 1] * dt / mff)
+            vn[:, 2] = _stick(v0[:, 2] + dt * (mff * rt - dft * rf) / det, fric[:, 2] * dt / mtt)
+            return vn
+
+        for k in range(1, n_max):
+            for sub in range(self.substeps):
+                step = (k - 1) * self.substeps + sub
+                if same_delay:
+                    goal = goal_ticks[max(step - int(delay[0]), 0) // self.substeps]
+                else:
+                    goal = goal_ticks[np.maximum(step - delay, 0) // self.substeps, rows]
+                # servo: potentiometer on the output (link) shaft, integer error, compliance curve
+                pos = np.clip(np.floor(q * gain_tick + bias), 0, MAX_TICK)
+                err = (goal - pos).astype(np.int64) + lut0
+                tau = sign * drive * lut[err] - brake * (np.where(has_play, vm, v) if any_play else v)
+                if capped:
+                    tau = np.clip(tau, -cap, cap)
+                c, f, t = q[:, 0], q[:, 1], q[:, 2]
+                vc, vf, vt = v[:, 0], v[:, 1], v[:, 2]
+                dcc, dff, dft, dtt, hc, hf, ht, gf, gt = terms((c, f, t), (vc, vf, vt), m)
+                # thin-rod inertia about the link centres (LegDynamics' rods form, own inertias)
+                sf, cf = np.sin(f), np.cos(f)
+                ss, cs = np.sin(f + t), np.cos(f + t)
+                vc2 = vc * vc
+                dm = (dcc + i_c + i_f * cf * cf + i_t * ss * ss, dff + i_f + i_t, dft + i_t, dtt + i_t,
+                      hc - 2 * i_f * sf * cf * vf * vc + 2 * i_t * cs * ss * (vf + vt) * vc,
+                      hf + i_f * vc2 * sf * cf - i_t * vc2 * cs * ss,
+                      ht - i_t * vc2 * cs * ss, gf, gt)
+                if not any_play:
+                    v[:] = velocity_step(rigid0, tau, v, dm)
+                    q += dt * v
+                    continue
+                # play: motor and link move apart until a tooth closes the play; a closing
+                # tooth makes the pair one body for the step (active set), momentum kept
+                vn = velocity_step(rigid0, tau, v, dm)
+                vmn = _stick(vm + dt * (tau - damp_motor * vm) / jr, fric_motor * dt / jr)
+                d = (q + dt * vn) - (qm + dt * vmn)
+                over = has_play & (np.abs(d) > half)
+                if over.any():
+                    ilink = np.column_stack([dm[0], dm[1], dm[3]])
+                    v0 = np.where(over, (jr * vm + ilink * v) / (jr + ilink), v)
+                    vn = velocity_step(~has_play | over, tau, v0, dm)
+                    q += dt * vn
+                    qm[:] = np.where(over, q - np.clip(d, -half, half), qm + dt * vmn)
+                    vm[:] = np.where(over, vn, vmn)
+                else:
+                    q += dt * vn
+                    qm += dt * vmn
+                    vm[:] = vmn
+                v[:] = vn
+            out[k] = q + p.offset
+
+
+def _stack(folds: list[_Folded], S: int) -> _Folded:
+    """Per-set folded parameters as per-row arrays (rows: set-major, then segment)."""
+    rep = lambda x: np.repeat(np.asarray(x, dtype=float)[None], S, axis=0).reshape(S, -1)  # noqa: E731
+    col = lambda get: np.concatenate([rep(get(f)) for f in folds])  # noqa: E731
+    leg0 = folds[0].leg
+    mass = tuple(col(lambda f, j=j: f.leg.mass[j])[:, 0] for j in range(3))
+    com = tuple(col(lambda f, j=j: f.leg.com[j])[:, 0] for j in range(3))
+    leg = LegDynamics(leg0.a_c, leg0.a_f, leg0.a_t, com, mass, False, leg0.g)
+    return _Folded(
+        leg, tuple(col(lambda f, j=j: f.inertia[j])[:, 0] for j in range(3)),
+        col(lambda f: f.drive), col(lambda f: f.brake), col(lambda f: f.cap),
+        col(lambda f: f.damping), col(lambda f: f.friction),
+        col(lambda f: f.extra_damping), col(lambda f: f.extra_friction),
+        col(lambda f: f.spring_k), col(lambda f: f.spring_moment),
+        col(lambda f: f.play), col(lambda f: f.offset),
+        col(lambda f: f.delay_steps)[:, 0].astype(np.int64),
+    )
+
+
+def _initial_velocity(meas: np.ndarray, period: float, window: int = 4) -> np.ndarray:
+    """Velocity at row 0 from the quantised measurements: slope of a line through the first
+    `window` rows (a two-point difference of 10-bit ticks is too noisy)."""
+    w = min(window, len(meas))
+    if w < 2:
+        return np.zeros(meas.shape[1])
+    t = np.arange(w) * period
+    t = t - t.mean()
+    return (t[:, None] * (meas[:w] - meas[:w].mean(axis=0))).sum(axis=0) / (t * t).sum()
