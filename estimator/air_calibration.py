@@ -20,8 +20,9 @@ DT = 0.01
 
 
 def collect_air_swings(robot: Robot, leg: str, n_swings: int, *, seed: int = 0, effects=(),
-                       world=None) -> JointLog:
-    """Run the air swings on the world in block mode; one log segment per swing."""
+                       world=None, progress=None) -> JointLog:
+    """Run the air swings on the world in block mode; one log segment per swing.
+    progress(fraction) is called after each swing."""
     from hal.emulator.world import World
     from gait.controller import Controller
     from estimator.threshold import ThresholdEstimator
@@ -37,7 +38,7 @@ def collect_air_swings(robot: Robot, leg: str, n_swings: int, *, seed: int = 0, 
         world.step(DT)
     t, sets, meas = [], [], []
     tick = 0
-    for move, swing in plan_air_swings(robot, leg, n_swings, seed):
+    for n, (move, swing) in enumerate(plan_air_swings(robot, leg, n_swings, seed), start=1):
         for p in move:  # unrecorded: brings the foot to the swing's start and rests
             goals[3 * i : 3 * i + 3] = kin[i].ik_nearest(p)
             world.set_goals(goals)
@@ -52,6 +53,8 @@ def collect_air_swings(robot: Robot, leg: str, n_swings: int, *, seed: int = 0, 
             world.set_goals(goals)
             world.step(DT)
             tick += 1
+        if progress is not None:
+            progress(n / n_swings)
     meta = {"period": f"{DT:g}", "source": f"air swings, {leg} on the block", "leg": leg,
             "swings": str(n_swings), "seed": str(seed)}
     return JointLog(meta, np.array(t), None, JOINT_NAMES, np.array(sets), np.array(meas), None)
@@ -83,7 +86,7 @@ def descent_residuals(model: FreeRunModel, log: JointLog, robot: Robot,
             est = probe.update(0, log.set[k], log.meas[k + 1], checking=k >= d)
             if k >= d:
                 r_swing.append(est.error)
-                w_swing.append(probe._legs[0].w.copy())
+                w_swing.append(probe.model_velocity(0))
         res.append(np.array(r_swing))
         vel.append(np.array(w_swing))
     if not res:
@@ -95,7 +98,7 @@ NEVER = Calibration(np.zeros(3), np.full(3, np.inf), np.full(3, np.inf), np.zero
 
 
 def replace_calibration(model: FreeRunModel, calibration: Calibration) -> FreeRunModel:
-    return FreeRunModel(model.params, model.grav, calibration, model.meta, model.psi_rms)
+    return FreeRunModel(model.params, model.grav, calibration, model.meta, model.psi_rms, model.leg)
 
 
 def calibrate_on_air_swings(model: FreeRunModel, log: JointLog, robot: Robot, leg: str) -> Calibration:

@@ -156,3 +156,121 @@ class RecursivePredictionError:
             if tr > 1e6:  # keep P bounded when the excitation is poor (forgetting inflates it)
                 self.p[j] *= 1e6 / tr
         self.updates += 1
+
+
+# --- the per-tick path: one leg in plain floats and small batched arrays -------------------------
+# One leg is 3 joints x 7 features: numpy's per-call overhead (about a microsecond per ufunc)
+# dominates arrays this small, so the model's step runs on Python floats and only the
+# adaptation's algebra, batched over the three joints and the adapted features, on numpy.
+
+ADAPTED_INDEX = tuple(int(i) for i in np.flatnonzero(ADAPTED))
+
+
+class LegModel:
+    """`step` and `state_jacobians` for one leg in plain floats (agree with them to rounding)."""
+
+    __slots__ = ("rows", "fn", "tf")
+
+    def __init__(self, params: np.ndarray, grav: GravityShape):
+        self.rows = [[float(v) for v in row] for row in params]
+        self.fn = G * grav.femur_near
+        self.tf = G * grav.tibia_far
+
+    def regressors(self, th, w, u) -> list[tuple]:
+        s = math.sin(th[1] + th[2])
+        grav = (0.0, -(self.fn * math.cos(th[1]) + self.tf * s), -self.tf * s)
+        out = []
+        for j in range(3):
+            e = u[j] - th[j]
+            es = E_SMALL if e > E_SMALL else (-E_SMALL if e < -E_SMALL else e)
+            ef = E_FULL if e > E_FULL else (-E_FULL if e < -E_FULL else e)
+            out.append((w[j], es, ef, grav[j], math.tanh(w[j] / W_FRIC), th[j], 1.0))
+        return out
+
+    def velocities(self, phis) -> list[float]:
+        out = []
+        for p, f in zip(self.rows, phis):
+            out.append(p[0] * f[0] + p[1] * f[1] + p[2] * f[2] + p[3] * f[3] + p[4] * f[4]
+                       + p[5] * f[5] + p[6])
+        return out
+
+    def jacobians(self, th, w, u, phis) -> tuple[list[float], list[float]]:
+        """d w(k) / d th(k-1) and d w(k) / d w(k-1), own joint only (as `state_jacobians`)."""
+        c = math.cos(th[1] + th[2])
+        dg = (0.0, self.fn * math.sin(th[1]) - self.tf * c, -self.tf * c)
+        d_th, d_w = [], []
+        for j in range(3):
+            p = self.rows[j]
+            e = u[j] - th[j]
+            d_th.append(-(p[1] * (abs(e) < E_SMALL) + p[2] * (abs(e) < E_FULL)) + p[3] * dg[j] + p[5])
+            t = phis[j][4]
+            d_w.append(p[0] + p[4] * (1.0 - t * t) / W_FRIC)
+        return d_th, d_w
+
+
+class FastRecursivePredictionError:
+    """`RecursivePredictionError` on the adapted features only (the others have zero prior
+    covariance, so they never move), batched over the joints: same update, a fraction of the
+    cost. Adapts the `LegModel` rows in place."""
+
+    def __init__(self, leg: LegModel, psi_rms: np.ndarray | None = None, *,
+                 forgetting: float = 0.998, prior_samples: float = 300.0, max_error: float = 0.01):
+        base = np.array(leg.rows)
+        rms = (np.ones_like(base) if psi_rms is None else np.asarray(psi_rms, dtype=float))[:, ADAPTED_INDEX]
+        scale = np.where(rms > 1e-12, 1.0 / np.maximum(rms, 1e-12) ** 2, 0.0) / prior_samples
+        self.leg = leg
+        self.p = np.stack([np.diag(row) for row in scale])  # (3, m, m)
+        self.forgetting = forgetting
+        self.max_error = max_error
+        self.updates = 0
+        self.reset_sensitivity()
+
+    def reset_sensitivity(self) -> None:
+        m = len(ADAPTED_INDEX)
+        self.s_th = np.zeros((3, m))
+        self.s_w = np.zeros((3, m))
+
+    def propagate(self, phis, d_th, d_w) -> None:
+        psi = np.array([[f[i] for i in ADAPTED_INDEX] for f in phis])
+        jac = np.array([d_th, d_w])
+        self.s_w = psi + jac[0][:, None] * self.s_th + jac[1][:, None] * self.s_w
+        self.s_th += self.s_w
+
+    def update(self, error) -> None:
+        """error (3,): measured - predicted position at this tick."""
+        lam = self.forgetting
+        x = self.s_th
+        px = (self.p @ x[:, :, None])[:, :, 0]
+        denom = lam + (x * px).sum(axis=1)  # >= lam: P stays positive semi-definite
+        gain = px / denom[:, None]
+        m = self.max_error
+        err = [m if e > m else (-m if e < -m else e) for e in error]
+        delta = (gain * np.array(err)[:, None]).tolist()
+        for j in range(3):
+            row = self.leg.rows[j]
+            for i, f in enumerate(ADAPTED_INDEX):
+                row[f] += delta[j][i]
+        p = self.p
+        p -= gain[:, :, None] * px[:, None, :]
+        p /= lam
+        tr = p.trace(axis1=1, axis2=2).tolist()
+        for j in range(3):  # keep P bounded when the excitation is poor (forgetting inflates it)
+            if tr[j] > 1e6:
+                p[j] *= 1e6 / tr[j]
+        self.updates += 1
+
+
+def time_update(update, n: int = 2000, repeats: int = 5, clock: str = "wall") -> float:
+    """Median over `repeats` of the mean seconds per call of `update()` over n calls. clock
+    "cpu" counts this process's CPU time only (a fairer number on a shared, loaded machine)."""
+    import time
+
+    now = time.process_time if clock == "cpu" else time.perf_counter
+    runs = []
+    for _ in range(repeats):
+        t0 = now()
+        for _ in range(n):
+            update()
+        runs.append((now() - t0) / n)
+    return float(np.median(runs))
+

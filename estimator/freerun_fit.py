@@ -89,7 +89,9 @@ class FitResult:
 
 
 def free_run_fit(log: JointLog, grav: GravityShape, *, length: int = WINDOW,
-                 max_windows: int = MAX_WINDOWS, max_nfev: int = 60) -> FitResult:
+                 max_windows: int = MAX_WINDOWS, max_nfev: int = 60, progress=None) -> FitResult:
+    """progress(fraction) is called as the optimiser evaluates the free run (an estimate: the
+    optimiser may stop before max_nfev)."""
     t0 = time.perf_counter()
     win = make_windows(log, length, max_windows=max_windows)
     p0 = one_step_fit(log, grav)
@@ -101,7 +103,13 @@ def free_run_fit(log: JointLog, grav: GravityShape, *, length: int = WINDOW,
         p[mask] = x
         return p
 
+    calls = [0]
+    budget = (1 + int(mask.sum())) * max_nfev  # each step: one evaluation + a finite-difference Jacobian
+
     def residuals(x):
+        calls[0] += 1
+        if progress is not None:
+            progress(min(calls[0] / budget, 1.0))
         pred = simulate(unpack(x), win.goals, win.th0, win.w0, grav)
         return (pred - win.meas).ravel()
 
@@ -128,9 +136,10 @@ def split_log(log: JointLog, holdout: float = 0.2) -> tuple[JointLog, JointLog]:
 
 
 def train_free_run(log: JointLog, robot, *, air_swings: JointLog | None = None,
-                   leg: str = "LF", max_nfev: int = 60):
+                   leg: str = "LF", max_nfev: int = 60, progress=None):
     """Fit the free-run model on free motion (random targets, plus the air swings if given) and
-    calibrate its decision on the descents of the air swings (else on held-out windows)."""
+    calibrate its decision on the descents of the air swings (else on held-out windows).
+    progress(fraction) follows the fit."""
     from estimator.air_calibration import descent_residuals
     from estimator.oe import Calibration, FreeRunModel, calibrate
 
@@ -141,7 +150,7 @@ def train_free_run(log: JointLog, robot, *, air_swings: JointLog | None = None,
     if air_swings is not None:
         fit_log = concat_logs(fit_log, air_swings)
     grav = GravityShape.from_robot(robot)
-    fit = free_run_fit(fit_log, grav, max_nfev=max_nfev)
+    fit = free_run_fit(fit_log, grav, max_nfev=max_nfev, progress=progress)
     win = make_windows(holdout, stride=WINDOW // 2, max_windows=10**9)
     pred = simulate(fit.params, win.goals, win.th0, win.w0, grav)
     holdout_rmse = np.sqrt(np.mean((pred - win.meas) ** 2, axis=(0, 1)))
@@ -162,6 +171,7 @@ def train_free_run(log: JointLog, robot, *, air_swings: JointLog | None = None,
         "free_run_rmse_holdout": holdout_rmse.tolist(),
         "holdout_windows": len(win),
         "calibration": source,
+        "air_swings": len(res) if air_swings is not None else 0,
     }
     return model
 

@@ -13,9 +13,14 @@ descents of swings in the air, `calibrate`), never from a hand-set constant: dri
 quantile of d_j, h_j the largest CUSUM the free data produced times a safety factor.
 
 Adaptation. While a leg swings up (the contact check is off, the foot has left the ground)
-its model's parameters follow recursive least squares on the model's own regressor. A leg that
-changed since training (mud, a rubber band, a damaged link) is re-learned from a few swings.
-The adapted parameters stay per leg and can be reset or saved.
+its model's parameters follow a recursive prediction-error method (RLS on the free run's own
+parameter sensitivities). The adapted parameters stay per leg and can be reset. Known limit
+(measured, rough terrain, tripod): a payload or a lighter link is followed, but a rubber band
+(spring), mud (Coulomb friction) or a loosened joint (backlash) is not: what the ascent teaches
+does not carry over the apex, where the goal reverses and such a leg lingers where the model
+moves on, so the descent's residual grows as under a contact (premature stops). Tried and
+measured worse: a Kalman observer with a per-swing load state, and an EKF adapting the
+parameters as states (both learn the ascent, both fail the descent).
 
 State. Reset from the measurement (at rest) at swing start, as the gait requires; the position is
 re-anchored on the measurement twice more, never the velocity: after the lift-off ticks (a loaded
@@ -25,15 +30,15 @@ itself does.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from estimator import model_store
-from estimator.freerun import N_FEATURES, GravityShape, RecursivePredictionError, state_jacobians, step
+from estimator.freerun import N_FEATURES, FastRecursivePredictionError, GravityShape, LegModel
 from gait.contact import Estimate
-from gait.robot import JOINT_NAMES, Robot
+from gait.robot import JOINT_NAMES
 from hal.ax12 import RAD_PER_TICK
 
 KIND = "oe"
@@ -86,14 +91,18 @@ def calibrate(residuals: list[np.ndarray], velocities: list[np.ndarray],
     return Calibration(drift, h, r_max, np.asarray(checked, dtype=bool))
 
 
-@dataclass
 class _LegState:
-    th: np.ndarray
-    w: np.ndarray
-    last_measured: np.ndarray
-    cusum: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    ticks: int = 0
-    checking: bool = False
+    """One swinging leg, in plain floats: the free run's state and the decision's CUSUM."""
+
+    __slots__ = ("th", "w", "last_measured", "cusum", "ticks", "checking")
+
+    def __init__(self, measured: list[float]):
+        self.th = list(measured)
+        self.w = [0.0, 0.0, 0.0]
+        self.last_measured = list(measured)
+        self.cusum = [0.0, 0.0, 0.0]
+        self.ticks = 0
+        self.checking = False
 
 
 class FreeRunModel:
@@ -146,68 +155,122 @@ class FreeRunModel:
 
 
 class FreeRunEstimator:
-    """ContactEstimator over a FreeRunModel, with per-leg online adaptation."""
+    """ContactEstimator over a FreeRunModel, with per-leg online adaptation.
+
+    The per-tick path runs on plain floats (`LegModel`) and the adaptation on arrays batched
+    over the joints (`FastRecursivePredictionError`): `time_update` measures it."""
 
     def __init__(self, model: FreeRunModel, *, adapt: bool = True, name: str = KIND):
         self.model = model
         self.name = name
         self.adapt = adapt
         self._legs: dict[int, _LegState] = {}
-        self._rls: dict[int, RecursivePredictionError] = {}
+        self._models: dict[int, LegModel] = {}
+        self._rls: dict[int, FastRecursivePredictionError] = {}
+        cal = model.calibration
+        self._drift = cal.drift.tolist()
+        self._h = cal.cusum_h.tolist()
+        self._r_max = cal.r_max.tolist()
+        self._checked = [j for j in range(3) if cal.checked[j]]
+
+    def _model(self, leg: int) -> LegModel:
+        m = self._models.get(leg)
+        if m is None:
+            m = self._models[leg] = LegModel(self.model.params, self.model.grav)
+        return m
 
     def params(self, leg: int) -> np.ndarray:
-        rls = self._rls.get(leg)
-        return self.model.params if rls is None else rls.params
+        m = self._models.get(leg)
+        return self.model.params if m is None else np.array(m.rows)
 
     def reset_adaptation(self) -> None:
+        self._models.clear()
         self._rls.clear()
 
     def adaptation_updates(self, leg: int) -> int:
         rls = self._rls.get(leg)
         return 0 if rls is None else rls.updates
 
+    def model_velocity(self, leg: int) -> np.ndarray:
+        return np.array(self._legs[leg].w)
+
     def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
         # A swing starts from rest: the state is the measurement with zero velocity.
-        m = np.array(measured, dtype=float)
-        self._legs[leg] = _LegState(m.copy(), np.zeros(3), m)
+        self._legs[leg] = _LegState([float(v) for v in measured])
 
     def update(self, leg: int, goal: np.ndarray, measured: np.ndarray, checking: bool) -> Estimate:
         st = self._legs.get(leg)
         if st is None:
             self.start_swing(leg, measured, goal)
             st = self._legs[leg]
-        cal = self.model.calibration
+        model = self._model(leg)
+        y = measured.tolist() if isinstance(measured, np.ndarray) else [float(v) for v in measured]
+        u = goal.tolist() if isinstance(goal, np.ndarray) else [float(v) for v in goal]
         adapting = self.adapt and not checking and st.ticks >= LIFT_OFF_TICKS
-        rpe = self._rpe(leg) if adapting else None
+        rls = self._rpe(leg, model) if adapting else None
         if st.ticks == LIFT_OFF_TICKS or (checking and not st.checking):
             # Re-anchor the position on the last measurement known to be free of contact: once
             # the foot has unloaded (the lift-off transient of a loaded leg is not in the model)
             # and when the descent begins. The velocity stays the model's own: no measured
             # derivative (10-bit, noisy) enters the free run.
-            st.th = st.last_measured.copy()
-            if rpe is not None:
-                rpe.reset_sensitivity()
+            st.th = list(st.last_measured)
+            if rls is not None:
+                rls.reset_sensitivity()
         st.checking = checking
-        u = np.asarray(goal, dtype=float)
-        params = self.params(leg)
-        if rpe is not None:
-            d_th, d_w = state_jacobians(st.th, st.w, u, params, self.model.grav)
-        th, w, phi = step(st.th, st.w, u, params, self.model.grav)
-        st.th, st.w, st.ticks = th, w, st.ticks + 1
-        st.last_measured = np.array(measured, dtype=float)
-        r = th - measured
+        th, w = st.th, st.w
+        phis = model.regressors(th, w, u)
+        if rls is not None:
+            d_th, d_w = model.jacobians(th, w, u, phis)
+        v = model.velocities(phis)
+        r = [0.0, 0.0, 0.0]
+        for j in range(3):
+            w[j] = v[j]
+            th[j] += v[j]
+            r[j] = th[j] - y[j]
+        st.ticks += 1
+        st.last_measured = y
         contact = False
         if checking:
-            st.cusum = np.maximum(0.0, st.cusum + directional(r, w) - cal.drift)
-            hit = (st.cusum > cal.cusum_h) | (np.abs(r) > cal.r_max)
-            contact = bool((hit & cal.checked).any())
-        elif rpe is not None:
-            rpe.propagate(phi, d_th, d_w)
-            rpe.update(measured - th)
-        return Estimate(th.copy(), r, contact)
+            cusum = st.cusum
+            for j in self._checked:
+                wj, rj = w[j], r[j]
+                dj = (rj if wj > 0 else -rj) if abs(wj) > MOVING else abs(rj)
+                c = cusum[j] + dj - self._drift[j]
+                cusum[j] = c if c > 0.0 else 0.0
+                if c > self._h[j] or abs(rj) > self._r_max[j]:
+                    contact = True
+        elif rls is not None:
+            rls.propagate(phis, d_th, d_w)
+            rls.update([-r[0], -r[1], -r[2]])
+        return Estimate(np.array(th), np.array(r), contact)
 
-    def _rpe(self, leg: int) -> RecursivePredictionError:
-        rpe = self._rls.get(leg)
-        if rpe is None:
-            rpe = self._rls[leg] = RecursivePredictionError(self.model.params, self.model.psi_rms)
-        return rpe
+    def _rpe(self, leg: int, model: LegModel) -> FastRecursivePredictionError:
+        rls = self._rls.get(leg)
+        if rls is None:
+            rls = self._rls[leg] = FastRecursivePredictionError(model, self.model.psi_rms)
+        return rls
+
+
+def time_update(model: FreeRunModel, n: int = 2000, *, adapting: bool = True, repeats: int = 5,
+                clock: str = "wall") -> float:
+    """Median microseconds per `FreeRunEstimator.update` of one leg (prediction, decision and,
+    with adapting=True, the adaptation step), over `repeats` runs of n calls on a moving goal.
+    clock="cpu": process CPU time instead of wall time (for a loaded machine)."""
+    from estimator.freerun import time_update as _time
+
+    est = FreeRunEstimator(model, adapt=True)
+    q = np.array([0.0, 0.3, -0.3])
+    est.start_swing(0, q, q)
+    goals = [q + np.array([0.1 * np.sin(0.05 * i), 0.2 * np.sin(0.03 * i), 0.2 * np.sin(0.04 * i)])
+             for i in range(256)]
+    for _ in range(LIFT_OFF_TICKS):
+        est.update(0, q, q, False)
+    state = {"k": 0, "meas": q}  # the leg moves as the model says, 3 mrad off (a changed leg)
+
+    def call():
+        k = state["k"]
+        state["k"] = k + 1
+        e = est.update(0, goals[k & 255], state["meas"], not adapting)
+        state["meas"] = e.expected + 0.003
+
+    return 1e6 * _time(call, n, repeats, clock)

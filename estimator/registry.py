@@ -1,8 +1,9 @@
 """Estimators by name (DESIGN section 5.2): `KIND` or `KIND:MODEL_FILE[,MODEL_FILE...]`.
 
 Kinds: threshold (no model file), dynamic (optional calibrated file from `fit_dynamic`),
-linear (alias ols), poly, relu (the seed's regressors), oe (our free-run estimator,
-`estimator.oe`); a model file is required for the last four. A model file belongs to one leg;
+linear (alias ols), poly, relu (the seed's regressors; a model file is required), oe (our
+free-run estimator, `estimator.oe`; without a file, the model shipped in the package, trained
+on the vanilla dataset: `DEFAULT_OE_MODEL`). A model file belongs to one leg;
 give one file to use it for all six legs (the seed trained on one leg and found the legs alike),
 or six files, one per leg, each naming its leg in its metadata.
 """
@@ -28,7 +29,15 @@ ALIASES = {
     # at our own output-error estimator once it exists and beats it.
     "recommended": "dynamic",
 }
-NEEDS_MODEL = ("linear", "poly", "relu", "oe")
+NEEDS_MODEL = ("linear", "poly", "relu")
+# Trained by `scarab train vanilla.csv --kind oe --air-swings 60 --seed 0` on the seed's vanilla
+# dataset (LF, on the block); see estimator/models/README.md.
+DEFAULT_OE_MODEL = Path(__file__).with_name("models") / "oe-vanilla.model"
+# Online adaptation of oe stays off by name: measured (rough, tripod, seed 1, shipped model), the
+# recursive prediction-error adaptation drifts over a long walk on an unchanged leg (2.5 m: 7
+# premature stops; 5 m: a fall at 3.6 m) where the fixed model walks 5 m with 256/256 touchdowns.
+# FreeRunEstimator(model, adapt=True) keeps it for experiments.
+OE_ADAPT = False
 NO_MODEL = ("threshold",)
 
 
@@ -104,7 +113,7 @@ def _leg_estimator(kind: str, model) -> ContactEstimator:
         if kind == "dynamic":
             return DynamicEstimator(model)
         if kind == "oe":
-            return FreeRunEstimator(model)
+            return FreeRunEstimator(model, adapt=OE_ADAPT)
         return RegressorEstimator(model)
     except ValueError as exc:
         raise EstimatorSpecError(f"{kind} model: {exc}") from None
@@ -118,6 +127,9 @@ def make_estimator(spec: str, robot: Robot) -> ContactEstimator:
     if s.kind == "dynamic" and not s.files:
         model = DynamicModel.from_robot(robot)
         return PerLegEstimator([DynamicEstimator(model) for _ in LEG_NAMES], "dynamic")
+    if s.kind == "oe" and not s.files:
+        model = _load("oe", DEFAULT_OE_MODEL)
+        return PerLegEstimator([_leg_estimator("oe", model) for _ in LEG_NAMES], "oe")
     models = [_load(s.kind, p) for p in s.files]
     name = f"{s.kind}:{','.join(str(p) for p in s.files)}"
     if len(models) == 1:

@@ -24,6 +24,8 @@ DETECT_SCHEMA = "scarab-detect/1"
 TRAIN_SCHEMA = "scarab-train/1"
 COLLECT_SCHEMA = "scarab-collect/1"
 TRAINABLE = ("dynamic", "linear", "poly", "relu", "oe")
+DEFAULT_AIR_SWINGS = 60  # ~80 s of motion: enough descents for the decision's 99 % quantile
+MAX_AIR_SWINGS = 2000
 
 
 def register(sub) -> None:
@@ -49,7 +51,10 @@ def register(sub) -> None:
     t.add_argument("--history", type=int, default=None, help="regressor history size n (default 5)")
     t.add_argument("--hidden", type=int, default=None, help="ReLU hidden layer size (default 100)")
     t.add_argument("--leg", help="the leg to train on, for logs of several legs")
-    t.add_argument("--seed", type=int, default=0, help="ReLU initialisation seed")
+    t.add_argument("--seed", type=int, default=0, help="ReLU initialisation seed; oe: the air swings' seed")
+    t.add_argument("--air-swings", type=int, default=None, metavar="N",
+                   help=f"oe: calibrate the decision on N of the gait's swings in the air, simulated on the "
+                        f"block for the log's leg (default {DEFAULT_AIR_SWINGS}; 0: on held-out windows of the log)")
     t.add_argument("-o", "--output", required=True, metavar="MODEL")
     t.add_argument("--json", metavar="PATH", help="write a scarab-train/1 summary")
     t.set_defaults(func=cmd_train)
@@ -72,6 +77,9 @@ def register(sub) -> None:
     e.add_argument("--profile", default="full", help="full | quick | tiny (dataset sizes and repeats)")
     e.add_argument("--cache", metavar="DIR", help="dataset cache (default $SCARAB_CACHE or ~/.cache/scarabd/datasets)")
     e.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    # contact-benchmark only (issue 6; cmd_contact_benchmark below)
+    e.add_argument("--quick", action="store_true", help="contact-benchmark: a small subset (< 2 min)")
+    e.add_argument("--estimators", nargs="+", metavar="KIND", help="contact-benchmark: estimator kinds (default: all)")
     e.set_defaults(func=cmd_experiment)
 
 
@@ -202,7 +210,7 @@ def _concat(logs, leg: str | None):
                     np.concatenate([l.meas for _, l in picked]), cat("contact"))
 
 
-def _fit(kind: str, log, history: int, hidden: int, seed: int):
+def _fit(kind: str, log, history: int, hidden: int, seed: int, air_swings: int = DEFAULT_AIR_SWINGS):
     """(save, summary) for a one-leg log: `save(path)` writes the model; the summary is what
     `--json` reports (decision margins or statistics, the training record)."""
     from estimator.dynamic import fit_dynamic
@@ -217,8 +225,7 @@ def _fit(kind: str, log, history: int, hidden: int, seed: int):
         from estimator.freerun_fit import train_free_run
 
         leg = (log.legs() or ("LF",))[0]
-        model = train_free_run(log, _robot(), leg=leg)
-        model.leg = leg
+        model = _train_oe(log, leg, air_swings, seed)
         data = log.sha256()
         cal = model.calibration
         return (lambda path: model.save(path, data_sha256=data)), {
@@ -229,6 +236,25 @@ def _fit(kind: str, log, history: int, hidden: int, seed: int):
     return model.save, {
         "leg": model.leg, "history": model.history, "data_sha256": model.data_sha256, "training": model.training,
         "decision": {"margins": [float(m) for m in model.margins]}}
+
+
+def _train_oe(log, leg: str, air_swings: int, seed: int):
+    """The free-run model, its decision calibrated on `air_swings` swings in the air of `leg`
+    (simulated on the block, the seed's Fig. 10b protocol), with progress on stderr."""
+    from estimator.air_calibration import collect_air_swings
+    from estimator.freerun_fit import train_free_run
+
+    robot = _robot()
+    air = None
+    if air_swings:
+        bar = Progress(f"air swings ({air_swings}, {leg})")
+        air = collect_air_swings(robot, leg, air_swings, seed=seed, progress=bar)
+        bar.done()
+    bar = Progress("free-run fit")
+    model = train_free_run(log, robot, air_swings=air, leg=leg, progress=bar)
+    bar.done()
+    model.leg = leg
+    return model
 
 
 def cmd_train(args) -> int:
@@ -248,6 +274,11 @@ def cmd_train(args) -> int:
         raise UserError(f"--history and --hidden apply to the regressors (linear, poly, relu), not to {kind}")
     if kind != "relu" and args.hidden is not None:
         raise UserError(f"--hidden applies to relu, not to {kind}")
+    if kind != "oe" and args.air_swings is not None:
+        raise UserError(f"--air-swings applies to oe, not to {kind}")
+    air_swings = DEFAULT_AIR_SWINGS if args.air_swings is None else args.air_swings
+    if not 0 <= air_swings <= MAX_AIR_SWINGS:
+        raise UserError(f"--air-swings must be 0 to {MAX_AIR_SWINGS}, got {air_swings}")
     history = DEFAULT_HISTORY if args.history is None else args.history
     if not 1 <= history <= 50:
         raise UserError(f"--history must be 1 to 50, got {history}")
@@ -262,7 +293,7 @@ def cmd_train(args) -> int:
               "(ground truth is for evaluation only)")
     t0 = time.perf_counter()
     try:
-        save, summary = _fit(kind, log, history, hidden, args.seed)
+        save, summary = _fit(kind, log, history, hidden, args.seed, air_swings)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     seconds = time.perf_counter() - t0
@@ -362,7 +393,12 @@ def cmd_experiment(args) -> int:
     if args.name == "list":
         for n in names:
             print(f"{n:16s} {experiments.describe(n)}")
+        print(f"{CONTACT_BENCHMARK:16s} issue 6: every contact estimator on T1-T6, terrains and leg modifications")
         return 0
+    if args.name == CONTACT_BENCHMARK:
+        return cmd_contact_benchmark(args)
+    if args.quick or args.estimators:
+        raise UserError(f"--quick and --estimators apply to {CONTACT_BENCHMARK} only")
     if args.name != "all" and args.name not in names:
         raise UserError(f"unknown experiment {args.name!r}; experiments are {', '.join(names)}, all")
     if args.profile not in PROFILES:
@@ -390,5 +426,64 @@ def cmd_experiment(args) -> int:
     write_outputs(results, ctx, wall, json_path=args.json, plots_dir=args.plots, report_path=report,
                   document=document)
     print(f"{len(results)} experiment(s) in {wall:.0f} s"
+          + (f"; report {report}" if report else "") + (f"; JSON {args.json}" if args.json else ""))
+    return 0
+
+
+# --- experiment contact-benchmark (issue 6) -----------------------------------------------------------
+
+CONTACT_BENCHMARK = "contact-benchmark"
+
+
+def cmd_contact_benchmark(args) -> int:
+    """Validates everything before the (long) run; writes JSON, PNGs and report only at the end."""
+    from estimator.experiments import cb_report
+    from estimator.experiments.cb_models import KINDS as BENCH_KINDS
+    from estimator.experiments.contact_benchmark import PLANS, run_benchmark
+    from estimator.registry import EstimatorSpecError, resolve_kind
+    from scarabd.cliutil import check_output_path
+
+    if not args.json and not args.plots and not args.report:
+        raise UserError("nothing to write: give --json PATH, --plots DIR and/or --report FILE")
+    if args.profile != "full":
+        raise UserError(f"--profile does not apply to {CONTACT_BENCHMARK}; use --quick for the small subset")
+    kinds = []
+    for text in args.estimators or BENCH_KINDS:
+        for name in filter(None, (t.strip() for t in text.split(","))):
+            try:
+                kind = resolve_kind(name)
+            except EstimatorSpecError as exc:
+                raise UserError(f"--estimators: {exc}") from None
+            if kind not in BENCH_KINDS:
+                raise UserError(f"--estimators: {kind} is not benchmarked; choose from {', '.join(BENCH_KINDS)}")
+            kinds.append(kind)
+    if not kinds:
+        raise UserError("--estimators: no estimator named")
+    check_output_path(args.json)
+    check_output_path(args.report)
+    if args.cache and Path(args.cache).exists() and not Path(args.cache).is_dir():
+        raise UserError(f"--cache {args.cache}: not a directory")
+    if args.plots:
+        plots = Path(args.plots)
+        if plots.exists() and not plots.is_dir():
+            raise UserError(f"--plots {args.plots}: not a directory")
+        if not plots.exists():
+            _check_output(args.plots, "--plots")
+    report = args.report or (str(Path(args.plots) / f"{CONTACT_BENCHMARK}.md") if args.plots else None)
+    command = "scarab experiment contact-benchmark" + (" --quick" if args.quick else "") + (
+        f" --estimators {' '.join(dict.fromkeys(kinds))}" if args.estimators else "") + "".join(
+        f" {opt} {val}" for opt, val in (("--json", args.json), ("--plots", args.plots), ("--report", args.report)) if val)
+    progress = Progress(CONTACT_BENCHMARK)
+    doc = run_benchmark(PLANS["quick" if args.quick else "full"], list(dict.fromkeys(kinds)), cache=args.cache,
+                        progress=progress)
+    progress.done()
+    figs = cb_report.figures(doc)
+    document = cb_report.render(doc, args.plots, report, command) if report else None
+    if args.json:
+        write_json_atomic(args.json, doc)
+    cb_report.write_outputs(figs if args.plots else {}, document, args.plots, report)
+    ms = doc["must_show"]
+    print(f"{CONTACT_BENCHMARK}: {len(doc['results'])} results in {doc['wall_seconds']:.0f} s; must-show "
+          + {True: "holds", False: "does not hold", None: "not judged"}[ms["holds"]]
           + (f"; report {report}" if report else "") + (f"; JSON {args.json}" if args.json else ""))
     return 0
