@@ -58,10 +58,24 @@ class FootTransform:
 
 
 def fit_plane(points: np.ndarray) -> tuple[float, float, float]:
-    """Least-squares z = a x + b y + c through the points."""
-    a = np.column_stack([points[:, 0], points[:, 1], np.ones(len(points))])
-    (ca, cb, cc), *_ = np.linalg.lstsq(a, points[:, 2], rcond=None)
-    return float(ca), float(cb), float(cc)
+    """Least-squares z = a x + b y + c through the points.
+
+    The centred 2x2 normal equations in closed form: this runs in the control tick, where
+    lstsq's SVD of a 6x3 matrix costs ~10x more; degenerate (collinear) footholds fall back
+    to lstsq's minimum-norm answer."""
+    pts = np.asarray(points, dtype=float)
+    m = pts.mean(axis=0)
+    d = pts - m
+    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
+    sxz, syz = float(d[:, 0] @ d[:, 2]), float(d[:, 1] @ d[:, 2])
+    det = sxx * syy - sxy * sxy
+    if det <= 1e-12 * max(sxx * syy, 1e-30):
+        a = np.column_stack([pts[:, 0], pts[:, 1], np.ones(len(pts))])
+        (ca, cb, cc), *_ = np.linalg.lstsq(a, pts[:, 2], rcond=None)
+        return float(ca), float(cb), float(cc)
+    ca = (sxz * syy - syz * sxy) / det
+    cb = (syz * sxx - sxz * sxy) / det
+    return ca, cb, float(m[2] - ca * m[0] - cb * m[1])
 
 
 def levelling_rotation(up: np.ndarray, max_tilt: float) -> np.ndarray:

@@ -25,7 +25,7 @@ from gait.body import FootTransform, body_step, fit_plane, plane_normal
 from gait.contact import ContactEstimator, Estimate
 from gait.kinematics import LegKinematics, robot_kinematics
 from gait.odometry import LegOdometry
-from gait.patterns import GaitPattern, gait_pattern
+from gait.patterns import GaitPattern, gait_pattern, without_leg
 from gait.robot import LEG_NAMES, Robot
 from gait.trajectory import SwingPath, SwingShape, plan_swing
 
@@ -35,8 +35,9 @@ DT = 0.01  # s, the control tick
 # (Levelling itself uses the foothold plane: in simulated walks the odometry's vertical drifted
 # by up to 0.03 rad and levelling on it tilted the trunk more than levelling on the plane.)
 UP_CORRECTION_GAIN = 0.1
-# The pose is a fit to the standing feet, not an integral: refitting it at 10 Hz (and when feet
-# land) loses nothing and keeps the SVD and six FKs out of nine ticks in ten.
+# The pose is a fit to the standing feet, not an integral, and the body moves over them only in
+# the body phase (in a swing phase the stance feet stand still in the body frame): it is refitted
+# when feet land and at 10 Hz during the body phase, in ticks that plan no swing.
 ODOMETRY_EVERY = 10
 
 
@@ -46,6 +47,7 @@ class RobotState(str, Enum):
     STANDING = "standing"
     WALKING = "walking"
     SITTING_DOWN = "sitting_down"
+    HOLDING = "holding"  # gait stopped where it was (the robot was lifted); see hold()
 
 
 class LegState(str, Enum):
@@ -54,6 +56,7 @@ class LegState(str, Enum):
     SWING_DOWN = "swing_down"  # descending: contact checked every tick
     HOLD = "hold"  # down (contact or final position), waiting for the other swinging legs
     MOVE = "move"  # standing up or sitting down
+    OFF = "off"  # taken out of the gait (a failed servo): tucked up, see disable_leg()
 
 
 class GaitMode(str, Enum):
@@ -157,6 +160,11 @@ class Controller:
         self._stop_requested = False
         self._nominal_ticks: dict[SwingShape, int] = {}
         self.odometry = LegOdometry()
+        self.disabled_leg: int | None = None  # a leg out of the gait (safety: a failed servo)
+        self._tuck: tuple[np.ndarray, np.ndarray] | None = None  # its (foot, joints) while off
+        self._planned: dict[int, tuple] = {}  # leg -> a swing of the next frame, planned ahead
+        self._landing: np.ndarray | None = None  # measured feet of a landing, for the odometry
+        self._landed: list[int] = []
 
     # --- poses ---------------------------------------------------------------------------
     def _pose(self, reach: float, height: float) -> np.ndarray:
@@ -210,6 +218,8 @@ class Controller:
             self._stop_requested = True
 
     def set_gait(self, name: str) -> None:
+        if self.disabled_leg is not None:
+            raise CommandRejected(f"walking on five legs ({LEG_NAMES[self.disabled_leg]} is off): the gait is fixed")
         self._queue(gait=gait_pattern(name))
 
     def set_mode(self, name: str) -> None:
@@ -300,12 +310,12 @@ class Controller:
         if self.state in (RobotState.STANDING_UP, RobotState.SITTING_DOWN):
             self._step_motion()
         elif self.state is RobotState.WALKING:
-            if self.tick % ODOMETRY_EVERY == 0:
-                self.odometry.update(self._measured_feet())
             if self.phase is FramePhase.SWING:
                 self._step_swing()
             else:
                 self._step_body()
+        if self.disabled_leg is not None and self.state is not RobotState.SITTING_DOWN:
+            self._keep_tucked()
         return self.goals
 
     def _move_feet(self, target: np.ndarray, state: RobotState) -> None:
@@ -351,11 +361,7 @@ class Controller:
         for leg in self.settings.gait.swinging(self.frame):
             target = neutral[leg].copy()
             target[:2] += strides[leg] / 2.0
-            path = plan_swing(
-                self.settings.shape, self.feet[leg], target, step=self.g.swing_step,
-                height=self.g.swing_height, depth=self.g.search_depth if adaptive else 0.0,
-                circumradius=self.g.triangle_circumradius, ramp=self.g.swing_ramp,
-            )
+            path = self._planned_swing(leg, self.feet[leg], target, adaptive)
             # IK of one path point per tick (in _step_swing), not of the whole path here: some
             # 600 IK solutions in the frame's first tick cost more than the 10 ms tick.
             self._swing[leg] = _Swing(path, self.tick + 1)
@@ -363,6 +369,40 @@ class Controller:
             self.odometry.lift(leg)
             i = 3 * leg
             self.estimator.start_swing(leg, self.measured[i : i + 3], self.goals[i : i + 3])
+
+    def _plan(self, start: np.ndarray, target: np.ndarray, adaptive: bool) -> SwingPath:
+        return plan_swing(
+            self.settings.shape, start, target, step=self.g.swing_step,
+            height=self.g.swing_height, depth=self.g.search_depth if adaptive else 0.0,
+            circumradius=self.g.triangle_circumradius, ramp=self.g.swing_ramp,
+        )
+
+    def _planned_swing(self, leg: int, start: np.ndarray, target: np.ndarray, adaptive: bool) -> SwingPath:
+        """The swing planned ahead during the body phase if it is still the one wanted (same
+        settings, start and target), else planned now."""
+        ahead = self._planned.pop(leg, None)
+        if ahead is not None:
+            settings, was_adaptive, a_start, a_target, path = ahead
+            if (settings == self.settings and was_adaptive == adaptive and np.array_equal(a_start, start)
+                    and np.array_equal(a_target, target)):
+                return path
+        return self._plan(start, target, adaptive)
+
+    def _plan_ahead(self, k: int) -> None:
+        """Body tick k plans one swing of the next frame: planning all of them in the frame's
+        first tick (~250 us each) would make that tick the controller's slowest by far."""
+        if self._stop_requested or self._pending is not None:
+            return  # the next frame is not a plain continuation: it plans for itself
+        legs = self.settings.gait.swinging(self.frame + 1)
+        if not 1 <= k <= len(legs):
+            return
+        leg = legs[k - 1]
+        transform, start, _, _ = self._body
+        adaptive = self.settings.mode is GaitMode.ADAPTIVE
+        foot = transform.apply(start, 1.0)[leg]  # where this body phase leaves the foot
+        target = self.stand_feet()[leg].copy()
+        target[:2] += self.cycle_strides(self.velocity)[leg] / 2.0
+        self._planned[leg] = (self.settings, adaptive, foot, target, self._plan(foot, target, adaptive))
 
     def _step_swing(self) -> None:
         adaptive = self.settings.mode is GaitMode.ADAPTIVE
@@ -406,16 +446,14 @@ class Controller:
 
     def _begin_body(self) -> None:
         measured_feet = self._measured_feet()
-        self.odometry.update(measured_feet)  # the pose at the instant the feet land
+        self._landing = measured_feet  # odometry: next tick (_update_odometry_after_landing)
+        self._landed = [leg for leg in self._held if self._held_reason[leg] != "final"]
         for leg, q in self._held.items():
             self.feet[leg] = self.kin[leg].fk_body(q)
-            # A foot that found nothing stays out of the odometry until it lands again.
-            if self._held_reason[leg] != "final":
-                self.odometry.land(leg, measured_feet[leg])
         adaptive = self.settings.mode is GaitMode.ADAPTIVE
         footholds = measured_feet if adaptive else None
-        if adaptive:
-            self.odometry.correct_up(plane_normal(fit_plane(measured_feet)), UP_CORRECTION_GAIN)
+        if footholds is not None and self.disabled_leg is not None:
+            footholds = np.delete(footholds, self.disabled_leg, axis=0)  # the tucked foot is no foothold
         tf = self.frame_duration()
         v = self.velocity
         transform = body_step(
@@ -429,9 +467,24 @@ class Controller:
         self.leg_states = [LegState.STANCE] * 6
         self.contact[:] = False
 
+    def _update_odometry_after_landing(self) -> None:
+        """The pose at the instant the feet landed, one tick late: the landing tick already
+        levels the body, and the odometry (an SVD) would make it the slowest tick."""
+        feet, self._landing = self._landing, None
+        self.odometry.update(feet)
+        for leg in self._landed:  # a foot that found nothing stays out until it lands again
+            self.odometry.land(leg, feet[leg])
+        if self.settings.mode is GaitMode.ADAPTIVE:
+            self.odometry.correct_up(plane_normal(fit_plane(feet)), UP_CORRECTION_GAIN)
+
     def _step_body(self) -> None:
+        if self._landing is not None:
+            self._update_odometry_after_landing()
         transform, start, ticks, k = self._body
         k += 1
+        self._plan_ahead(k - 1)  # tick 1 updates the odometry: plan from tick 2
+        if k % ODOMETRY_EVERY == ODOMETRY_EVERY // 2:  # body ticks 5, 15, 25: clear of the plans
+            self.odometry.update(self._measured_feet())
         u = k / ticks
         s = u * u * (3.0 - 2.0 * u)
         self.feet = transform.apply(start, s)
@@ -441,6 +494,50 @@ class Controller:
             self._body = None
             self.frame += 1
             self._begin_frame()
+
+    # --- safety: five legs, hold -------------------------------------------------------------
+    def disable_leg(self, leg: int) -> None:
+        """Take `leg` out of the gait for good (its servo failed): the others walk the pentapod
+        order over five legs, one leg swinging at a time, from the next frame; the leg is tucked
+        up a swing height above its stance foot and left out of the levelling."""
+        if self.disabled_leg is not None:
+            raise CommandRejected(f"{LEG_NAMES[self.disabled_leg]} is already off; two legs off cannot walk")
+        self.disabled_leg = leg
+        foot = self.stand_feet()[leg] + np.array([0.0, 0.0, self.g.swing_height])
+        self._tuck = (foot, self._ik(leg, foot))
+        self.odometry.lift(leg)
+        self._queue(gait=without_leg(gait_pattern("pentapod"), leg))
+
+    def _keep_tucked(self) -> None:
+        leg = self.disabled_leg
+        foot, q = self._tuck
+        self.feet[leg] = foot
+        self.goals[3 * leg : 3 * leg + 3] = q
+        self.leg_states[leg] = LegState.OFF
+
+    def hold(self) -> None:
+        """Stop the gait where it is and hold every joint (the robot was lifted): no swing goes
+        on into the air, nothing moves until release() or a sit/stand command."""
+        if self.state not in (RobotState.STANDING, RobotState.WALKING):
+            return
+        self.state = RobotState.HOLDING
+        self.velocity = Velocity()
+        self._stop_requested = False
+        self._swing.clear()
+        self._held.clear()
+        self._held_reason.clear()
+        self._planned.clear()
+        self._body = None
+        self.phase = FramePhase.SWING
+        self.contact[:] = False
+        # Where the goals hold the feet: stand() / sit() move on from there.
+        self.feet = np.array([self.kin[k].fk_body(self.goals[3 * k : 3 * k + 3]) for k in range(6)])
+        self.leg_states = [LegState.STANCE] * 6
+
+    def release(self) -> None:
+        """Back on the ground after a hold: move the feet to the stand pose, then stand."""
+        if self.state is RobotState.HOLDING:
+            self._move_feet(self.stand_feet(), RobotState.STANDING_UP)
 
     # --- introspection -----------------------------------------------------------------------
     def snapshot(self) -> dict:
@@ -466,5 +563,8 @@ class Controller:
             "goals": self.goals.tolist(),
             "measured": self.measured.tolist(),
             "estimator": getattr(self.estimator, "name", type(self.estimator).__name__),
+            # per-leg active / fallback / shadow, from an estimator that reports it (hot swap)
+            "estimator_detail": self.estimator.telemetry() if hasattr(self.estimator, "telemetry") else None,
             "swings": self.swing_count,
+            "disabled_leg": None if self.disabled_leg is None else LEG_NAMES[self.disabled_leg],
         }

@@ -48,6 +48,13 @@ GAITS = load_patterns()
 GAIT_NAMES = tuple(GAITS)
 
 
+def without_leg(pattern: GaitPattern, leg: int) -> GaitPattern:
+    """The pattern re-phased over the five other legs: `leg` never swings and its frames are
+    dropped (from the pentapod, each remaining leg swings alone, four always support)."""
+    frames = tuple(f for f in (tuple(k for k in frame if k != leg) for frame in pattern.frames) if f)
+    return GaitPattern(f"{pattern.name}-without-{LEG_NAMES[leg]}", frames)
+
+
 def gait_pattern(name: str) -> GaitPattern:
     try:
         return GAITS[name]

@@ -453,7 +453,7 @@ class DynamixelHAL:
 
     def __init__(self, robot: Robot, ports: Mapping[str, str], *, timing: BusTiming = FTDI,
                  packet_timeout_ms: float | None = None, tick_s: float = 0.01, budget: float = 0.75,
-                 health_period_s: float = 1.0, lost_after: int = 3, reprobe_every: int = 50,
+                 health_period_s: float = 1.0, lost_after: int = 5, reprobe_every: int = 50,
                  recovery: RecoveryPolicy = RecoveryPolicy(), ram: RamSettings | None = None,
                  fix_return_delay: bool = False, check_timeout_ms: float = 50.0, read_timeout_s: float = 1.0,
                  clock: Callable[[], float] = time.monotonic):

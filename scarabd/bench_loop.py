@@ -125,31 +125,81 @@ def machine_info() -> dict:
     }
 
 
-def verdict(runs: list[dict]) -> dict:
-    out = {}
+def _config_key(r: dict) -> str:
+    return f"fifo_{'on' if r.get('fifo') else 'off'}_{'load' if r['load'] != 'idle' else 'idle'}"
+
+
+def summarize(runs: list[dict]) -> dict:
+    """Per configuration, the median over repeated runs of each statistic (and the worst run),
+    so one run disturbed by the host does not decide the verdict, and none hides either."""
+    import statistics
+
+    groups: dict[str, list[dict]] = {}
     for r in runs:
-        if not r.get("fifo") or "jitter_us" not in r:
-            continue
-        key = f"fifo_{'load' if r['load'] != 'idle' else 'idle'}"
+        if "jitter_us" in r:
+            groups.setdefault(_config_key(r), []).append(r)
+    out = {}
+    for key, rs in groups.items():
+        def med(path):
+            vals = [_get(r, path) for r in rs]
+            vals = [v for v in vals if v is not None]
+            return statistics.median(vals) if vals else None
+
+        def worst(path):
+            vals = [v for v in (_get(r, path) for r in rs) if v is not None]
+            return max(vals) if vals else None
+
         out[key] = {
-            "jitter_p99_ok": r["jitter_us"]["p99"] is not None and r["jitter_us"]["p99"] <= TARGETS["fifo_jitter_p99_us"],
-            "overruns_ok": r["overruns"] <= TARGETS["fifo_overruns"],
-            "controller_cpu_ok": r["control_cpu_us"]["max"] is not None
-            and r["control_cpu_us"]["max"] <= TARGETS["controller_cpu_max_us"],
+            "runs": len(rs),
+            "median": {
+                "jitter_us": {q: med(("jitter_us", q)) for q in ("p50", "p99", "p999", "max")},
+                "overruns": med(("overruns",)),
+                "control_cpu_us": {q: med(("control_cpu_us", q)) for q in ("p50", "p99", "p999", "max")},
+            },
+            "worst": {"jitter_p99_us": worst(("jitter_us", "p99")), "overruns": worst(("overruns",)),
+                      "control_cpu_max_us": worst(("control_cpu_us", "max"))},
         }
     return out
 
 
-def run_all(seconds: float = 60.0, progress=None) -> dict:
-    """The matrix: SCHED_FIFO off/on x idle/one busy core; each run `seconds` of walking."""
+def _get(d: dict, path: tuple):
+    for k in path:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def verdict(summary: dict) -> dict:
+    """Targets against the per-configuration medians of the SCHED_FIFO runs."""
+    out = {}
+    for key, s in summary.items():
+        if not key.startswith("fifo_on"):
+            continue
+        m = s["median"]
+        p99, cpu = m["jitter_us"]["p99"], m["control_cpu_us"]["max"]
+        out[key] = {
+            "jitter_p99_ok": p99 is not None and p99 <= TARGETS["fifo_jitter_p99_us"],
+            "overruns_ok": m["overruns"] is not None and m["overruns"] <= TARGETS["fifo_overruns"],
+            "controller_cpu_ok": cpu is not None and cpu <= TARGETS["controller_cpu_max_us"],
+        }
+    return out
+
+
+def run_all(seconds: float = 60.0, progress=None, repeat: int = 1) -> dict:
+    """The matrix: SCHED_FIFO off/on x idle/one busy core, `repeat` times (interleaved, so a
+    slow spell of the host spreads over the configurations); each run `seconds` of walking."""
     runs = []
-    for fifo in (False, True):
-        for load in (False, True):
-            if progress:
-                progress(f"fifo={'on' if fifo else 'off'} load={'busy' if load else 'idle'}")
-            runs.append(bench_loop(seconds, fifo=fifo, load=load))
-    return {"schema": SCHEMA, "machine": machine_info(), "seconds_per_run": seconds,
-            "targets": TARGETS, "runs": runs, "verdict": verdict(runs)}
+    for i in range(repeat):
+        for fifo in (False, True):
+            for load in (False, True):
+                if progress:
+                    progress(f"run {i + 1}/{repeat}: fifo={'on' if fifo else 'off'} load={'busy' if load else 'idle'}")
+                runs.append(bench_loop(seconds, fifo=fifo, load=load))
+    summary = summarize(runs)
+    return {"schema": SCHEMA, "machine": machine_info(), "seconds_per_run": seconds, "repeat": repeat,
+            "load_before": os.getloadavg(), "targets": TARGETS, "runs": runs, "summary": summary,
+            "verdict": verdict(summary)}
 
 
 def format_row(r: dict) -> str:
@@ -170,9 +220,11 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m scarabd.bench_loop")
     p.add_argument("--seconds", type=float, default=60.0)
+    p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args(argv)
-    result = run_all(args.seconds, progress=lambda s: print(f"bench loop: {s}", file=sys.stderr, flush=True))
+    result = run_all(args.seconds, progress=lambda s: print(f"bench loop: {s}", file=sys.stderr, flush=True),
+                     repeat=args.repeat)
     for r in result["runs"]:
         print(format_row(r))
     if args.json:

@@ -85,6 +85,10 @@ class Request:
 NUMBER, NAME = "number", "name"
 REQUIRED = object()
 
+# legs: "all" or "LF,RM"; slot: active | shadow; budget_us: the guard's CPU budget per leg update
+ESTIMATOR_TARGET = (("legs", NAME, "all"), ("slot", NAME, "active"), ("budget_us", NUMBER, 300.0))
+ESTIMATOR_SLOTS = ("active", "shadow")
+
 COMMANDS: dict[str, tuple[tuple[str, str, Any], ...]] = {
     "status": (),
     "stand": (),
@@ -93,7 +97,12 @@ COMMANDS: dict[str, tuple[tuple[str, str, Any], ...]] = {
     "walk": (("vx", NUMBER, 0.0), ("vy", NUMBER, 0.0), ("yaw_rate", NUMBER, 0.0)),
     "gait": (("name", NAME, REQUIRED),),
     "mode": (("name", NAME, REQUIRED),),
-    "estimator": (("name", NAME, REQUIRED),),
+    "estimator": (("name", NAME, REQUIRED),) + ESTIMATOR_TARGET,
+    # hot swap (scarabd.estimator_slots): a model file into the active or shadow slot
+    "estimator_load": (("file", NAME, REQUIRED), ("kind", NAME, "auto")) + ESTIMATOR_TARGET,
+    "estimator_promote": (),
+    "estimator_drop_shadow": (),
+    "estimator_rearm": (("legs", NAME, "all"),),  # legs in fallback retry their model
     "reset": (),  # error -> inactive
     "inject": (("fault", NAME, REQUIRED), ("target", NAME, "all"), ("value", NUMBER, 0.0)),  # tests and drills
     "shutdown": (),
@@ -225,6 +234,11 @@ def _check_values(cmd: str, args: dict, rules: Rules, seq: int) -> None:
             rules.check_estimator(args["name"])
         except ValueError as exc:
             raise CommandError(Code.BAD_ARGS, str(exc), seq) from None
+    if cmd in ("estimator", "estimator_load"):
+        if args["slot"] not in ESTIMATOR_SLOTS:
+            raise CommandError(Code.BAD_ARGS, f"{cmd}.slot: expected active or shadow, got {_describe(args['slot'])}", seq)
+        if not 10.0 <= args["budget_us"] <= 2000.0:
+            raise CommandError(Code.OUT_OF_RANGE, f"{cmd}.budget_us={args['budget_us']:g} is outside 10-2000 us", seq)
 
 
 # --- replies ---------------------------------------------------------------------------------------

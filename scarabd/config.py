@@ -9,12 +9,20 @@ endpoints. Unknown sections and keys are errors (a typo must not silently become
                  terrain = "flat" | "steps" | "rough"; seed = 0   (emulator world only)
     [endpoints]  command = "ipc://..."; telemetry = "ipc://..."; allow_remote = false
     [safety]     deadman_timeout_s = 0.5; max_consecutive_overruns = 25; shutdown_timeout_s = 20
+                 on_servo_lost = "stop" | "five_legs"; temperature_reduce_c = 60; temperature_stop_c = 66
+                 reduced_torque = 0.6; load_limit = 0.9; load_s = 2; lifted_s = 0.2; stale_s = 0.5
+                 (the safety watches, scarabd.safety)
     [gait]       gait = "tripod"; mode = "adaptive"; swing = "triangle"
     [estimator]  name = "recommended"
     [realtime]   fifo = "auto" | true | false; priority = 45; cpu = -1 (no pinning)
                  mlock = false; timer_slack_ns = 1000; switch_interval_s = 0.0005
-    [telemetry]  decimation = 10; hwm = 20
+    [telemetry]  decimation = 10; hwm = 1000
     [log]        level = "info"; format = "auto" | "json" | "console"
+    [systemd]    heartbeat_timeout_s = 0.25; stale_bus_s = 1.0; overrun_storm_fraction = 0.5
+                 (the watchdog health rule, scarabd.watchdog; used only under WatchdogSec=)
+    [security]   server_secret_key = "keys/server.key_secret"; authorized_clients = "keys/clients"
+                 (both or neither: CURVE on the command and telemetry sockets, scarabd.security;
+                 a non-loopback endpoint is refused without them)
 """
 from __future__ import annotations
 
@@ -27,7 +35,8 @@ from typing import Callable
 from gait.controller import GaitMode
 from gait.patterns import GAIT_NAMES
 from gait.trajectory import SwingShape
-from scarabd.endpoints import EndpointError, check_endpoint, default_command_endpoint, default_telemetry_endpoint
+from scarabd.endpoints import (EndpointError, check_endpoint, default_command_endpoint, default_telemetry_endpoint,
+                               is_local)
 
 HAL_KINDS = ("emulator", "mock", "dynamixel")
 LOG_LEVELS = ("debug", "info", "warning", "error")
@@ -77,6 +86,15 @@ class DaemonConfig:
     deadman_timeout: float = 0.5
     max_consecutive_overruns: int = 25
     shutdown_timeout: float = 20.0
+    # scarabd.safety.SafetyConfig, field by field (safety_<name>); see safety_config()
+    safety_on_servo_lost: str = "stop"
+    safety_temperature_reduce_c: float = 60.0
+    safety_temperature_stop_c: float = 66.0
+    safety_reduced_torque: float = 0.6
+    safety_load_limit: float = 0.9
+    safety_load_s: float = 2.0
+    safety_lifted_s: float = 0.2
+    safety_stale_s: float = 0.5
     gait: str = "tripod"
     mode: str = "adaptive"
     swing: str = "triangle"
@@ -88,13 +106,35 @@ class DaemonConfig:
     timer_slack_ns: int = 1000
     switch_interval: float = 0.0005  # s; bounds how long the asyncio thread can hold the GIL
     telemetry_decimation: int = 10
-    telemetry_hwm: int = 20
+    telemetry_hwm: int = 1000  # per subscriber, ~10 s of ticks: a recorder that stalls briefly loses none
     log_level: str = "info"
     log_format: str = "auto"
     fault_injection: bool = False  # accept `inject` commands (tests, soak, drills)
+    watchdog_heartbeat_timeout: float = 0.25  # s without a finished tick = unhealthy
+    watchdog_stale_bus: float = 1.0  # s without any servo read = unhealthy
+    watchdog_overrun_storm: float = 0.5  # fraction of deadlines skipped between checks
+    curve_secret_key: str | None = None  # the server's secret certificate (scarabctl keygen)
+    curve_authorized_clients: str | None = None  # directory of allowed clients' *.key files
+
+    @property
+    def curve(self) -> bool:
+        return self.curve_secret_key is not None
+
+    def safety_config(self):
+        from scarabd.safety import SafetyConfig
+
+        return SafetyConfig(
+            on_servo_lost=self.safety_on_servo_lost, temperature_reduce_c=self.safety_temperature_reduce_c,
+            temperature_stop_c=self.safety_temperature_stop_c, reduced_torque=self.safety_reduced_torque,
+            load_limit=self.safety_load_limit, load_s=self.safety_load_s, lifted_s=self.safety_lifted_s,
+            stale_s=self.safety_stale_s)
 
     def check(self) -> "DaemonConfig":
         """Cross-field checks that apply after command-line overrides too."""
+        try:
+            self.safety_config().check()
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         try:
             check_endpoint(self.command_endpoint, allow_remote=self.allow_remote, what="command endpoint")
             check_endpoint(self.telemetry_endpoint, allow_remote=self.allow_remote, what="telemetry endpoint")
@@ -104,6 +144,18 @@ class DaemonConfig:
             raise ConfigError(f"command and telemetry endpoints are both {self.command_endpoint!r}")
         if self.hal not in HAL_KINDS:
             raise ConfigError(f"hal {self.hal!r}: expected one of {', '.join(HAL_KINDS)}")
+        if (self.curve_secret_key is None) != (self.curve_authorized_clients is None):
+            raise ConfigError("security: server_secret_key and authorized_clients go together "
+                              "(CURVE needs the server's key and the list of clients it accepts)")
+        if not self.curve:
+            for address in (self.command_endpoint, self.telemetry_endpoint):
+                if not is_local(address):
+                    # Remote teleop goes through CURVE (issue 8): a robot that walks on command is
+                    # never reachable in clear text, --allow-remote or not.
+                    raise ConfigError(
+                        f"endpoint {address!r} is reachable from the network but CURVE is off; set "
+                        "[security] server_secret_key and authorized_clients (scarabctl keygen), or "
+                        "bind loopback and use an SSH tunnel")
         return self
 
 
@@ -191,6 +243,14 @@ _KEYS: dict[str, dict[str, tuple[str, Callable, Callable]]] = {
         "deadman_timeout_s": ("deadman_timeout", _number(0.05, 10.0), float),
         "max_consecutive_overruns": ("max_consecutive_overruns", _integer(1, 10_000), int),
         "shutdown_timeout_s": ("shutdown_timeout", _number(1.0, 300.0), float),
+        "on_servo_lost": ("safety_on_servo_lost", _choice(("stop", "five_legs")), str),
+        "temperature_reduce_c": ("safety_temperature_reduce_c", _number(30.0, 69.0), float),
+        "temperature_stop_c": ("safety_temperature_stop_c", _number(30.0, 69.0), float),
+        "reduced_torque": ("safety_reduced_torque", _number(0.1, 0.95), float),
+        "load_limit": ("safety_load_limit", _number(0.1, 1.0), float),
+        "load_s": ("safety_load_s", _number(0.1, 60.0), float),
+        "lifted_s": ("safety_lifted_s", _number(0.05, 5.0), float),
+        "stale_s": ("safety_stale_s", _number(0.05, 10.0), float),
     },
     "gait": {
         "gait": ("gait", _choice(GAIT_NAMES), str),
@@ -211,6 +271,15 @@ _KEYS: dict[str, dict[str, tuple[str, Callable, Callable]]] = {
         "hwm": ("telemetry_hwm", _integer(1, 100_000), int),
     },
     "testing": {"fault_injection": ("fault_injection", _boolean, bool)},
+    "systemd": {
+        "heartbeat_timeout_s": ("watchdog_heartbeat_timeout", _number(0.02, 60.0), float),
+        "stale_bus_s": ("watchdog_stale_bus", _number(0.05, 600.0), float),
+        "overrun_storm_fraction": ("watchdog_overrun_storm", _number(0.0, 1.0), float),
+    },
+    "security": {
+        "server_secret_key": ("curve_secret_key", _string, str),
+        "authorized_clients": ("curve_authorized_clients", _string, str),
+    },
     "log": {
         "level": ("log_level", _choice(LOG_LEVELS), str),
         "format": ("log_format", _choice(LOG_FORMATS), str),
@@ -235,10 +304,11 @@ def parse_config(data: dict, where: str = "config") -> DaemonConfig:
                 raise ConfigError(f"{where}: {section}.{key}: {problem}, got {value!r}")
             values[name] = convert(value)
     cfg = DaemonConfig(**values)
-    if cfg.robot_description is not None:
-        # Relative to the config file, so a config and its robot travel together.
-        base = Path(where).parent if where != "config" else Path(".")
-        cfg = replace(cfg, robot_description=str(base / cfg.robot_description))
+    # Paths are relative to the config file, so a config and its robot and keys travel together.
+    base = Path(where).parent if where != "config" else Path(".")
+    for name in ("robot_description", "curve_secret_key", "curve_authorized_clients"):
+        if getattr(cfg, name) is not None:
+            cfg = replace(cfg, **{name: str(base / getattr(cfg, name))})
     return cfg  # cross-field check() runs after the command-line overrides
 
 

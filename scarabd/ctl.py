@@ -39,8 +39,9 @@ class CommandFailed(Exception):
 
 
 class Client:
-    def __init__(self, endpoint: str, timeout: float = 0.5, retries: int = 3, ctx=None):
+    def __init__(self, endpoint: str, timeout: float = 0.5, retries: int = 3, ctx=None, curve=None):
         self.endpoint = endpoint
+        self.curve = curve  # None, or (client KeyPair, server public key): scarabd.security
         self.timeout_ms = max(1, int(timeout * 1000))
         self.retries = max(1, retries)
         self.client_id = f"scarabctl-{os.getpid()}-{uuid.uuid4().hex[:6]}"
@@ -55,6 +56,13 @@ class Client:
                 raise DaemonUnavailable(f"scarabd is not running (no socket at {path})")
             self.sock = self.ctx.socket(zmq.DEALER)
             self.sock.linger = 0
+            # A DEALER with no live peer blocks in send (after a refused CURVE handshake it has
+            # none): bound the wait like a missing reply.
+            self.sock.sndtimeo = self.timeout_ms
+            if self.curve is not None:
+                from scarabd.security import make_curve_client
+
+                make_curve_client(self.sock, *self.curve)
             self.sock.connect(self.endpoint)
         return self.sock
 
@@ -69,7 +77,10 @@ class Client:
         payload = proto.request(self.client_id, self.seq, cmd, **args)
         sock = self._socket()
         for _ in range(self.retries):
-            sock.send_multipart([b"", payload])
+            try:
+                sock.send_multipart([b"", payload])
+            except zmq.Again:  # waited timeout_ms for a peer to take it: this try is lost
+                continue
             deadline = time.monotonic() + self.timeout_ms / 1000
             while (left := deadline - time.monotonic()) > 0:
                 if not sock.poll(int(left * 1000) + 1):
@@ -81,8 +92,9 @@ class Client:
                     return reply.get("result") or {}
                 err = reply.get("error") or {}
                 raise CommandFailed(str(err.get("code")), str(err.get("message")))
+        hint = "is it running?" if self.curve is None else "is it running, and is this client's key authorized?"
         raise DaemonUnavailable(
-            f"no reply from scarabd at {self.endpoint} ({self.retries} tries, {self.timeout_ms} ms each); is it running?"
+            f"no reply from scarabd at {self.endpoint} ({self.retries} tries, {self.timeout_ms} ms each); {hint}"
         )
 
     @staticmethod
@@ -236,6 +248,43 @@ def cmd_named(client: Client, args) -> int:
     return 0
 
 
+ESTIMATOR_ACTIONS = ("load", "promote", "drop-shadow", "rearm")
+
+
+def _absolute_spec(spec: str) -> str:
+    """KIND:FILE[,FILE] with the files made absolute: the daemon does not share our directory."""
+    kind, sep, rest = spec.partition(":")
+    if not sep:
+        return spec
+    return kind + ":" + ",".join(os.path.abspath(p.strip()) if p.strip() else p for p in rest.split(","))
+
+
+def cmd_estimator(client: Client, args) -> int:
+    """estimator NAME | load FILE [--kind] [--leg ...] [--shadow] | promote | drop-shadow | rearm."""
+    legs = ",".join(args.leg) if args.leg else "all"
+    slot = "shadow" if args.shadow else "active"
+    if args.name == "promote":
+        r = client.call("estimator_promote")
+        print(f"estimator promote: ok  {r.get('promoted')} on {','.join(r.get('legs') or [])}  active {r.get('active')}")
+        return 0
+    if args.name == "drop-shadow":
+        r = client.call("estimator_drop_shadow")
+        print(f"estimator drop-shadow: ok  dropped {r.get('dropped')}  active {r.get('active')}")
+        return 0
+    if args.name == "rearm":
+        r = client.call("estimator_rearm", legs=legs)
+        print(f"estimator rearm: ok  re-armed {','.join(r.get('rearmed') or []) or 'none (no leg in fallback)'}")
+        return 0
+    target = {"legs": legs, "slot": slot, "budget_us": args.budget_us}
+    if args.name == "load":
+        r = client.call("estimator_load", file=os.path.abspath(args.file), kind=args.kind, **target)
+    else:
+        r = client.call("estimator", name=_absolute_spec(args.name), **target)
+    print(f"estimator {args.name}: ok  {slot} {r.get('estimator')} on {','.join(r.get('legs') or [])}  "
+          f"active {r.get('active')}  shadow {r.get('shadow')}")
+    return 0
+
+
 def cmd_inject(client: Client, args) -> int:
     result = client.call("inject", fault=args.fault, target=args.target, value=args.value)
     extra = {k: v for k, v in result.items() if k not in ("fault", "lifecycle", "robot")}
@@ -342,6 +391,10 @@ def cmd_telemetry(args) -> int:
     sub = ctx.socket(zmq.SUB)
     sub.linger = 0
     sub.rcvhwm = 1000
+    if args.curve is not None:
+        from scarabd.security import make_curve_client
+
+        make_curve_client(sub, *args.curve)
     sub.connect(args.telemetry)
     for topic in args.topic or [TOPIC_STATE]:
         sub.subscribe(topic.encode())
@@ -367,6 +420,27 @@ def cmd_telemetry(args) -> int:
     return 0
 
 
+def cmd_record(args) -> int:
+    """Run the recorder (scarabd.recorder) as its own process and wait for it in the foreground:
+    recording never shares this process's GIL or sockets, so teleop and recording do not
+    disturb each other. Ctrl-C reaches both (one process group); SIGTERM is passed on."""
+    import subprocess
+
+    cmd = [sys.executable, "-m", "scarabd.recorder", "--telemetry", args.telemetry, "--mcap", args.mcap]
+    if args.topics:
+        cmd += ["--topics", ",".join(args.topics)]
+    if args.duration is not None:
+        cmd += ["--duration", repr(args.duration)]
+    if args.force:
+        cmd.append("--force")
+    proc = subprocess.Popen(cmd)
+    while True:
+        try:
+            return proc.wait()  # the recorder's status: 0 recorded, 1 no telemetry, 2 usage
+        except KeyboardInterrupt:  # ours; the recorder finishes its file on SIGINT
+            proc.send_signal(signal.SIGINT)
+
+
 def parse_args(argv):
     p = argparse.ArgumentParser(prog="scarabctl", description="Command and watch scarabd")
     p.add_argument("--command-endpoint", "-c", default=None, metavar="ADDR",
@@ -375,6 +449,10 @@ def parse_args(argv):
                    help=f"daemon PUB address (default {default_telemetry_endpoint()})")
     p.add_argument("--timeout", type=float, default=0.5, metavar="S", help="reply timeout per try (default 0.5)")
     p.add_argument("--retries", type=int, default=3, metavar="N", help="tries before giving up (default 3)")
+    p.add_argument("--server-key", metavar="FILE", default=None,
+                   help="the daemon's public certificate (server.key): talk CURVE (env SCARABD_SERVER_KEY)")
+    p.add_argument("--client-key", metavar="FILE", default=None,
+                   help="this client's secret certificate (NAME.key_secret, mode 0600) (env SCARABD_CLIENT_KEY)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     s = sub.add_parser("status", help="lifecycle, robot state, pose, loop statistics")
     s.add_argument("--json", action="store_true", help="print the status as JSON")
@@ -393,13 +471,30 @@ def parse_args(argv):
     t.add_argument("--count", type=int, default=None, metavar="N", help="stop after N messages")
     t.add_argument("--json", action="store_true", help="one JSON object per line")
     t.add_argument("--wait", type=float, default=5.0, metavar="S", help="give up after S s without a message")
-    for name, meta in (("gait", "tripod|wave|pentapod"), ("mode", "adaptive|regular"), ("estimator", "KIND[:MODEL]")):
+    rec = sub.add_parser("record", help="record telemetry to an MCAP file (a separate recorder process)")
+    rec.add_argument("--mcap", required=True, metavar="FILE", help="output file (Foxglove, PlotJuggler, scarab log export)")
+    rec.add_argument("--topics", nargs="+", choices=TOPICS, default=None, metavar="TOPIC",
+                     help=f"of {', '.join(TOPICS)} (default tick status event)")
+    rec.add_argument("--duration", type=float, default=None, metavar="S", help="seconds (default: until Ctrl-C)")
+    rec.add_argument("--force", action="store_true", help="overwrite an existing FILE")
+    for name, meta in (("gait", "tripod|wave|pentapod"), ("mode", "adaptive|regular")):
         g = sub.add_parser(name, help=f"select the {name} ({meta})")
         g.add_argument("name", metavar="NAME")
+    e = sub.add_parser("estimator", help="select (KIND[:MODEL]) or load FILE, in shadow, promote, drop-shadow, rearm")
+    e.add_argument("name", metavar="NAME", help="KIND[:MODEL], or load, promote, drop-shadow, rearm")
+    e.add_argument("file", nargs="?", metavar="FILE", help="with load: the model file")
+    e.add_argument("--kind", default="auto", help="with load: the model's kind (default: read from the file)")
+    e.add_argument("--leg", action="append", metavar="LEG", help="only this leg (repeatable; default all)")
+    e.add_argument("--shadow", action="store_true", help="run it beside the active one, in telemetry only, until promote")
+    e.add_argument("--budget-us", type=float, default=300.0, metavar="US",
+                   help="CPU per leg update before the guard falls back to threshold (default 300)")
     f = sub.add_parser("inject", help="inject a fault (daemon started with --fault-injection only)")
     f.add_argument("fault", metavar="FAULT", help="e.g. stall_loop; `status` lists what the daemon knows")
     f.add_argument("--target", default="all", help="what the fault applies to (a leg, LF.femur, ...)")
     f.add_argument("--value", type=float, default=0.0, help="the fault's magnitude (seconds, degrees C, ...)")
+    k = sub.add_parser("keygen", help="write a CURVE key pair NAME.key (public) and NAME.key_secret (0600)")
+    k.add_argument("directory", metavar="DIR", help="where to write the two files (must exist)")
+    k.add_argument("--name", default="client", help="file name stem (default client; the daemon's: server)")
     args = p.parse_args(argv)
     args.command_endpoint = args.command_endpoint or os.environ.get("SCARABD_COMMAND") or default_command_endpoint()
     args.telemetry = args.telemetry_endpoint or os.environ.get("SCARABD_TELEMETRY") or default_telemetry_endpoint()
@@ -407,6 +502,15 @@ def parse_args(argv):
         p.error("--duration must be in (0, 3600] s")
     if args.command == "telemetry" and args.count is not None and args.count < 1:
         p.error("--count must be >= 1")
+    if args.command == "estimator":
+        if (args.name == "load") != (args.file is not None):
+            p.error("estimator: a FILE goes with load and only with load (estimator load FILE)")
+        if args.name in ESTIMATOR_ACTIONS[1:] and (args.shadow or args.kind != "auto" or (args.leg and args.name != "rearm")):
+            p.error(f"estimator {args.name}: takes no --shadow, --kind" + ("" if args.name == "rearm" else " or --leg"))
+        if args.name not in ("load",) and args.kind != "auto":
+            p.error("estimator: --kind goes with load")
+    if args.command == "record" and args.duration is not None and not 0 < args.duration <= 7 * 86400:
+        p.error("--duration must be in (0, 604800] s")
     return args
 
 
@@ -414,17 +518,53 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def cmd_keygen(args) -> int:
+    from scarabd.security import generate_keypair
+
+    public, secret = generate_keypair(args.directory, args.name)
+    print(f"wrote {public} (public: give it to the other side) and {secret} (secret, mode 0600: keep it)")
+    return 0
+
+
+def curve_from_args(args):
+    """(client KeyPair, server public key) when CURVE was asked for, else None; KeyFileError."""
+    from scarabd.security import KeyFileError, load_public_key, load_secret_key
+
+    server = args.server_key or os.environ.get("SCARABD_SERVER_KEY")
+    client = args.client_key or os.environ.get("SCARABD_CLIENT_KEY")
+    if server is None and client is None:
+        return None
+    if server is None or client is None:
+        raise KeyFileError("CURVE needs both --server-key (the daemon's .key) and --client-key (your .key_secret)")
+    return load_secret_key(client), load_public_key(server)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from scarabd.security import KeyFileError
+
+    if args.command == "keygen":
+        try:
+            return cmd_keygen(args)
+        except KeyFileError as exc:
+            print(f"scarabctl: {exc}", file=sys.stderr)
+            return 2
+    try:
+        args.curve = curve_from_args(args)
+    except KeyFileError as exc:
+        print(f"scarabctl: {exc}", file=sys.stderr)
+        return 2
     # SIGTERM ends a walk like Ctrl-C does: through the `finally` that sends stop.
     signal.signal(signal.SIGTERM, _interrupt)
-    client = Client(args.command_endpoint, args.timeout, args.retries)
+    client = Client(args.command_endpoint, args.timeout, args.retries, curve=args.curve)
     handlers = {"status": cmd_status, "walk": cmd_walk, "teleop": cmd_teleop,
-                "gait": cmd_named, "mode": cmd_named, "estimator": cmd_named,
+                "gait": cmd_named, "mode": cmd_named, "estimator": cmd_estimator,
                 "inject": cmd_inject}
     try:
         if args.command == "telemetry":
             return cmd_telemetry(args)
+        if args.command == "record":
+            return cmd_record(args)
         return handlers.get(args.command, cmd_simple)(client, args)
     except DaemonUnavailable as exc:
         print(f"scarabctl: {exc}", file=sys.stderr)

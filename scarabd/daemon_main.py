@@ -5,7 +5,8 @@ Threads:
              code touching the HAL and the controller.
     main     asyncio: the ZeroMQ ROUTER (commands) and PUB (telemetry), logging, signals.
 Hand-offs: commands -> SimpleQueue inbox (applied at the next tick, answered through a
-future); ticks -> single-slot Mailbox (latest wins); events -> bounded EventQueue.
+future); ticks -> Mailbox (latest + a bounded backlog, so each tick is published); events ->
+bounded EventQueue.
 
 SIGTERM / SIGINT / the `shutdown` command: stop walking, sit down, torque off, exit 0.
 """
@@ -16,7 +17,6 @@ import asyncio
 import gc
 import os
 import signal
-import socket
 import sys
 import time
 from dataclasses import replace
@@ -37,15 +37,21 @@ from scarabd.config import (ConfigError, DaemonConfig, build_estimator, estimato
 from scarabd.endpoints import ipc_path, prepare_ipc
 from scarabd.fault_injection import FaultContext, apply_fault, fault_names
 from scarabd.lifecycle import Lifecycle, Supervisor
+from estimator.guarded import GuardedEstimator, GuardPolicy
+from scarabd.estimator_slots import EstimatorSlots, file_spec, parse_legs
 from scarabd.logging_setup import configure_logging, get_logger
 from scarabd.loop import ControlLoop
 from scarabd.realtime_hal import HalError, open_hal
+from scarabd import security
+from scarabd import watchdog as wd
+from scarabd.sdnotify import Notifier, watchdog_interval_s
 
 VERSION = "0.1.0"
 MAX_INFLIGHT = 64  # commands waiting for the control loop; more get "busy"
 COMMAND_TIMEOUT_S = 1.0  # the loop answers within a tick; this only guards a stuck loop
 MAX_FRAME_BYTES = 65536  # zmq drops the peer beyond this; up to it, oversized = error reply
 STATUS_TICKS = 100  # the status topic: once a second
+ESTIMATOR_COMMANDS = ("estimator", "estimator_load", "estimator_rearm")  # prepared off the loop
 
 
 def velocity_limits(ctl: Controller) -> Limits:
@@ -62,33 +68,25 @@ def velocity_limits(ctl: Controller) -> Limits:
     return Limits(*best)
 
 
-def sd_notify(state: str) -> None:
-    """systemd readiness/stopping notification; a no-op outside systemd (reference 2.2)."""
-    addr = os.environ.get("NOTIFY_SOCKET")
-    if not addr:
-        return
-    if addr[0] == "@":
-        addr = "\0" + addr[1:]
-    try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
-            s.connect(addr)
-            s.sendall(state.encode())
-    except OSError:
-        pass
-
-
-def another_daemon_answers(address: str, timeout_ms: int = 300) -> bool:
-    """Binding an ipc path that exists would steal it from a running daemon: ask it first."""
+def another_daemon_answers(address: str, timeout_ms: int = 300, curve: security.CurveServer | None = None) -> bool:
+    """Binding an ipc path that exists would steal it from a running daemon: ask it first.
+    Under CURVE the probe uses the server's own key pair, which its authenticator accepts."""
     path = ipc_path(address)
     if path is None or not path.exists():
         return False
     ctx = zmq.Context.instance()
     s = ctx.socket(zmq.DEALER)
     s.linger = 0
+    s.sndtimeo = timeout_ms
     try:
+        if curve is not None:
+            security.make_curve_client(s, curve.keys, curve.keys.public)
+            timeout_ms = max(timeout_ms, 1000)  # the handshake and the ZAP round trip come first
         s.connect(address)
         s.send_multipart([b"", proto.request("scarabd-probe", 0, "status")])
         return bool(s.poll(timeout_ms))
+    except zmq.Again:
+        return False
     finally:
         s.close()
 
@@ -107,6 +105,12 @@ class Daemon:
         self._overrun_log_ns = 0
         self._stop = asyncio.Event()
         self._wake = asyncio.Event()
+        self.notifier = Notifier()  # systemd notify (a no-op outside systemd)
+        self.curve: security.CurveServer | None = None
+        self.authenticator = None
+        self._rejected_keys: set[bytes] = set()
+        self.watchdog: wd.WatchdogState | None = None  # set when systemd asked for pings
+        self.watchdog_interval_s: float | None = None
 
     # --- start-up ---------------------------------------------------------------------------
     def _build(self) -> None:
@@ -114,8 +118,11 @@ class Daemon:
         robot = self.robot = load_robot(cfg.robot_description)
 
         def make_controller() -> Controller:
-            ctl = Controller(robot, build_estimator(cfg.estimator, robot), gait=cfg.gait, mode=cfg.mode,
-                             swing=cfg.swing)
+            # Hot swap and the guarded fallback (scarabd.estimator_slots); events resolved late,
+            # as self.events is made after the probe controller.
+            slots = EstimatorSlots(build_estimator(cfg.estimator, robot),
+                                   emit=lambda name, **fields: self.events.post(name, **fields))
+            ctl = Controller(robot, slots, gait=cfg.gait, mode=cfg.mode, swing=cfg.swing)
             ctl.max_speed()  # plans and caches the nominal swing now, not in the first walk tick
             return ctl
 
@@ -134,6 +141,7 @@ class Daemon:
         self.events = tel.EventQueue()
         self.sup = Supervisor(make_controller, self.hal.torque, self.events.post,
                               int(cfg.deadman_timeout * 1e9))
+        self.sup.configure_safety(cfg.safety_config())  # scarabd.safety: the [safety] watches
         self.sup.configure()
         if cfg.fault_injection:
             self.sup.inject = lambda args: apply_fault(FaultContext(self.hal, self.sup, self.loop), args)
@@ -157,6 +165,11 @@ class Daemon:
         self.pub = self.zctx.socket(zmq.PUB)
         self.pub.linger = 0
         self.pub.sndhwm = cfg.telemetry_hwm
+        if self.curve is not None:
+            self.authenticator, self.allow_list = security.start_authenticator(
+                self.zctx, self.curve, on_reject=self._curve_rejected)
+            for sock in (self.router, self.pub):
+                security.make_curve_server(sock, self.curve)
         for sock, address in ((self.router, cfg.command_endpoint), (self.pub, cfg.telemetry_endpoint)):
             try:
                 sock.bind(address)
@@ -167,14 +180,18 @@ class Daemon:
         cfg = self.cfg
         aloop = asyncio.get_running_loop()
         try:
-            if another_daemon_answers(cfg.command_endpoint):  # before the (slow) world is built
+            if cfg.curve:  # keys first: a bad key is a config error, before anything opens
+                self.curve = security.load_curve_server(cfg.curve_secret_key, cfg.curve_authorized_clients)
+            if another_daemon_answers(cfg.command_endpoint, curve=self.curve):  # before the (slow) world is built
                 raise HalError(f"another scarabd is already running at {cfg.command_endpoint}")
             self._build()
             self._bind()
         except HalError as exc:  # the HAL or the endpoints are not usable
             self.log.error("startup_failed", error=str(exc))
+            self.notifier.status(f"startup failed: {exc}")
             if hasattr(self, "hal"):
                 self.hal.close()
+            self._stop_authenticator()
             return 1
         except ValueError as exc:  # the robot description or estimator named by the config
             print(f"scarabd: {exc}", file=sys.stderr)
@@ -195,6 +212,9 @@ class Daemon:
             await asyncio.sleep(0.005)
         tasks = [aloop.create_task(c) for c in (self._serve_commands(), self._publish_ticks(),
                                                 self._watch_loop())]
+        watchdog_s = watchdog_interval_s()
+        if watchdog_s is not None:
+            tasks.append(aloop.create_task(self._feed_watchdog(watchdog_s)))
         self._log_events()
         rt = self.loop.rt
         if cfg.fifo is True and not rt.fifo:
@@ -205,7 +225,9 @@ class Daemon:
                       telemetry=cfg.telemetry_endpoint, fifo=rt.fifo, pid=os.getpid())
         if cfg.fault_injection:
             self.log.warning("fault_injection_enabled", faults=list(self.rules.faults))
-        sd_notify("READY=1\nSTATUS=inactive")
+        if self.curve is not None:
+            self.log.info("curve_enabled", authorized_clients=len(self.curve.clients))
+        self.notifier.ready(self._status_line())
         await self._stop.wait()
         await self._shutdown()
         for t in tasks:
@@ -215,6 +237,7 @@ class Daemon:
         # A short linger lets the last replies and the exit event reach local peers.
         self.router.close(linger=200)
         self.pub.close(linger=200)
+        self._stop_authenticator()
         self.zctx.term()
         self.log.info("exit", code=self.exit_code)
         return self.exit_code
@@ -228,7 +251,7 @@ class Daemon:
 
     async def _shutdown(self) -> None:
         """Sit down, torque off. Telemetry and commands keep running until the robot is seated."""
-        sd_notify("STOPPING=1")
+        self.notifier.stopping("stopping: sitting down, then torque off")
         self.log.info("stopping", lifecycle=self.sup.state.value)
         if self.loop.alive:
             self.loop.submit("shutdown", {}, time.monotonic_ns())
@@ -301,10 +324,11 @@ class Daemon:
             self._stop.set()
             return proto.ok_reply(req.seq, {"lifecycle": self.sup.state.value, "stopping": True})
         args = dict(req.args)
-        if req.cmd == "estimator":
+        if req.cmd in ESTIMATOR_COMMANDS:
             try:  # built here, off the control thread: it may read a model file
-                args["estimator"] = build_estimator(args["name"], self.robot)
+                args.update(self._prepare_estimator(req.cmd, args))
             except (ValueError, OSError) as exc:
+                self.log.warning("estimator_refused", cmd=req.cmd, error=str(exc))
                 return proto.error_reply(req.seq, Code.BAD_ARGS, str(exc))
         fut = self.loop.submit(req.cmd, args, rx_ns)
         try:
@@ -318,6 +342,17 @@ class Daemon:
         # Walk refreshes arrive at 10 Hz: not a log line each.
         (self.log.debug if req.cmd == "walk" else self.log.info)("command", cmd=req.cmd, client=req.client, seq=req.seq)
         return proto.ok_reply(req.seq, result)
+
+    def _prepare_estimator(self, cmd: str, args: dict) -> dict:
+        """Everything slow about an estimator command, off the control thread: read and validate
+        the model, build the estimator and its guard policy, parse the legs."""
+        out = {"leg_indices": parse_legs(args.get("legs", "all"))}
+        if cmd in ("estimator", "estimator_load"):
+            spec = args["name"] if cmd == "estimator" else file_spec(args["file"], args["kind"])
+            policy = GuardPolicy.from_budget_us(args["budget_us"])
+            out.update(name=spec, policy=policy,
+                       estimator=GuardedEstimator(build_estimator(spec, self.robot), policy))
+        return out
 
     def _reply(self, envelope, reply: dict) -> None:
         self.counters["errors"] += 1
@@ -343,8 +378,11 @@ class Daemon:
         while True:
             await self._wake.wait()
             self._wake.clear()
-            frame = mailbox.take()
-            if frame is not None and frame.seq != seen:
+            # Every frame since the last wake-up, not just the latest: when this side falls a
+            # few ticks behind (a loaded machine), subscribers and recordings still see each tick.
+            for frame in mailbox.drain():
+                if frame.seq == seen:
+                    continue
                 seen = frame.seq
                 self.latest = frame
                 data = msgpack.packb(tel.tick_message(frame, self.t0_ns))
@@ -377,6 +415,46 @@ class Daemon:
                 self.exit_code = 1
                 self._stop.set()
 
+    async def _feed_watchdog(self, interval_s: float) -> None:
+        """WATCHDOG=1 at half of WatchdogSec, and only while the control loop is healthy
+        (scarabd.watchdog): a stalled loop stops the pings and systemd restarts the daemon."""
+        cfg = self.cfg
+        state = self.watchdog = wd.WatchdogState(wd.WatchdogPolicy(
+            cfg.watchdog_heartbeat_timeout, cfg.watchdog_overrun_storm, cfg.watchdog_stale_bus))
+        self.watchdog_interval_s = interval_s
+        period = wd.ping_period_s(interval_s)
+        self.log.info("watchdog", interval_s=interval_s, ping_every_s=period)
+        while True:
+            ping, changed = state.check(wd.loop_sample(self.loop, self.latest, time.monotonic_ns()))
+            if ping:
+                self.notifier.watchdog()
+            if changed and state.reason is not None:
+                self.log.error("watchdog_withheld", reason=state.reason, interval_s=interval_s)
+                self.notifier.status(f"UNHEALTHY, watchdog withheld: {state.reason}")
+            elif changed:
+                self.log.info("watchdog_resumed", withheld=state.pings_withheld)
+                self.notifier.status(self._status_line())
+            await asyncio.sleep(period)
+
+    def _status_line(self, lifecycle: str | None = None) -> str:
+        """One line for `systemctl status` (STATUS=)."""
+        rt = self.loop.rt
+        fifo = "fifo" if rt is not None and rt.fifo else "no fifo"
+        return f"{lifecycle or self.sup.state.value}; hal {self.hal.kind}; {fifo}; {self.cfg.command_endpoint}"
+
+    def _curve_rejected(self, key: bytes) -> None:
+        # From the ZAP thread; structlog/logging are thread-safe. A scanner could flood this:
+        # one line per rejected key (at most 100 keys) per daemon run is enough.
+        seen = self._rejected_keys
+        if key not in seen and len(seen) < 100:
+            seen.add(key)
+            self.log.warning("curve_client_rejected", client_key=key.decode(errors="replace"))
+
+    def _stop_authenticator(self) -> None:
+        if self.authenticator is not None:
+            self.authenticator.stop()
+            self.authenticator = None
+
     def status(self) -> dict:
         f, loop, sup, st = self.latest, self.loop, self.sup, self.loop.stats
         now = time.monotonic_ns()
@@ -399,6 +477,7 @@ class Daemon:
             "error": sup.error,
             "shutting_down": self._stop.is_set(),
             "robot": robot,
+            "estimator": tel.estimator_status(f.snapshot) if f is not None else None,
             "command": f.command if f is not None else None,
             "pose": tel.pose_dict(f.pose) if f is not None else None,
             "realtime": loop.rt.as_dict() if loop.rt else None,
@@ -410,6 +489,7 @@ class Daemon:
                 "last_second": st.summary(st.count - 100),
             },
             "counters": {**self.counters, "deadman_stops": sup.deadman_stops,
+                         "telemetry_overwritten": loop.mailbox.overwritten,
                          "events_dropped": self.events.dropped},
             "limits": self.rules.limits.as_dict(),
             "deadman_timeout_s": self.cfg.deadman_timeout,
@@ -418,6 +498,10 @@ class Daemon:
             "estimators": estimator_names(),
             "faults": list(self.rules.faults) if self.cfg.fault_injection else [],
             "endpoints": {"command": self.cfg.command_endpoint, "telemetry": self.cfg.telemetry_endpoint},
+            "curve": self.curve is not None,
+            "watchdog": None if self.watchdog is None else {
+                "interval_s": self.watchdog_interval_s, "healthy": self.watchdog.reason is None,
+                "reason": self.watchdog.reason, "pings_withheld": self.watchdog.pings_withheld},
         }
 
     # --- events from the control thread -> log lines and the event topic ----------------------------
@@ -435,12 +519,14 @@ class Daemon:
                 if t_ns - self._overrun_log_ns > 1_000_000_000:  # at most one line a second
                     self._overrun_log_ns = t_ns
                     self.log.warning("overrun", total=self.loop.stats.overruns, **fields)
-            elif name in ("deadman_stop", "overrun_stop"):
+            elif name in ("deadman_stop", "overrun_stop", "safety", "estimator_fallback", "estimator_shadow_dropped"):
                 self.log.warning(name, **fields)
             elif name == "lifecycle" and fields["new"] == Lifecycle.ERROR.value:
                 self.log.error("lifecycle", **fields)
             else:
                 self.log.info(name, **fields)
+            if name == "lifecycle" and not self._stop.is_set():
+                self.notifier.status(self._status_line(fields["new"]))
 
 
 # --- command line -------------------------------------------------------------------------------------
@@ -463,6 +549,9 @@ def parse_args(argv):
                    help="accept `inject` commands (tests, soak runs, drills; never on by default)")
     p.add_argument("--log-format", choices=("auto", "json", "console"))
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    p.add_argument("--check-config", action="store_true",
+                   help="validate the configuration, robot, estimator, keys and serial ports, then exit "
+                        "0 (usable) or 2 (not), opening nothing")
     return p.parse_args(argv)
 
 
@@ -496,6 +585,10 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         print(f"scarabd: {exc}", file=sys.stderr)
         return 2
+    if args.check_config:
+        from scarabd.check_config import check_config
+
+        return check_config(cfg)
     configure_logging(cfg.log_level, cfg.log_format)
     return asyncio.run(Daemon(cfg).run())
 

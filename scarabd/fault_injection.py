@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 # Modules whose import registers more faults (each uses the @fault decorator below).
-FAULT_MODULES: tuple[str, ...] = ()
+FAULT_MODULES: tuple[str, ...] = ("scarabd.faults_estimator", "scarabd.faults_safety")
 
 MAX_STALL_S = 5.0
 

@@ -19,7 +19,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from gait.controller import CommandRejected, Controller, RobotState
+from estimator.guarded import GuardPolicy
+from gait.controller import CommandRejected, Controller, LegState, RobotState
+from scarabd.safety import FEMUR, SafetyConfig, SafetyWatch, joint_name
+from scarabd.estimator_slots import EstimatorSlots, parse_legs
 
 
 class Lifecycle(str, Enum):
@@ -30,7 +33,9 @@ class Lifecycle(str, Enum):
     ERROR = "error"
 
 
-LOST_AFTER_TICKS = 3  # as the Dynamixel HAL marks a servo lost
+LOST_AFTER_TICKS = 5  # as the Dynamixel HAL marks a servo lost: at a 2 % bad-reply rate, 3e-9 per tick
+_ON_GROUND = (LegState.STANCE, LegState.HOLD)
+_LIFT_WATCHED = (RobotState.STANDING, RobotState.WALKING, RobotState.HOLDING)
 
 
 class Supervisor:
@@ -58,6 +63,20 @@ class Supervisor:
         self._bad_ticks = np.zeros(18, dtype=np.int32)
         # Set by the daemon when started with --fault-injection: args -> result (control thread).
         self.inject: Callable[[dict], dict] | None = None
+        # Safety watches (scarabd.safety); limit_torque(joint, fraction) -> applied, from the HAL.
+        self.safety_config = SafetyConfig()
+        self.safety = SafetyWatch(self.safety_config)
+        self.limit_torque: Callable[[int, float], bool] | None = None
+        self.watch_lifted = True  # off for a HAL whose legs carry no weight (ideal mirror servos)
+        self._failed_joints: frozenset[int] = frozenset()  # lost while active: stand waits for them
+        # What the temperature/load watch sees, filled by the HAL (health_into) or the loop's health poller.
+        self.health_temperature = np.full(18, np.nan)
+        self.health_load = np.full(18, np.nan)
+        self.health_shutdown = np.zeros(18, dtype=bool)
+
+    def configure_safety(self, config: SafetyConfig) -> None:
+        self.safety_config = config.check()
+        self.safety = SafetyWatch(config)
 
     # --- transitions -----------------------------------------------------------------------
     def _torque(self, enabled: bool) -> None:
@@ -95,6 +114,7 @@ class Supervisor:
             raise CommandRejected(f"reset only leaves the error state; the daemon is {self.state.value}")
         self._torque(False)
         self.ctl = self._make_controller()
+        self.safety = SafetyWatch(self.safety_config)
         self.error = None
         self._enter(Lifecycle.INACTIVE)
 
@@ -129,6 +149,14 @@ class Supervisor:
     def _cmd_stand(self, args, rx_ns):
         self._require(Lifecycle.INACTIVE, Lifecycle.ACTIVE)
         if self.state is Lifecycle.INACTIVE:
+            # Servos whose loss stopped the robot must answer again first (a servo silent while
+            # seated, e.g. a slow bus, does not block: the watch judges it once standing).
+            off = self.ctl.disabled_leg
+            lost = [j for j in sorted(self.lost_joints & self._failed_joints) if off is None or j // 3 != off]
+            if lost:
+                names = ", ".join(joint_name(j) for j in lost)
+                raise CommandRejected(f"servo {names} lost: not standing up until it answers again")
+            self.safety.rearm()  # a new stand: the stop-once decisions apply again
             self._torque(True)
             self._enter(Lifecycle.ACTIVE, reason="stand")
         self.ctl.stand()
@@ -161,9 +189,39 @@ class Supervisor:
         return {"pending": self.ctl.state is RobotState.WALKING}
 
     def _cmd_estimator(self, args, rx_ns):
-        # args["estimator"] is built off the control thread (it may load a model file).
-        self.ctl.set_estimator(args["estimator"])
-        return {"estimator": args["name"]}
+        # args["estimator"] is built off the control thread (it may load a model file), and
+        # args["leg_indices"] / args["policy"] parsed there too: this is a few assignments.
+        slots = self.ctl.estimator
+        legs = args.get("leg_indices") or parse_legs(args.get("legs", "all"))
+        slot = args.get("slot", "active")
+        if not isinstance(slots, EstimatorSlots):  # a controller without hot swap (tests, tools)
+            if slot != "active" or len(legs) != 6:
+                raise CommandRejected("this controller has no estimator slots: only a whole-robot switch")
+            self.ctl.set_estimator(args["estimator"])
+            return {"estimator": args["name"]}
+        result = slots.install(args["estimator"], legs, slot, args.get("policy") or GuardPolicy())
+        return {**result, "ctl_tick": self.ctl.tick}
+
+    _cmd_estimator_load = _cmd_estimator
+
+    def _slots(self) -> EstimatorSlots:
+        slots = self.ctl.estimator
+        if not isinstance(slots, EstimatorSlots):
+            raise CommandRejected("this controller has no estimator slots")
+        return slots
+
+    def _cmd_estimator_promote(self, args, rx_ns):
+        slots = self._slots()
+        if slots.shadow_name is None:
+            raise CommandRejected("there is no shadow estimator to promote; load one with --shadow first")
+        return {**slots.promote(), "ctl_tick": self.ctl.tick}
+
+    def _cmd_estimator_drop_shadow(self, args, rx_ns):
+        return {**self._slots().drop_shadow(), "ctl_tick": self.ctl.tick}
+
+    def _cmd_estimator_rearm(self, args, rx_ns):
+        legs = args.get("leg_indices") or parse_legs(args.get("legs", "all"))
+        return {**self._slots().rearm(legs), "ctl_tick": self.ctl.tick}
 
     def _cmd_inject(self, args, rx_ns):
         if self.inject is None:
@@ -200,7 +258,7 @@ class Supervisor:
         ctl = self.ctl
         if ctl.state is RobotState.WALKING:
             ctl.stop()
-        elif ctl.state in (RobotState.STANDING, RobotState.STANDING_UP):
+        elif ctl.state in (RobotState.STANDING, RobotState.STANDING_UP, RobotState.HOLDING):
             ctl.sit()
         elif ctl.state is RobotState.SITTING:
             self._torque(False)  # seated: safe to go limp
@@ -210,9 +268,10 @@ class Supervisor:
 
     def joints_lost(self, ok: np.ndarray) -> None:
         """Per tick, from the HAL's sample: a servo that stops answering (or answers again) is
-        announced the tick it counts as lost, and while active the robot stops safely (sits down,
-        torque off) - walking on five legs is a later layer. One failed read is not a loss (a
-        dropped or corrupt reply happens): LOST_AFTER_TICKS failed ticks in a row are."""
+        announced the tick it counts as lost, and while active the safety watch decides: walk on
+        five legs or stop safely (sit down, torque off), by [safety] on_servo_lost. One failed
+        read is not a loss (a dropped or corrupt reply happens): LOST_AFTER_TICKS failed ticks
+        in a row are."""
         bad = ~np.asarray(ok, dtype=bool)
         self._bad_ticks = np.where(bad, self._bad_ticks + 1, 0)
         lost = frozenset(int(i) for i in np.flatnonzero(self._bad_ticks >= LOST_AFTER_TICKS))
@@ -223,14 +282,75 @@ class Supervisor:
         if new:
             self._emit("servo_lost", joints=sorted(new), lost=sorted(lost))
             if self.state is Lifecycle.ACTIVE:
-                self.begin_stop("servo lost")
+                self._failed_joints |= new
+                self._act(self.safety.servos_failed(sorted(new), "servo lost"))
         if back:
             self._emit("servo_found", joints=sorted(back), lost=sorted(lost))
 
     def overruns_exceeded(self, count: int) -> None:
         if self.state is Lifecycle.ACTIVE:
+            self.safety.actions += 1
+            self._emit("safety", action="safe_stop", reason="overrun storm", consecutive=count)
             self._emit("overrun_stop", consecutive=count)
             self.begin_stop("overruns")
+
+    # --- safety watches (scarabd.safety) ----------------------------------------------------------
+    def watch(self, sample) -> None:
+        """Per tick, before the controller steps: stale data and the lifted robot. O(1)."""
+        if self.state is not Lifecycle.ACTIVE:
+            return
+        safety, ctl = self.safety, self.ctl
+        actions = safety.on_ages(sample.age, sample.ok)
+        if actions:
+            self._act(actions)
+            return
+        if self.watch_lifted and ctl.state in _LIFT_WATCHED:
+            bend, n = 0.0, 0
+            goals, measured, states = ctl.goals, sample.position, ctl.leg_states
+            for k in range(6):
+                if states[k] in _ON_GROUND:
+                    # measured - goal: the trunk's weight bends the femur tip up
+                    i = 3 * k + FEMUR
+                    bend += float(measured[i]) - float(goals[i])
+                    n += 1
+            # Only with every active leg down (standing, a body phase, holding): a swinging leg
+            # that brushes a bump before its contact check carries weight unseen.
+            if n == (6 if ctl.disabled_leg is None else 5):
+                actions = safety.on_stance(bend, n)
+                if actions:
+                    self._act(actions)
+        else:
+            safety.reset_stance()
+
+    def check_health(self, dt: float) -> None:
+        """The temperature/load watch on the health arrays as they are now: filled in place by
+        the HAL (health_into) or from its health() records (scarabd.safety.health_arrays)."""
+        if self.state is Lifecycle.ACTIVE:
+            self._act(self.safety.on_health(self.health_temperature, self.health_load, self.health_shutdown, dt))
+
+    def _act(self, actions) -> None:
+        for a in actions:
+            fields = dict(a.fields)
+            if a.kind in ("reduce_torque", "restore_torque"):
+                fraction = self.safety_config.reduced_torque if a.kind == "reduce_torque" else 1.0
+                fields["applied"] = bool(self.limit_torque(a.joint, fraction)) if self.limit_torque else False
+            self._emit("safety", action=a.kind, **fields)
+            if a.kind == "sit_down":
+                self.begin_stop(f"{fields['reason']}: {fields['joint']}")
+            elif a.kind == "safe_stop":
+                self.begin_stop(fields["reason"])
+            elif a.kind == "five_legs":
+                try:
+                    self.ctl.disable_leg(a.leg)
+                except CommandRejected as exc:
+                    self.begin_stop(str(exc))
+            elif a.kind == "lifted":
+                self.ctl.hold()
+            elif a.kind == "landed":
+                self.ctl.release()
+
+    def safety_state(self) -> dict:
+        return self.safety.snapshot()
 
     # --- introspection --------------------------------------------------------------------------
     def command_state(self, now_ns: int) -> dict:

@@ -25,6 +25,11 @@ from scarabd.lifecycle import Lifecycle, Supervisor
 from scarabd.telemetry import POSE_ODOMETRY, EventQueue, Mailbox, TickFrame, distribution
 
 STAT_FIELDS = ("period", "late", "read", "control", "write", "world", "post", "cpu")
+# Ticks between feeds of the temperature/load watch: 10 Hz from a HAL that fills arrays in place
+# (health_into, the emulator: microseconds). A HAL that only builds per-servo records (health(),
+# the Dynamixel HAL: ~1 ms on a loaded machine; its servos are health-read about once a second)
+# is polled once a second by its own thread, off the control thread, which then runs the watch.
+HEALTH_EVERY, HEALTH_RECORDS_S = 10, 1.0
 
 
 class LoopStats:
@@ -135,6 +140,14 @@ class ControlLoop:
         self._pose = getattr(hal, "pose", lambda: None)
         self._set_swinging = getattr(hal, "set_swinging", lambda legs: None)
         self._advance = getattr(hal, "advance", lambda: None)
+        self._health_into = getattr(hal, "health_into", None)
+        self._health = None if self._health_into is not None else getattr(hal, "health", None)
+        self._health_ready = threading.Event()  # the poller filled the supervisor's health arrays
+        self._health_thread = None
+        if self._health is not None:
+            self._health_thread = threading.Thread(target=self._poll_health, name="scarabd-health", daemon=True)
+        supervisor.limit_torque = getattr(hal, "limit_torque", None)
+        supervisor.watch_lifted = getattr(hal, "feels_load", True)
 
     # --- used from other threads --------------------------------------------------------------
     def submit(self, cmd: str, args: dict, rx_ns: int) -> Future:
@@ -146,6 +159,21 @@ class ControlLoop:
 
     def start(self) -> None:
         self._thread.start()
+        if self._health_thread is not None:
+            self._health_thread.start()
+
+    def _poll_health(self) -> None:
+        from scarabd.safety import health_arrays
+
+        sup = self.sup
+        while self._running:
+            time.sleep(HEALTH_RECORDS_S)
+            try:
+                # Values may be a tick apart from the loop's view: fine for temperatures.
+                health_arrays(self._health(), sup.health_temperature, sup.health_load, sup.health_shutdown)
+            except Exception:
+                continue  # the HAL is closing or failed: the loop reports that itself
+            self._health_ready.set()
 
     def stop(self, timeout: float = 2.0) -> None:
         self._running = False
@@ -205,6 +233,17 @@ class ControlLoop:
                 sup.joints_lost(sample.ok)
             except Exception as exc:  # the bus failed: stop writing, let the operator decide
                 sup.fail(f"hal read: {type(exc).__name__}: {exc}")
+            if sample is not None:
+                try:
+                    sup.watch(sample)
+                    if self._health_into is not None and self.tick % HEALTH_EVERY == 0:
+                        self._health_into(sup.health_temperature, sup.health_load, sup.health_shutdown)
+                        sup.check_health(HEALTH_EVERY * self.period_ns / 1e9)
+                    elif self._health_ready.is_set():
+                        self._health_ready.clear()
+                        sup.check_health(HEALTH_RECORDS_S)
+                except Exception as exc:
+                    sup.fail(f"safety watch: {type(exc).__name__}: {exc}")
         t1 = clock()
 
         self._drain_inbox()
@@ -275,4 +314,4 @@ class ControlLoop:
         ok = sample.ok.tolist() if sample is not None else None
         self.mailbox.put(TickFrame(self.tick, now, self.tick, sup.state.value, sup.torque_on,
                                    ctl.snapshot(), measured, hal_time, pose, sup.command_state(now),
-                                   loop, age, ok))
+                                   loop, age, ok, sup.safety_state()))

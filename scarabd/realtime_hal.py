@@ -25,6 +25,7 @@ class HalError(RuntimeError):
 
 class MirrorHAL:
     kind = "mock"
+    feels_load = False  # measured = goals: no weight on the legs, so no lifted-robot watch
 
     def __init__(self, initial: np.ndarray):
         self._q = np.array(initial, dtype=float)
@@ -89,6 +90,15 @@ class RealtimeWorldHAL:
             self._written = False
         else:  # nothing written this tick: the servos keep their last goal (or are limp)
             self.world.step(self.mock.dt)
+
+    def health(self):
+        return self.mock.health()
+
+    def health_into(self, temperature, load, shutdown) -> None:
+        self.mock.health_into(temperature, load, shutdown)
+
+    def limit_torque(self, joint: int, fraction: float) -> bool:
+        return self.mock.limit_torque(joint, fraction)
 
     def pose(self):
         w = self.world

@@ -35,23 +35,29 @@ class TickFrame:
     """What one tick hands to the asyncio side: plain data, owned by the reader once posted."""
 
     __slots__ = ("seq", "t_ns", "tick", "lifecycle", "torque", "snapshot", "measured", "hal_time",
-                 "pose", "command", "loop", "age", "ok")
+                 "pose", "command", "loop", "age", "ok", "safety")
 
     def __init__(self, seq, t_ns, tick, lifecycle, torque, snapshot, measured, hal_time, pose, command, loop,
-                 age=None, ok=None):
+                 age=None, ok=None, safety=None):
         self.seq, self.t_ns, self.tick, self.lifecycle, self.torque = seq, t_ns, tick, lifecycle, torque
         self.snapshot, self.measured, self.hal_time = snapshot, measured, hal_time
         self.pose, self.command, self.loop = pose, command, loop
         # per joint: ticks since the sample was read (0 = fresh) and False for a lost servo
         self.age, self.ok = age, ok
+        self.safety = safety  # scarabd.safety.SafetyWatch.snapshot(): what the safety layers did
 
 
 class Mailbox:
-    """Single slot, latest wins. put() never blocks and wakes the reader at most once per
-    take(), so a reader that falls behind costs the writer nothing and queues nothing."""
+    """The hand-off of tick frames: a latest-wins slot plus a bounded backlog of the frames the
+    reader has not taken yet, so every tick is published (a recording has no holes) as long as
+    the reader is less than `backlog` ticks behind; beyond that the oldest are overwritten and
+    counted. put() never blocks, allocates nothing that outlives the backlog, and wakes the
+    reader at most once per take()/drain()."""
 
-    def __init__(self):
+    def __init__(self, backlog: int = 64):
         self._value: Any = None
+        self._backlog: deque = deque(maxlen=backlog)
+        self.overwritten = 0  # frames dropped unpublished because the reader was too far behind
         self._armed = False
         self._wake: Callable[[], None] | None = None
 
@@ -60,6 +66,10 @@ class Mailbox:
         self._armed = wake is not None
 
     def put(self, value: Any) -> None:
+        q = self._backlog
+        if self._wake is not None and len(q) == q.maxlen:
+            self.overwritten += 1  # (a drain racing this check can make it count one too many)
+        q.append(value)  # deque append/popleft are atomic under the GIL
         self._value = value  # one reference store: atomic under the GIL
         if self._armed:
             self._armed = False
@@ -72,6 +82,14 @@ class Mailbox:
         before reading, so a put racing with this call still wakes the reader."""
         self._armed = self._wake is not None
         return self._value
+
+    def drain(self) -> list:
+        """Every frame put since the last drain (at most `backlog`), oldest first; arms the waker."""
+        self._armed = self._wake is not None
+        q, out = self._backlog, []
+        while q:
+            out.append(q.popleft())
+        return out
 
 
 class EventQueue:
@@ -149,6 +167,10 @@ def tick_message(f: TickFrame, t0_ns: int) -> dict:
         "lost": None if f.ok is None else sum(1 for o in f.ok if not o),
         "contact": [legs[name]["contact"] for name in LEG_NAMES],
         "pose": pose_dict(f.pose),
+        # {"name", "active": {leg: name}, "fallback": {leg: reason | None}, "shadow": None |
+        #  {"name", "legs": {leg: None | {"name", "expected", "error", "contact"}}}} (hot swap)
+        "estimator": s.get("estimator_detail"),
+        "safety": f.safety,
         "loop": {
             "period_us": period / 1e3, "late_us": late / 1e3, "overruns": overruns,
             "skipped": skipped, "fifo": fifo, "control_cpu_us": cpu / 1e3,
@@ -156,6 +178,17 @@ def tick_message(f: TickFrame, t0_ns: int) -> dict:
                          "world": world / 1e3},
         },
     }
+
+
+def estimator_status(snapshot: dict) -> dict | None:
+    """The status topic's estimator map: the tick message's, with the shadow reduced to its name."""
+    d = snapshot.get("estimator_detail")
+    if d is None:
+        return None
+    shadow = d["shadow"]
+    return {"name": d["name"], "active": d["active"], "fallback": d["fallback"],
+            "shadow": None if shadow is None else shadow["name"],
+            "shadow_legs": None if shadow is None else [k for k, v in shadow["legs"].items() if v is not None]}
 
 
 def event_message(t_ns: int, t0_ns: int, name: str, fields: dict) -> dict:

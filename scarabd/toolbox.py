@@ -77,14 +77,36 @@ def _cmd_bench(args) -> int:
         check_output_path(args.json)
         if not 5.0 <= args.seconds <= 3600.0:
             raise UserError(f"--seconds must be in [5, 3600], got {args.seconds}")
-        result = run_all(args.seconds, progress=lambda line: print(line, file=sys.stderr))
+        if not 1 <= args.repeat <= 20:
+            raise UserError(f"--repeat must be in [1, 20], got {args.repeat}")
+        result = run_all(args.seconds, progress=lambda line: print(line, file=sys.stderr), repeat=args.repeat)
         for run in result["runs"]:
             print(format_row(run))
+        for key, s in result["summary"].items():
+            m = s["median"]
+            print(f"{key}: median of {s['runs']}: jitter p99 {m['jitter_us']['p99']:.0f} us, "
+                  f"overruns {m['overruns']:g}, controller cpu max {m['control_cpu_us']['max']:.0f} us")
     elif args.what == "bus":
         from scarabd.bench_bus import bench_bus, format_summary
 
         check_output_path(args.json)
         result = bench_bus()
+        print(format_summary(result))
+    elif args.what == "soak":
+        from hal.emulator.faults import FaultSpecError, parse_faults
+        from scarabd.bench_soak import SoakError, format_summary, run_soak
+
+        check_output_path(args.json)
+        if not 0.1 <= args.minutes <= 1440:
+            raise UserError(f"--minutes must be in [0.1, 1440], got {args.minutes:g}")
+        try:
+            parse_faults(args.faults)
+        except FaultSpecError as exc:
+            raise UserError(f"--faults: {exc}") from None
+        try:
+            result = run_soak(args.minutes, args.faults, progress=Progress("soak"))
+        except SoakError as exc:
+            raise UserError(str(exc)) from None
         print(format_summary(result))
     else:  # argparse restricts the choices
         raise UserError(f"unknown benchmark {args.what!r}")
@@ -95,7 +117,7 @@ def _cmd_bench(args) -> int:
 
 # Modules that add their own subcommands: each has `register(subparsers)`, and its handlers
 # raise UserError for bad input. Imported lazily so `scarab walk` does not load sklearn.
-SUBCOMMAND_MODULES = ("scarabd.cmd_emulate", "scarabd.cmd_estimators")
+SUBCOMMAND_MODULES = ("scarabd.cmd_emulate", "scarabd.cmd_estimators", "scarabd.cmd_log", "scarabd.cmd_gap")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -122,9 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=_cmd_walk)
 
     b = sub.add_parser("bench", help="benchmarks that write JSON")
-    b.add_argument("what", choices=["world", "loop", "bus"])
+    b.add_argument("what", choices=["world", "loop", "bus", "soak"])
     b.add_argument("--seconds", type=float, default=20.0,
                    help="world: simulated seconds per run; loop: seconds per configuration (60 for the targets)")
+    b.add_argument("--repeat", type=int, default=1, help="loop: runs per configuration (medians reported)")
+    b.add_argument("--minutes", type=float, default=10.0, help="soak: minutes of walking (default 10)")
+    b.add_argument("--faults", default="drop=0.01,corrupt=0.01",
+                   help="soak: bus faults of scarab emulate (default drop=0.01,corrupt=0.01)")
     b.add_argument("--json", metavar="PATH")
     b.set_defaults(func=_cmd_bench)
     return p

@@ -98,6 +98,17 @@ def test_mailbox_latest_wins_and_wakes_once_per_take():
     assert wakes == [1, 1]
 
 
+def test_mailbox_backlog_keeps_every_frame_until_the_reader_is_too_far_behind():
+    box = Mailbox(backlog=4)
+    box.set_waker(lambda: None)
+    for i in range(3):
+        box.put(i)
+    assert box.drain() == [0, 1, 2] and box.drain() == [] and box.take() == 2
+    for i in range(6):  # the reader fell 6 frames behind a backlog of 4
+        box.put(i)
+    assert box.drain() == [2, 3, 4, 5] and box.overwritten == 2
+
+
 def test_event_queue_is_bounded_and_counts_drops():
     q = EventQueue(maxlen=3, clock=lambda: 7)
     for i in range(5):

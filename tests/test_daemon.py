@@ -450,3 +450,4 @@ def test_the_mock_hal_daemon_walks_on_commanded_odometry(start_daemon, hal):
     s = d.status()
     assert s["hal"] == "mock" and s["pose"]["source"] == POSE_ODOMETRY and s["pose"]["position"][0] > 0
     assert np.isfinite(s["loop"]["last_second"]["late_us"]["p50"])
+

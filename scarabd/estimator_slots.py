@@ -1,0 +1,233 @@
+"""Which estimator each leg uses: the active ones (they decide) and an optional shadow.
+
+`EstimatorSlots` is the ContactEstimator the daemon's controller calls. Per leg it holds a
+guarded active estimator (`estimator.guarded`) and, after a shadow load, a guarded shadow that
+gets the same calls on the same inputs with its own swing state; the shadow's estimates go to
+telemetry only and never decide anything. Commands change the slots between ticks (the loop
+applies them from its inbox before stepping the controller), and every change is a few list
+assignments: the models are built and validated off the control thread beforehand.
+
+* load into the active slot (all legs or some): those legs switch at once; a leg that is
+  mid-swing starts the new model's state from the current measurement at its next update (what
+  Controller.set_estimator does for the whole robot).
+* load into the shadow slot: the same, for the shadow; legs without a shadow stay without.
+* promote: each shadowed leg's shadow becomes its active estimator, state and all, so a leg
+  mid-swing continues seamlessly; the shadow slot empties.
+* a shadow failure (raise, non-finite, over budget) drops the whole shadow with an event: it
+  is a candidate under test, and the active estimators are not touched.
+* an active failure falls back that leg to the threshold estimator (the guard), with an event;
+  `rearm` tries the model again from the leg's next swing.
+
+Pure except `file_spec`, which reads a model file's metadata and is called off the loop.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from estimator.guarded import GuardedEstimator, GuardPolicy
+from gait.contact import ContactEstimator, Estimate
+from gait.robot import LEG_NAMES
+
+SLOTS = ("active", "shadow")
+
+
+def parse_legs(text: str) -> tuple[int, ...]:
+    """'all' or comma-separated leg names ('LF,RM') -> leg indices; ValueError names the bad one."""
+    if text.strip().lower() == "all":
+        return tuple(range(len(LEG_NAMES)))
+    legs = []
+    for part in text.split(","):
+        name = part.strip().upper()
+        if name not in LEG_NAMES:
+            raise ValueError(f"unknown leg {part.strip()!r}; legs are {', '.join(LEG_NAMES)} or all")
+        if LEG_NAMES.index(name) not in legs:
+            legs.append(LEG_NAMES.index(name))
+    return tuple(sorted(legs))
+
+
+def file_spec(file: str, kind: str) -> str:
+    """The estimator spec of a model file: KIND:FILE, the kind read from the file when 'auto'.
+    Reads the file (off the control thread only); errors name the file."""
+    from estimator import model_store
+    from estimator.registry import EstimatorSpecError
+
+    path = Path(file)
+    if not path.is_absolute():
+        raise EstimatorSpecError(f"{file}: give the model file as an absolute path (the daemon's working directory is not yours)")
+    if kind == "auto":
+        if not path.is_file():
+            raise EstimatorSpecError(f"{file}: model file not found")
+        try:
+            kind = model_store.load_model(path).kind
+        except model_store.ModelFormatError as exc:
+            raise EstimatorSpecError(str(exc)) from None
+    return f"{kind}:{path}"
+
+
+def compact_name(names: Sequence[str | None]) -> str | None:
+    """One name when every leg agrees, else 'LF,LM=a; RF=b' by groups (None legs left out)."""
+    present = [(LEG_NAMES[k], n) for k, n in enumerate(names) if n is not None]
+    if not present:
+        return None
+    distinct = list(dict.fromkeys(n for _, n in present))
+    if len(distinct) == 1 and len(present) == len(names):
+        return distinct[0]
+    return "; ".join(",".join(leg for leg, n in present if n == d) + "=" + d for d in distinct)
+
+
+class EstimatorSlots:
+    """Active and shadow estimators per leg (module doc); itself a ContactEstimator."""
+
+    def __init__(self, initial: ContactEstimator, policy: GuardPolicy = GuardPolicy(),
+                 emit: Callable[..., None] | None = None):
+        self.emit = emit or (lambda name, **fields: None)
+        n = len(LEG_NAMES)
+        guard = self._guard(initial, policy)
+        self.active: list[GuardedEstimator] = [guard] * n
+        self.shadow: list[GuardedEstimator | None] = [None] * n
+        self.shadow_estimates: list[tuple | None] = [None] * n  # (expected, error, contact) as lists
+        # legs whose estimator was installed mid-swing and has not seen a swing start yet
+        self._fresh = [False] * n
+        self._shadow_fresh = [False] * n
+        self._static: dict | None = None  # telemetry parts that change only with the slots
+
+    # --- the ContactEstimator protocol --------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return compact_name([g.name for g in self.active])
+
+    def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
+        self._fresh[leg] = False
+        active = self.active[leg]
+        was_down = active.reasons[leg] is not None
+        active.start_swing(leg, measured, goal)
+        if was_down and active.reasons[leg] is None:  # a re-arm took effect
+            self._changed()
+        self.shadow_estimates[leg] = None
+        shadow = self.shadow[leg]
+        if shadow is not None:
+            self._shadow_fresh[leg] = False
+            shadow.start_swing(leg, measured, goal)
+
+    def update(self, leg: int, goal: np.ndarray, measured: np.ndarray, checking: bool) -> Estimate:
+        active = self.active[leg]
+        if self._fresh[leg]:
+            self._fresh[leg] = False
+            active.start_swing(leg, measured, goal)
+        est = active.update(leg, goal, measured, checking)
+        shadow = self.shadow[leg]
+        if shadow is not None:
+            if self._shadow_fresh[leg]:
+                self._shadow_fresh[leg] = False
+                shadow.start_swing(leg, measured, goal)
+            s = shadow.update(leg, goal, measured, checking)
+            if self.shadow[leg] is shadow:  # not dropped by a failure during that call
+                self.shadow_estimates[leg] = (s.expected.tolist(), s.error.tolist(), bool(checking and s.contact))
+        return est
+
+    # --- commands (between ticks) -------------------------------------------------------------------
+    def install(self, estimator: ContactEstimator, legs: Sequence[int], slot: str = "active",
+                policy: GuardPolicy = GuardPolicy()) -> dict:
+        """Put a built estimator into `slot` for `legs`; legs mid-swing start it at their next update."""
+        if slot not in SLOTS:
+            raise ValueError(f"unknown slot {slot!r}; slots are {', '.join(SLOTS)}")
+        if not legs:
+            raise ValueError("no legs given")
+        guard = self._guard(estimator, policy)
+        target, fresh = (self.active, self._fresh) if slot == "active" else (self.shadow, self._shadow_fresh)
+        for leg in legs:
+            target[leg] = guard
+            fresh[leg] = True
+            if slot == "shadow":
+                self.shadow_estimates[leg] = None
+        self._changed()
+        names = [LEG_NAMES[k] for k in legs]
+        self.emit("estimator_loaded", slot=slot, estimator=guard.name, legs=names)
+        return {"slot": slot, "estimator": guard.name, "legs": names, "active": self.name,
+                "shadow": self.shadow_name}
+
+    def promote(self) -> dict:
+        legs = [k for k, s in enumerate(self.shadow) if s is not None]
+        if not legs:
+            raise ValueError("there is no shadow estimator to promote; load one with --shadow first")
+        name = self.shadow_name
+        for leg in legs:
+            self.active[leg] = self.shadow[leg]
+            self._fresh[leg] = self._shadow_fresh[leg]
+        self._clear_shadow()
+        names = [LEG_NAMES[k] for k in legs]
+        self.emit("estimator_promoted", estimator=name, legs=names, active=self.name)
+        return {"promoted": name, "legs": names, "active": self.name}
+
+    def drop_shadow(self, reason: str = "command") -> dict:
+        name = self.shadow_name
+        if name is None:
+            return {"dropped": None, "active": self.name}
+        self._clear_shadow()
+        self.emit("estimator_shadow_dropped", estimator=name, reason=reason)
+        return {"dropped": name, "active": self.name}
+
+    def rearm(self, legs: Sequence[int]) -> dict:
+        """Legs in fallback retry their model from their next swing start."""
+        armed = [LEG_NAMES[k] for k in legs if self.active[k].rearm(k)]
+        if armed:
+            self.emit("estimator_rearmed", legs=armed)
+        return {"rearmed": armed, "active": self.name}
+
+    # --- introspection -------------------------------------------------------------------------------
+    @property
+    def shadow_name(self) -> str | None:
+        return compact_name([None if s is None else s.name for s in self.shadow])
+
+    def fallback_reasons(self) -> list[str | None]:
+        return [g.reasons[k] for k, g in enumerate(self.active)]
+
+    def telemetry(self) -> dict:
+        """Plain data for the tick message: {"name", "active", "fallback", "shadow"}. The parts
+        that only commands and fallbacks change are built once per change, not per tick."""
+        static = self._static
+        if static is None:
+            static = self._static = {
+                "name": self.name,
+                "active": {LEG_NAMES[k]: g.name for k, g in enumerate(self.active)},
+                "fallback": dict(zip(LEG_NAMES, self.fallback_reasons())),
+                "shadow_name": self.shadow_name,
+            }
+        shadow = None
+        if static["shadow_name"] is not None:
+            legs = {}
+            for k, s in enumerate(self.shadow):
+                e = self.shadow_estimates[k]
+                legs[LEG_NAMES[k]] = None if s is None else {
+                    "name": s.name, "expected": None if e is None else e[0],
+                    "error": None if e is None else e[1], "contact": None if e is None else e[2]}
+            shadow = {"name": static["shadow_name"], "legs": legs}
+        return {"name": static["name"], "active": static["active"], "fallback": static["fallback"],
+                "shadow": shadow}
+
+    # --- internals -----------------------------------------------------------------------------------
+    def _guard(self, estimator: ContactEstimator, policy: GuardPolicy) -> GuardedEstimator:
+        if isinstance(estimator, GuardedEstimator):
+            estimator.on_fallback = self._failed
+            return estimator
+        return GuardedEstimator(estimator, policy, on_fallback=self._failed)
+
+    def _failed(self, guard: GuardedEstimator, leg: int, reason: str) -> None:
+        if self.shadow[leg] is guard:
+            self.drop_shadow(reason=f"{LEG_NAMES[leg]}: {reason}")
+            return
+        self._changed()
+        self.emit("estimator_fallback", leg=LEG_NAMES[leg], estimator=guard.name, reason=reason, to="threshold")
+
+    def _clear_shadow(self) -> None:
+        n = len(LEG_NAMES)
+        self.shadow = [None] * n
+        self.shadow_estimates = [None] * n
+        self._shadow_fresh = [False] * n
+        self._changed()
+
+    def _changed(self) -> None:
+        self._static = None

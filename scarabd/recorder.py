@@ -1,0 +1,432 @@
+"""The telemetry recorder: scarabd's PUB telemetry -> an MCAP file (JSON messages, JSON Schema).
+
+A separate process (`scarabctl record` spawns it; `python -m scarabd.recorder` runs it
+directly), so recording never shares a GIL or a socket with the daemon or with teleop. The
+daemon's PUB never waits for a subscriber: a recorder that falls behind loses messages, it
+cannot slow the control loop. Lost ticks are not silent: every hole in the tick sequence is
+counted, written as a `gap` message on /scarab/recorder and summed up in the closing metadata.
+
+Crash safety: messages go into MCAP chunks that are closed, written and fsync'ed every
+`flush_interval` seconds (and whenever a chunk reaches `chunk_size`), so a recorder killed with
+SIGKILL or a power cut loses at most the chunk in progress; `scarab log export` reads a file
+without its summary up to its last complete chunk. A clean stop (SIGINT, SIGTERM, --duration,
+the daemon's `exit` event) finishes the file with the summary and index.
+
+Channels: /scarab/<topic> for each recorded topic, /scarab/recorder for the recorder's own
+notes. log_time and publish_time are the telemetry time `t` (seconds since the daemon started)
+in ns; a tick's MCAP `sequence` is its tick number.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+from scarabd.cliutil import UserError, check_output_path
+from scarabd.telemetry import SCHEMA, TOPIC_EVENT, TOPIC_STATE, TOPIC_STATUS, TOPIC_TICK, TOPICS
+
+DEFAULT_TOPICS = (TOPIC_TICK, TOPIC_STATUS, TOPIC_EVENT)  # `state` repeats every 10th tick
+RECORDER_CHANNEL = "/scarab/recorder"
+RECORDING_METADATA = "scarab-recording"
+FLUSH_INTERVAL_S = 1.0
+CHUNK_SIZE = 1 << 20  # at ~3 KB per tick JSON the 1 s flush closes chunks well before this
+RCVHWM = 100_000  # messages queued in the recorder (~15 min of ticks) before zmq drops any
+
+
+def channel_topic(topic: str) -> str:
+    return f"/scarab/{topic}"
+
+
+# --- JSON Schemas (what Foxglove and PlotJuggler use to list the fields) ----------------------
+
+_NUM = {"type": ["number", "null"]}  # non-finite floats are recorded as null
+_INT = {"type": ["integer", "null"]}
+_STR = {"type": ["string", "null"]}
+_BOOL = {"type": ["boolean", "null"]}
+
+
+def _vec(item: dict, n: int | None = 3, what: str = "") -> dict:
+    v: dict = {"type": ["array", "null"], "items": item}
+    if n is not None:
+        v["minItems"] = v["maxItems"] = n
+    if what:
+        v["description"] = what
+    return v
+
+
+def _obj(props: dict, what: str = "") -> dict:
+    o = {"type": ["object", "null"], "properties": props}  # schema 1 only adds keys: allow extras
+    if what:
+        o["description"] = what
+    return o
+
+
+_LEG = _obj({
+    "state": _STR,
+    "contact": {**_BOOL, "description": "the estimator's contact decision (not ground truth)"},
+    "measured": _vec(_NUM, what="joint positions read this tick, rad (coxa, femur, tibia)"),
+    "age": _vec(_INT, what="ticks since each joint was read (0 = fresh)"),
+    "ok": _vec(_BOOL, what="false for a lost servo"),
+    "goal": _vec(_NUM, what="goal positions sent this tick, rad"),
+    "expected": _vec(_NUM, what="the estimator's free-motion expectation, rad"),
+    "error": _vec(_NUM, what="measured - expected, rad"),
+})
+
+_TICK_SCHEMA = _obj({
+    "schema": {"const": SCHEMA},
+    "type": {"const": "tick"},
+    "t": {**_NUM, "description": "s since the daemon started"},
+    "t_mono_ns": _INT,
+    "tick": {**_INT, "description": "control tick number (consecutive; a hole is a lost message)"},
+    "hal_time": _NUM,
+    "lifecycle": _STR,
+    "torque": _BOOL,
+    "robot": _obj({k: _STR for k in ("state", "gait", "mode", "swing", "phase", "estimator")}
+                  | {"frame": _INT, "ctl_tick": _INT, "swings": _INT}),
+    "command": _obj({"velocity": _vec(_NUM, what="vx m/s, vy m/s, yaw rate rad/s"), "deadman_s": _NUM}),
+    "legs": _obj({name: _LEG for name in ("LF", "LM", "LR", "RF", "RM", "RR")}),
+    "stale": _INT,
+    "lost": _INT,
+    "contact": _vec(_BOOL, 6, "estimator contact per leg LF LM LR RF RM RR"),
+    "pose": _obj({"source": _STR, "position": _vec(_NUM, what="m"), "yaw": _NUM, "tilt": _NUM}),
+    "estimator": _obj({"name": _STR, "active": _obj({}), "fallback": _obj({}), "shadow": _obj({})},
+                      "active estimator per leg, fallbacks, shadow estimator"),
+    "safety": _obj({}, "what the safety layers did"),
+    "loop": _obj({
+        "period_us": _NUM, "late_us": _NUM, "overruns": _INT, "skipped": _INT, "fifo": _BOOL,
+        "control_cpu_us": _NUM,
+        "phase_us": _obj({k: _NUM for k in ("read", "control", "write", "world")}),
+    }),
+}, "one control tick of scarabd (scarab-telemetry/1)")
+
+_STATUS_SCHEMA = _obj({
+    "schema": {"const": SCHEMA}, "type": {"const": "status"}, "t": _NUM, "version": _STR, "pid": _INT,
+    "hal": _STR, "lifecycle": _STR, "torque": _BOOL, "error": _STR, "shutting_down": _BOOL,
+    "robot": _obj({}), "command": _obj({}), "pose": _obj({}), "realtime": _obj({}),
+    "loop": _obj({"ticks": _INT, "overruns": _INT, "skipped": _INT, "max_consecutive_overruns": _INT,
+                  "last_second": _obj({})}),
+    "counters": _obj({}), "limits": _obj({}),
+}, "scarabd status, once a second (scarab-telemetry/1)")
+
+_EVENT_SCHEMA = _obj({
+    "schema": {"const": SCHEMA}, "type": {"const": "event"}, "t": _NUM,
+    "event": {**_STR, "description": "lifecycle, realtime, overrun, deadman_stop, fault, exit, ..."},
+}, "a scarabd event; other keys depend on the event (scarab-telemetry/1)")
+
+_RECORDER_SCHEMA = _obj({
+    "type": {"enum": ["start", "gap", "stop"]}, "t": _NUM,
+    "after_tick": {**_INT, "description": "gap: the last tick received before the hole"},
+    "missing": {**_INT, "description": "gap: ticks absent from the recording"},
+    "ticks": _INT, "missing_total": _INT, "gaps": _INT,
+}, "the recorder's own notes: start, tick gaps, stop")
+
+SCHEMAS = {TOPIC_TICK: _TICK_SCHEMA, TOPIC_STATE: _TICK_SCHEMA, TOPIC_STATUS: _STATUS_SCHEMA,
+           TOPIC_EVENT: _EVENT_SCHEMA}
+
+
+def schema_document(topic_schema: dict, title: str) -> bytes:
+    doc = {"$schema": "http://json-schema.org/draft-07/schema#", "title": title, **topic_schema}
+    doc["type"] = "object"  # the message itself is never null
+    return json.dumps(doc, separators=(",", ":")).encode()
+
+
+# --- pure parts -------------------------------------------------------------------------------
+
+
+def json_safe(obj):
+    """msgpack-decoded telemetry -> JSON-encodable data (NaN/inf -> null, bytes -> hex)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, bytes):
+        return obj.hex()
+    return obj
+
+
+def encode_json(msg: dict) -> bytes:
+    try:  # almost every message is plain JSON already: the sanitising walk halves the speed
+        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+    except (ValueError, TypeError):  # NaN/inf or bytes somewhere
+        return json.dumps(json_safe(msg), separators=(",", ":"), allow_nan=False).encode()
+
+
+class TickSequence:
+    """Watches tick numbers for holes. A tick number lower than the last one means the daemon
+    restarted: a new run starts (not a gap); repeats are ignored."""
+
+    def __init__(self):
+        self.first: int | None = None
+        self.last: int | None = None
+        self.count = 0
+        self.missing = 0
+        self.gaps: list[tuple[int, int]] = []  # (last tick before the hole, ticks missing)
+        self.restarts = 0
+        self.repeats = 0
+
+    def see(self, tick: int) -> int:
+        """Record one tick; returns how many ticks were missing right before it."""
+        if self.last is None:
+            self.first = self.last = tick
+            self.count = 1
+            return 0
+        if tick == self.last:
+            self.repeats += 1
+            return 0
+        if tick < self.last:
+            self.restarts += 1
+            self.last = tick
+            self.count += 1
+            return 0
+        hole = tick - self.last - 1
+        if hole:
+            self.gaps.append((self.last, hole))
+            self.missing += hole
+        self.last = tick
+        self.count += 1
+        return hole
+
+
+# --- the MCAP file ------------------------------------------------------------------------------
+
+
+class McapRecording:
+    """An MCAP file being written: one JSON channel per topic, chunks flushed regularly."""
+
+    def __init__(self, path: Path, topics, *, chunk_size: int = CHUNK_SIZE,
+                 flush_interval: float = FLUSH_INTERVAL_S, overwrite: bool = False, clock=time.monotonic):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = path
+        self._clock = clock
+        self.flush_interval = flush_interval
+        self._f = open(path, "wb" if overwrite else "xb")  # "x": the caller checked, this closes the race
+        self.writer = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self.writer.start(profile="", library="scarabd-recorder")
+        self.channels: dict[str, int] = {}
+        for topic in topics:
+            sid = self.writer.register_schema(f"scarab.{topic}", "jsonschema",
+                                              schema_document(SCHEMAS[topic], f"scarab {topic}"))
+            self.channels[topic] = self.writer.register_channel(channel_topic(topic), "json", sid)
+        sid = self.writer.register_schema("scarab.recorder", "jsonschema",
+                                          schema_document(_RECORDER_SCHEMA, "scarab recorder"))
+        self._note_channel = self.writer.register_channel(RECORDER_CHANNEL, "json", sid)
+        self.counts = {topic: 0 for topic in topics}
+        self._last_flush = clock()
+        self._last_log_time = 0
+
+    def add(self, topic: str, msg: dict, sequence: int = 0) -> None:
+        t = msg.get("t")
+        if isinstance(t, (int, float)) and t == t and abs(t) < 1e9:
+            self._last_log_time = max(0, int(round(t * 1e9)))
+        self.writer.add_message(self.channels[topic], self._last_log_time, encode_json(msg),
+                                self._last_log_time, sequence)
+        self.counts[topic] += 1
+
+    def note(self, kind: str, **fields) -> None:
+        msg = {"type": kind, "t": self._last_log_time / 1e9, **fields}
+        self.writer.add_message(self._note_channel, self._last_log_time, encode_json(msg), self._last_log_time)
+
+    def maybe_flush(self) -> None:
+        if self._clock() - self._last_flush >= self.flush_interval:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the chunk in progress and put it on disk (what a kill -9 cannot take back)."""
+        self.writer.flush()
+        os.fsync(self._f.fileno())
+        self._last_flush = self._clock()
+
+    def finish(self, metadata: dict[str, str]) -> None:
+        self.writer.add_metadata(RECORDING_METADATA, {k: str(v) for k, v in metadata.items()})
+        self.writer.finish()
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+
+
+# --- the process ------------------------------------------------------------------------------
+
+
+class Stop:
+    """Set by SIGINT/SIGTERM; the loop polls it between messages."""
+
+    def __init__(self):
+        self.reason: str | None = None
+
+    def __call__(self, signum, frame) -> None:
+        self.reason = self.reason or signal.Signals(signum).name
+
+
+class TelemetryRecorder:
+    """Telemetry messages -> the MCAP file, watching the tick sequence (no sockets here)."""
+
+    def __init__(self, rec: McapRecording):
+        self.rec = rec
+        self.seq = TickSequence()
+        self.undecodable = 0
+        self.daemon_exited = False
+        self._started = False
+
+    def handle(self, topic: str, body: dict) -> None:
+        rec = self.rec
+        if topic not in rec.channels:
+            return
+        tick = body.get("tick") if topic == TOPIC_TICK else None
+        if isinstance(tick, int) and not isinstance(tick, bool):
+            hole = self.seq.see(tick)
+            if hole:
+                rec.note("gap", after_tick=tick - hole - 1, missing=hole, missing_total=self.seq.missing,
+                         gaps=len(self.seq.gaps))
+            rec.add(topic, body, tick & 0xFFFFFFFF)
+        else:
+            rec.add(topic, body)
+        if not self._started:  # at the first message's time, not at 0
+            rec.note("start", ticks=0)
+            self._started = True
+        if topic == TOPIC_EVENT and body.get("event") == "exit":
+            self.daemon_exited = True
+        rec.maybe_flush()
+
+    def finish(self, meta: dict) -> str:
+        """Close the file (summary, index, metadata); returns the one-line summary."""
+        seq, rec = self.seq, self.rec
+        rec.note("stop", ticks=seq.count, missing_total=seq.missing, gaps=len(seq.gaps))
+        rec.finish({**meta, "ticks": seq.count, "first_tick": seq.first, "last_tick": seq.last,
+                    "missing_ticks": seq.missing, "gaps": len(seq.gaps), "daemon_restarts": seq.restarts,
+                    "undecodable": self.undecodable})
+        return (f"{rec.path}: {seq.count} ticks" + (f" ({seq.first}..{seq.last})" if seq.first is not None else "")
+                + f", {seq.missing} missing in {len(seq.gaps)} gaps; "
+                + ", ".join(f"{n} {t}" for t, n in rec.counts.items() if t != TOPIC_TICK))
+
+
+def record(endpoint: str, path: Path, topics, *, duration: float | None = None, wait: float = 5.0,
+           flush_interval: float = FLUSH_INTERVAL_S, overwrite: bool = False, stop: Stop | None = None,
+           out=sys.stderr) -> int:
+    """Record until `duration`, a signal or the daemon's exit. Returns the exit status."""
+    import msgpack
+    import zmq
+
+    from scarabd.endpoints import ipc_path
+
+    stop = stop or Stop()
+    sock_path = ipc_path(endpoint)
+    if sock_path is not None and not sock_path.exists():
+        print(f"scarabd-recorder: scarabd is not running (no socket at {sock_path})", file=out)
+        return 1
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.linger = 0
+    sub.rcvhwm = RCVHWM
+    sub.connect(endpoint)
+    for topic in topics:
+        sub.subscribe(topic.encode())
+    started_unix = time.time()
+    reason = "duration"
+    try:
+        if not sub.poll(int(wait * 1000)):
+            print(f"scarabd-recorder: no telemetry from {endpoint} within {wait:g} s; is scarabd running?", file=out)
+            return 1
+        # Only now, with telemetry flowing, is an old file replaced.
+        recorder = TelemetryRecorder(McapRecording(path, topics, flush_interval=flush_interval, overwrite=overwrite))
+        end = None if duration is None else time.monotonic() + duration
+        print(f"scarabd-recorder: recording {', '.join(topics)} from {endpoint} to {path}", file=out, flush=True)
+        while not (stop.reason or recorder.daemon_exited or (end is not None and time.monotonic() >= end)):
+            if not sub.poll(100):
+                recorder.rec.maybe_flush()  # quiet topics still reach the disk on time
+                continue
+            while True:  # drain what is queued before looking at the clock again
+                try:
+                    frames = sub.recv_multipart(zmq.NOBLOCK)
+                except zmq.Again:
+                    break
+                msg = _decode(frames, msgpack)
+                if msg is None:
+                    recorder.undecodable += 1
+                else:
+                    recorder.handle(*msg)
+        reason = stop.reason or ("daemon_exit" if recorder.daemon_exited else "duration")
+    finally:
+        sub.close()
+    line = recorder.finish({"schema": "scarab-recording/1", "telemetry": SCHEMA, "endpoint": endpoint,
+                            "topics": ",".join(topics), "started_unix": f"{started_unix:.3f}", "stopped_by": reason})
+    print(f"scarabd-recorder: {line}; stopped by {reason}", file=out, flush=True)
+    return 0
+
+
+def _decode(frames, msgpack) -> tuple[str, dict] | None:
+    if len(frames) != 2:
+        return None
+    try:
+        body = msgpack.unpackb(frames[1], raw=False)
+        topic = frames[0].decode()
+    except Exception:  # a peer that does not speak scarab-telemetry/1: skip, count
+        return None
+    return (topic, body) if isinstance(body, dict) else None
+
+
+def parse_topics(text: str) -> tuple[str, ...]:
+    topics = tuple(dict.fromkeys(t.strip() for t in text.split(",") if t.strip()))
+    bad = [t for t in topics if t not in TOPICS]
+    if not topics or bad:
+        raise UserError(f"--topics: unknown topic {bad[0]!r}; topics are {', '.join(TOPICS)}" if bad
+                        else "--topics: name at least one topic")
+    return topics
+
+
+def parse_args(argv):
+    from scarabd.endpoints import default_telemetry_endpoint
+
+    p = argparse.ArgumentParser(prog="scarabd-recorder", description="Record scarabd telemetry to MCAP")
+    p.add_argument("--mcap", required=True, metavar="FILE", help="output file (must not exist unless --force)")
+    p.add_argument("--telemetry", default=None, metavar="ADDR",
+                   help=f"daemon PUB address (default {default_telemetry_endpoint()})")
+    p.add_argument("--topics", default=",".join(DEFAULT_TOPICS), metavar="LIST",
+                   help=f"comma-separated, of {', '.join(TOPICS)} (default {','.join(DEFAULT_TOPICS)})")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="seconds (default: until Ctrl-C)")
+    p.add_argument("--wait", type=float, default=5.0, metavar="S", help="give up after S s without telemetry")
+    p.add_argument("--flush-interval", type=float, default=FLUSH_INTERVAL_S, metavar="S",
+                   help="close and fsync a chunk at least this often (what a crash can lose)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing FILE")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    from scarabd.endpoints import default_telemetry_endpoint
+
+    args = parse_args(argv)
+    stop = Stop()
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        topics = parse_topics(args.topics)
+        if args.duration is not None and not 0 < args.duration <= 7 * 86400:
+            raise UserError("--duration must be in (0, 604800] s")
+        if not 0 < args.wait <= 3600:
+            raise UserError("--wait must be in (0, 3600] s")
+        if not 0.05 <= args.flush_interval <= 60:
+            raise UserError("--flush-interval must be in [0.05, 60] s")
+        path = Path(args.mcap)
+        check_output_path(path)
+        if path.exists() and not args.force:
+            raise UserError(f"{path}: exists (pass --force to overwrite)")
+    except UserError as exc:
+        print(f"scarabd-recorder: {exc}", file=sys.stderr)
+        return 2
+    endpoint = args.telemetry or os.environ.get("SCARABD_TELEMETRY") or default_telemetry_endpoint()
+    try:
+        return record(endpoint, path, topics, duration=args.duration, wait=args.wait,
+                      flush_interval=args.flush_interval, overwrite=args.force, stop=stop)
+    except OSError as exc:  # disk full, file removed under us: what is on disk stays readable
+        print(f"scarabd-recorder: {path}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,252 @@
+"""Safety watches: pure decisions from what the servos and the gait report, no I/O.
+
+Each watch turns observations into `SafetyAction`s; the Supervisor (scarabd.lifecycle) carries
+them out and announces each one as a `safety` event (telemetry and a log line) with what it saw.
+
+  * temperature / load: a servo at `temperature_reduce_c` (or pushing `load_limit` of its output
+    for `load_s`) gets a lower Torque Limit (less current, less heat); at `temperature_stop_c`
+    the robot sits down. Both are below the AX-12's own 70 C alarm shutdown, which would drop
+    the joint limp under load. The torque comes back once the servo is cool and unloaded.
+  * a servo lost (no answers) or in alarm shutdown: its leg is taken out of the gait and the
+    robot walks on five legs (`on_servo_lost = "five_legs"`), or it stops safely ("stop"). A
+    second failed leg always stops.
+  * lifted: with every leg on the ground (standing, a body phase), none carries weight (the
+    femur servos' position error, which the trunk's weight bends upward, vanishes) for
+    `lifted_s` -> stop the gait and hold; when the weight comes back for `landed_s` -> stand
+    again. Lifted mid-swing, the swinging legs find nothing, the frame ends, and it is seen then.
+  * stale bus data: a joint that still counts as answering but has not been read for `stale_s`
+    -> safe stop (the controller would be steering on old positions).
+The overrun storm stop is in the control loop (it counts deadlines); the estimator fallback is
+the estimator's own guard.
+
+Per tick the watches do O(1) work with no allocation unless an action is returned.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gait.robot import JOINT_NAMES, LEG_NAMES
+
+AX12_SHUTDOWN_C = 70.0  # the servo's own Temperature Limit (control table 11, default)
+ON_SERVO_LOST = ("stop", "five_legs")
+COOL_MARGIN_C = 5.0  # torque comes back this far below the reduce threshold
+FEMUR = JOINT_NAMES.index("femur")
+NO_ACTIONS: tuple = ()
+
+
+def joint_name(j: int) -> str:
+    return f"{LEG_NAMES[j // 3]}.{JOINT_NAMES[j % 3]}"
+
+
+def parse_joint(text: str) -> int:
+    """'LF.femur' -> its index in the canonical 18-joint order; ValueError naming the choices."""
+    leg, _, joint = str(text).partition(".")
+    if leg not in LEG_NAMES or joint not in JOINT_NAMES:
+        raise ValueError(f"joint {text!r}: expected LEG.JOINT with LEG in {', '.join(LEG_NAMES)} "
+                         f"and JOINT in {', '.join(JOINT_NAMES)}, e.g. LF.femur")
+    return 3 * LEG_NAMES.index(leg) + JOINT_NAMES.index(joint)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    temperature_reduce_c: float = 60.0
+    temperature_stop_c: float = 66.0
+    reduced_torque: float = 0.6  # fraction of the configured Torque Limit for a hot/overloaded servo
+    load_limit: float = 0.9  # |present load| as a fraction of the maximum output
+    load_s: float = 2.0
+    on_servo_lost: str = "stop"
+    lifted_load_rad: float = 0.03  # summed femur bend of the stance legs below this = no weight
+    lifted_s: float = 0.2
+    landed_s: float = 0.3
+    stale_s: float = 0.5
+
+    def check(self) -> "SafetyConfig":
+        if not self.temperature_reduce_c < self.temperature_stop_c < AX12_SHUTDOWN_C:
+            raise ValueError(f"safety: need temperature_reduce_c < temperature_stop_c < {AX12_SHUTDOWN_C:g} C "
+                             f"(the AX-12 shuts itself down there), got {self.temperature_reduce_c:g} "
+                             f"and {self.temperature_stop_c:g}")
+        if self.on_servo_lost not in ON_SERVO_LOST:
+            raise ValueError(f"safety: on_servo_lost {self.on_servo_lost!r}: expected one of {', '.join(ON_SERVO_LOST)}")
+        if not 0.0 < self.reduced_torque < 1.0:
+            raise ValueError(f"safety: reduced_torque must be in (0, 1), got {self.reduced_torque:g}")
+        return self
+
+
+@dataclass(frozen=True)
+class SafetyAction:
+    """kind: reduce_torque, restore_torque, sit_down, five_legs, safe_stop, lifted, landed.
+    `fields` is what the watch saw (joint names, temperature, load, ...) for the event."""
+
+    kind: str
+    fields: dict = field(default_factory=dict)
+    joint: int | None = None
+    leg: int | None = None
+
+
+def health_arrays(health, temperature: np.ndarray, load: np.ndarray, shutdown: np.ndarray) -> None:
+    """Fill preallocated (18,) arrays from a HAL's `health()` (objects with .temperature, .load,
+    .shutdown; None = not known yet -> NaN)."""
+    for j, h in enumerate(health):
+        t, l = h.temperature, h.load
+        temperature[j] = math.nan if t is None else t
+        load[j] = math.nan if l is None else l
+        shutdown[j] = bool(h.shutdown)
+
+
+class SafetyWatch:
+    def __init__(self, config: SafetyConfig | None = None, period_s: float = 0.01):
+        self.config = (config or SafetyConfig()).check()
+        c = self.config
+        self.period_s = period_s
+        self.reduced = np.zeros(18, dtype=bool)
+        self.shut_down = np.zeros(18, dtype=bool)
+        self._load_s = np.zeros(18)
+        self.sitting_for: str | None = None
+        self.disabled_leg: int | None = None
+        self.stopped = False  # a safe stop was decided (servo loss, stale data)
+        self.lifted = False
+        self._lift_ticks = 0
+        self._lifted_after = max(1, round(c.lifted_s / period_s))
+        self._landed_after = max(1, round(c.landed_s / period_s))
+        self._stale_after = max(1, round(c.stale_s / period_s))
+        self.actions = 0
+        self._rearms = 0
+        self._snap: tuple | None = None  # (version, snapshot): rebuilt only when something changed
+
+    # --- temperature and load (from the HAL's health, a few times a second) -----------------
+    def on_health(self, temperature: np.ndarray, load: np.ndarray, shutdown: np.ndarray, dt: float) -> list | tuple:
+        c = self.config
+        # The usual case, in a few array compares (NaN compares False): nothing hot, heavy,
+        # shut down or reduced.
+        if not (self.reduced.any() or self._load_s.any() or shutdown.any()
+                or (temperature >= c.temperature_reduce_c).any() or (np.abs(load) >= c.load_limit).any()):
+            return NO_ACTIONS
+        out = []
+        hot = np.nan_to_num(temperature, nan=-math.inf)
+        heavy = np.abs(np.nan_to_num(load, nan=0.0)) >= c.load_limit
+        self._load_s = np.where(heavy, self._load_s + dt, 0.0)
+        if self.sitting_for is None and (hot >= c.temperature_stop_c).any():
+            j = int(np.argmax(hot))
+            self.sitting_for = joint_name(j)
+            out.append(SafetyAction("sit_down", {"joint": joint_name(j), "temperature_c": float(hot[j]),
+                                                  "threshold_c": c.temperature_stop_c,
+                                                  "reason": "temperature"}, joint=j))
+        for j in np.flatnonzero(~self.reduced & ((hot >= c.temperature_reduce_c) | (self._load_s >= c.load_s))):
+            j = int(j)
+            self.reduced[j] = True
+            reason = "temperature" if hot[j] >= c.temperature_reduce_c else "load"
+            out.append(SafetyAction("reduce_torque", {
+                "joint": joint_name(j), "reason": reason, "temperature_c": _num(temperature[j]),
+                "load": _num(load[j]), "torque_fraction": c.reduced_torque}, joint=j))
+        cool = self.reduced & (hot < c.temperature_reduce_c - COOL_MARGIN_C) & (self._load_s == 0.0)
+        for j in np.flatnonzero(cool):
+            j = int(j)
+            self.reduced[j] = False
+            out.append(SafetyAction("restore_torque", {"joint": joint_name(j), "temperature_c": _num(temperature[j])},
+                                    joint=j))
+        new_shutdown = np.flatnonzero(np.asarray(shutdown, dtype=bool) & ~self.shut_down)
+        self.shut_down |= np.asarray(shutdown, dtype=bool)
+        self.actions += len(out)
+        if new_shutdown.size:
+            out.extend(self.servos_failed([int(j) for j in new_shutdown], "alarm shutdown",
+                                          {"temperature_c": [_num(temperature[j]) for j in new_shutdown]}))
+        return out if out else NO_ACTIONS
+
+    # --- a lost or shut-down servo ----------------------------------------------------------
+    def servos_failed(self, joints: list[int], why: str, seen: dict | None = None) -> list:
+        """Five legs if configured and only one leg is affected, else a safe stop."""
+        legs = sorted({j // 3 for j in joints})
+        names = [joint_name(j) for j in joints]
+        fields = {"joints": names, "why": why, **(seen or {})}
+        if self.disabled_leg is not None:
+            legs = [k for k in legs if k != self.disabled_leg]
+            if not legs:
+                return []  # another joint of the leg already walked around
+        if self.config.on_servo_lost == "five_legs" and len(legs) == 1 and self.disabled_leg is None:
+            self.disabled_leg = legs[0]
+            self.actions += 1
+            return [SafetyAction("five_legs", {**fields, "leg": LEG_NAMES[legs[0]]}, leg=legs[0])]
+        if self.stopped:
+            return []
+        self.stopped = True
+        self.actions += 1
+        reason = "second leg failed" if self.disabled_leg is not None else why
+        return [SafetyAction("safe_stop", {**fields, "reason": reason})]
+
+    # --- every tick: lifted, stale data ---------------------------------------------------------
+    def on_stance(self, bend: float, stance_legs: int) -> tuple:
+        """bend: summed femur bend of the legs on the ground (rad, + = carrying weight); called
+        while standing, walking or holding. Returns at most one action."""
+        c = self.config
+        if not self.lifted:
+            light = stance_legs >= 3 and bend < c.lifted_load_rad
+            self._lift_ticks = self._lift_ticks + 1 if light else 0
+            if self._lift_ticks >= self._lifted_after:
+                self.lifted, self._lift_ticks = True, 0
+                self.actions += 1
+                return (SafetyAction("lifted", {"stance_bend_rad": round(bend, 4), "stance_legs": stance_legs,
+                                                "threshold_rad": c.lifted_load_rad}),)
+        else:
+            loaded = bend >= 2 * c.lifted_load_rad
+            self._lift_ticks = self._lift_ticks + 1 if loaded else 0
+            if self._lift_ticks >= self._landed_after:
+                self.lifted, self._lift_ticks = False, 0
+                self.actions += 1
+                return (SafetyAction("landed", {"stance_bend_rad": round(bend, 4), "stance_legs": stance_legs}),)
+        return NO_ACTIONS
+
+    def reset_stance(self) -> None:
+        self._lift_ticks = 0
+
+    def on_ages(self, age: np.ndarray, ok: np.ndarray) -> tuple:
+        """Stale bus data: a joint counted as answering, not on the disabled leg, not read for
+        `stale_s`."""
+        if self.stopped or np.max(age, where=ok, initial=0) < self._stale_after:
+            return NO_ACTIONS
+        worst, j = 0, -1
+        skip = self.disabled_leg
+        for i in range(18):
+            a = age[i]
+            if a > worst and ok[i] and (skip is None or i // 3 != skip):
+                worst, j = a, i
+        if worst < self._stale_after:
+            return NO_ACTIONS
+        self.stopped = True
+        self.actions += 1
+        return (SafetyAction("safe_stop", {"reason": "stale bus data", "joint": joint_name(j),
+                                           "age_ticks": int(worst), "limit_ticks": self._stale_after}),)
+
+    def rearm(self) -> None:
+        """Standing up again: stops and sit-downs are decided afresh (a leg taken out of the gait
+        stays out, reduced torque stays reduced until the servo cools)."""
+        self.stopped = False
+        self.sitting_for = None
+        self.lifted = False
+        self._lift_ticks = 0
+        self.shut_down[:] = False  # still shut down -> reported again at the next health read
+        self._rearms += 1
+
+    def snapshot(self) -> dict:
+        """Plain data for the tick telemetry; the same (never mutated) dict until an action or
+        a rearm changes it, so the tick does not rebuild it."""
+        version = (self.actions, self._rearms)
+        if self._snap is None or self._snap[0] != version:
+            self._snap = (version, self._build_snapshot())
+        return self._snap[1]
+
+    def _build_snapshot(self) -> dict:
+        return {
+            "actions": self.actions,
+            "reduced": [joint_name(int(j)) for j in np.flatnonzero(self.reduced)],
+            "disabled_leg": None if self.disabled_leg is None else LEG_NAMES[self.disabled_leg],
+            "lifted": self.lifted,
+            "sitting_for": self.sitting_for,
+        }
+
+
+def _num(v) -> float | None:
+    v = float(v)
+    return None if math.isnan(v) else round(v, 3)

@@ -1,0 +1,84 @@
+"""Swings are planned during the body phase, one per tick, so no tick plans a whole frame; the
+paths walked are exactly the ones planning at the frame start would give."""
+import numpy as np
+import pytest
+
+import gait.controller as controller_module
+from estimator.threshold import ThresholdEstimator
+from gait.controller import Controller, FramePhase, RobotState
+from gait.robot import load_robot
+
+ROBOT = load_robot()
+
+
+def _standing(**kw):
+    c = Controller(ROBOT, ThresholdEstimator(), **kw)
+    q = c.sit_joints()
+    c.stand()
+    while c.state is not RobotState.STANDING:
+        q = c.step(q).copy()
+    return c, q
+
+
+def _count_plans(monkeypatch):
+    calls = []
+    real = controller_module.plan_swing
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(controller_module, "plan_swing", counting)
+    return calls
+
+
+@pytest.mark.parametrize("gait", ["tripod", "wave", "pentapod"])
+def test_no_tick_plans_more_than_one_swing_once_walking(monkeypatch, gait):
+    c, q = _standing(gait=gait)
+    c.walk(1.0, 0.0, 0.1)
+    for _ in range(200):  # the first frame plans at its start: nothing was ahead of it
+        q = c.step(q).copy()
+    calls = _count_plans(monkeypatch)
+    frames = c.frame
+    for _ in range(1500):
+        before = len(calls)
+        q = c.step(q).copy()
+        assert len(calls) - before <= 1
+    assert c.frame - frames >= 5
+
+
+def test_planned_ahead_swings_equal_swings_planned_at_the_frame_start():
+    c, q = _standing(gait="tripod")
+    c.walk(1.0, 0.0, 0.1)
+    checked = 0
+    for _ in range(1500):
+        was_body = c.phase is FramePhase.BODY
+        q = c.step(q).copy()
+        if was_body and c.phase is FramePhase.SWING:  # this tick began a frame
+            for leg, sw in c._swing.items():
+                fresh = c._plan(c.feet[leg], _target(c, leg), True)
+                np.testing.assert_array_equal(sw.path.points, fresh.points)
+                np.testing.assert_array_equal(sw.path.descending, fresh.descending)
+                checked += 1
+    assert checked >= 9
+
+
+def _target(c, leg):
+    t = c.stand_feet()[leg].copy()
+    t[:2] += c.cycle_strides(c.velocity)[leg] / 2.0
+    return t
+
+
+def test_a_new_velocity_during_the_body_phase_is_planned_for_not_the_stale_plan():
+    c, q = _standing(gait="tripod")
+    c.walk(1.0, 0.0, 0.0)
+    while not (c.phase is FramePhase.BODY and c._body[3] > 10):
+        q = c.step(q).copy()
+    c.walk(-1.0, 0.0, 0.0)  # after the next frame's swings were planned ahead
+    while c.phase is FramePhase.BODY:
+        q = c.step(q).copy()
+    for leg, sw in c._swing.items():
+        fresh = c._plan(c.feet[leg], _target(c, leg), True)
+        np.testing.assert_array_equal(sw.path.points, fresh.points)
+        foothold = sw.path.points[sw.path.touchdown_index]
+        assert foothold[0] < c.stand_feet()[leg][0]  # backwards: the foot lands behind neutral
