@@ -451,3 +451,18 @@ def test_the_mock_hal_daemon_walks_on_commanded_odometry(start_daemon, hal):
     assert s["hal"] == "mock" and s["pose"]["source"] == POSE_ODOMETRY and s["pose"]["position"][0] > 0
     assert np.isfinite(s["loop"]["last_second"]["late_us"]["p50"])
 
+
+
+def test_an_overrun_storm_sits_the_robot_down_and_one_slow_tick_does_not():
+    ctl = make_controller()
+    loop, sup = _loop(MirrorHAL(ctl.sit_joints()), max_consecutive_overruns=25)
+    sup.apply("stand", {}, 0)
+    for _ in range(24):
+        loop._count_overrun(1)
+    loop._count_overrun(0)  # a tick on time ends the streak
+    assert sup.state is Lifecycle.ACTIVE and loop.stats.overruns == 24
+    for _ in range(25):
+        loop._count_overrun(2)
+    assert sup.state is Lifecycle.STOPPING and sup.stop_reason == "overruns"
+    names = [name for _, name, _ in loop.events.drain()]
+    assert "overrun_stop" in names and names.count("overrun") == 2  # one event per streak

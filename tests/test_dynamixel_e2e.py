@@ -1,6 +1,7 @@
 """scarabd --hal dynamixel walks the robot served by `scarab emulate`, byte for byte through the
 unmodified dynamixel-sdk on two pseudo-terminals, and says in telemetry which samples were
 stale or lost."""
+import json
 import os
 import signal
 import subprocess
@@ -35,6 +36,19 @@ def _ctl(ep, *args):
                           capture_output=True, text=True, timeout=60)
 
 
+def _wait_standing(ep, timeout=60.0):
+    """Stand-up takes 2-3 s of ticks; a slow host skips deadlines, so wait for the state."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        r = _ctl(ep, "status", "--json")
+        if r.returncode == 0:
+            s = json.loads(r.stdout)
+            if s["robot"]["state"] == "standing":
+                return
+        time.sleep(0.2)
+    raise AssertionError(f"not standing after {timeout} s")
+
+
 class Telemetry:
     def __init__(self, endpoint):
         self.ctx = zmq.Context.instance()
@@ -62,7 +76,13 @@ def robot_on_the_bus(tmp_path, request):
     try:
         ports = _ports(emu_log)
         ep = {"cmd": f"ipc://{tmp_path}/c.ipc", "tel": f"ipc://{tmp_path}/t.ipc"}
-        daemon, _ = _start([f"{BIN}/scarabd", "--hal", "dynamixel", "--port", f"left={ports['left']}",
+        # The pty emulator is a Python process beside the daemon on the same cores: on a slow
+        # host a bus cycle takes longer than the 10 ms tick (10-17 ms measured in one CI run,
+        # wire model 3.9 ms), and the overrun-storm stop, right on a robot, would end the walk
+        # these tests are about. It is tested on its own (test_daemon, test_systemd).
+        config = tmp_path / "scarabd.toml"
+        config.write_text("[safety]\nmax_consecutive_overruns = 10000\n")
+        daemon, _ = _start([f"{BIN}/scarabd", "--config", str(config), "--hal", "dynamixel", "--port", f"left={ports['left']}",
                             "--port", f"right={ports['right']}", "--command-endpoint", ep["cmd"],
                             "--telemetry-endpoint", ep["tel"], "--log-format", "json"], tmp_path, "daemon")
         for _ in range(100):
@@ -89,7 +109,7 @@ def test_walks_through_the_real_driver_and_reports_stale_samples(robot_on_the_bu
     tel = Telemetry(ep["tel"])
     try:
         assert _ctl(ep, "stand").returncode == 0
-        time.sleep(3)
+        _wait_standing(ep)
         walk = subprocess.Popen([f"{BIN}/scarabctl", "-c", ep["cmd"], "-t", ep["tel"], "walk",
                                  "--vx", "0.02", "--duration", "6"], stdout=subprocess.DEVNULL)
         ticks = [m for topic, m in tel.messages(6) if topic == "tick"]
