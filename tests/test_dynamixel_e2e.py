@@ -130,7 +130,8 @@ def test_walks_through_the_real_driver_and_reports_stale_samples(robot_on_the_bu
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("robot_on_the_bus", ["missing=7@12"], indirect=True)
+# 20 s of bus time: after the daemon is up and subscribed even on a slow host (startup can take 10 s)
+@pytest.mark.parametrize("robot_on_the_bus", ["missing=7@20"], indirect=True)
 def test_a_servo_lost_mid_walk_is_reported_and_the_robot_stops_safely(robot_on_the_bus):
     ep, daemon = robot_on_the_bus
     tel = Telemetry(ep["tel"])
@@ -138,8 +139,8 @@ def test_a_servo_lost_mid_walk_is_reported_and_the_robot_stops_safely(robot_on_t
     try:
         assert _ctl(ep, "stand").returncode == 0
         walk = subprocess.Popen([f"{BIN}/scarabctl", "-c", ep["cmd"], "-t", ep["tel"], "walk",
-                                 "--vx", "0.02", "--duration", "25"], stdout=subprocess.DEVNULL)
-        for topic, m in tel.messages(30):
+                                 "--vx", "0.02", "--duration", "40"], stdout=subprocess.DEVNULL)
+        for topic, m in tel.messages(45):
             (events if topic == "event" else ticks).append(m) if topic in ("event", "tick") else None
             if topic == "tick" and m["lifecycle"] == "inactive" and any(e["event"] == "servo_lost" for e in events):
                 break
@@ -148,7 +149,7 @@ def test_a_servo_lost_mid_walk_is_reported_and_the_robot_stops_safely(robot_on_t
         tel.close()
     lost = [e for e in events if e["event"] == "servo_lost"]
     assert lost and lost[0]["joints"] == [15]  # servo 7 = RR coxa, joint index 5 * 3
-    first_lost_tick = next(m["tick"] for m in ticks if m["lost"])
-    assert not ticks[[m["tick"] for m in ticks].index(first_lost_tick) - 1]["lost"]
+    first = next(i for i, m in enumerate(ticks) if m["lost"])
+    assert first > 0 and not ticks[first - 1]["lost"], [(m["tick"], m["lifecycle"], m["lost"]) for m in ticks[:5]]
     assert ticks[-1]["lifecycle"] == "inactive" and ticks[-1]["torque"] is False
     assert daemon.poll() is None
