@@ -88,6 +88,21 @@ class RealtimeStatus:
         return dict(self.__dict__)
 
 
+def share_fifo(thread_ids, priority: int) -> tuple[int, str | None]:
+    """Give other threads (by native ID) SCHED_FIFO at `priority`: the servo-bus threads the
+    control loop waits on every tick must not queue behind ordinary work. (count raised, error)."""
+    raised, errors = 0, []
+    for tid in thread_ids:
+        if tid is None:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            raised += 1
+        except (PermissionError, OSError) as exc:
+            errors.append(f"thread {tid}: {exc}")
+    return raised, "; ".join(errors) or None
+
+
 def set_timer_slack(ns: int) -> bool:
     """Per-thread timer slack (Linux default 50 us, ignored under SCHED_FIFO)."""
     if _LIBC is None:

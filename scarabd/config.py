@@ -7,6 +7,7 @@ endpoints. Unknown sections and keys are errors (a typo must not silently become
     [hal]        kind = "emulator" | "mock" | "dynamixel"
                  ports = { left = "/dev/...", right = "/dev/..." }  (dynamixel; default: the robot's buses)
                  terrain = "flat" | "steps" | "rough"; seed = 0   (emulator world only)
+                 packet_timeout_ms = 3   (dynamixel: wait for a servo's reply; see open_hal)
     [endpoints]  command = "ipc://..."; telemetry = "ipc://..."; allow_remote = false
     [safety]     deadman_timeout_s = 0.5; max_consecutive_overruns = 25; shutdown_timeout_s = 20
                  on_servo_lost = "stop" | "five_legs"; temperature_reduce_c = 60; temperature_stop_c = 66
@@ -78,6 +79,7 @@ class DaemonConfig:
     robot_description: str | None = None
     hal: str = "emulator"
     ports: tuple = ()  # ((bus, device path), ...) for the dynamixel HAL; () = the robot description's
+    packet_timeout_ms: float | None = None  # dynamixel HAL; None = 2 x latency timer + 1 ms
     terrain: str = "flat"
     seed: int = 0
     command_endpoint: str = field(default_factory=default_command_endpoint)
@@ -233,6 +235,7 @@ _KEYS: dict[str, dict[str, tuple[str, Callable, Callable]]] = {
         "terrain": ("terrain", _string, str),
         "seed": ("seed", _integer(0, 2**31 - 1), int),
         "ports": ("ports", _ports, lambda v: tuple(sorted(v.items()))),
+        "packet_timeout_ms": ("packet_timeout_ms", _number(0.5, 50.0), float),
     },
     "endpoints": {
         "command": ("command_endpoint", _string, str),

@@ -137,7 +137,7 @@ class Daemon:
             faults=fault_names(),
         )
         self.hal = open_hal(cfg.hal, robot, sit_joints, terrain=cfg.terrain, seed=cfg.seed,
-                            ports=dict(cfg.ports))
+                            ports=dict(cfg.ports), packet_timeout_ms=cfg.packet_timeout_ms)
         self.events = tel.EventQueue()
         self.sup = Supervisor(make_controller, self.hal.torque, self.events.post,
                               int(cfg.deadman_timeout * 1e9))

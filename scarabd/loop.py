@@ -20,7 +20,7 @@ from concurrent.futures import Future
 import numpy as np
 
 from gait.controller import CommandRejected, LegState, RobotState
-from scarabd.clock import PERIOD_NS, DeadlineSleeper, RealtimeStatus, make_realtime, next_deadline
+from scarabd.clock import PERIOD_NS, DeadlineSleeper, RealtimeStatus, make_realtime, next_deadline, share_fifo
 from scarabd.lifecycle import Lifecycle, Supervisor
 from scarabd.telemetry import POSE_ODOMETRY, EventQueue, Mailbox, TickFrame, distribution
 
@@ -187,7 +187,14 @@ class ControlLoop:
     def _run(self) -> None:
         fifo, prio, cpu, slack, mlock = self._rt_request
         self.rt = make_realtime(fifo, prio, cpu, slack, mlock)
-        self.events.post("realtime", **self.rt.as_dict())
+        extra = {}
+        bus_threads = getattr(self.hal, "bus_thread_ids", None)
+        if self.rt.fifo and bus_threads is not None:
+            # the tick waits on the bus threads' serial I/O: they run at the loop's priority
+            extra["bus_threads_fifo"], err = share_fifo(bus_threads().values(), self.rt.priority)
+            if err:
+                extra["bus_threads_error"] = err
+        self.events.post("realtime", **self.rt.as_dict(), **extra)
         sleeper = DeadlineSleeper()
         clock = time.monotonic_ns
         deadline = clock() + self.period_ns

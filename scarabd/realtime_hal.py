@@ -11,6 +11,8 @@ ground truth (SCARAB has no IMU; the label says so), the mock knows nothing.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from hal.interface import JointSample
@@ -107,8 +109,14 @@ class RealtimeWorldHAL:
 
 
 def open_hal(kind: str, robot, sit_joints: np.ndarray, *, terrain: str = "flat", seed: int = 0,
-             ports: dict | None = None):
-    """Build and open the HAL named by `kind`; HalError with one clear line when it cannot."""
+             ports: dict | None = None, packet_timeout_ms: float | None = None):
+    """Build and open the HAL named by `kind`; HalError with one clear line when it cannot.
+
+    packet_timeout_ms (dynamixel): how long a read waits for its reply. The default (3 ms at a
+    1 ms latency timer) makes a missing servo cheap. A longer one tolerates a slow adapter, hub
+    or host (a late reply is then a reply, not a timeout), at the price of overrun ticks
+    whenever a reply is really missing, and a lost servo re-probed only when the wait fits
+    the tick's bus budget."""
     if kind == "dynamixel":
         from hal.bus_schedule import FTDI, PTY
         from hal.dynamixel_hal import DynamixelHAL, DynamixelHALError
@@ -119,8 +127,10 @@ def open_hal(kind: str, robot, sit_joints: np.ndarray, *, terrain: str = "flat",
             raise HalError(f"--port: unknown bus {sorted(unknown)}; the robot has {[b.name for b in robot.buses]}")
         # A pseudo-terminal (the wire-level emulator) answers faster than an FTDI adapter.
         timing = PTY if all(p.startswith("/dev/pts/") for p in ports.values()) else FTDI
+        if packet_timeout_ms is not None:
+            timing = dataclasses.replace(timing, timeout_s=packet_timeout_ms / 1e3)
         try:
-            hal = DynamixelHAL(robot, ports, timing=timing)
+            hal = DynamixelHAL(robot, ports, timing=timing, packet_timeout_ms=packet_timeout_ms)
             hal.open()
         except (DynamixelHALError, ValueError, OSError) as exc:
             raise HalError(str(exc)) from None

@@ -10,7 +10,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from scarabd.clock import PERIOD_NS, DeadlineSleeper, make_realtime, next_deadline
+from scarabd.clock import PERIOD_NS, DeadlineSleeper, make_realtime, next_deadline, share_fifo
 from scarabd.loop import LoopStats
 from scarabd.telemetry import EventQueue, Mailbox, distribution
 
@@ -125,3 +125,33 @@ def test_a_refused_fifo_request_is_reported_not_raised(monkeypatch):
     rt = make_realtime(None, 45, cpu=10_000)
     assert not rt.fifo and rt.priority == 0 and rt.cpu is None
     assert "SCHED_FIFO refused" in rt.reason and "cannot pin" in rt.reason
+
+
+def test_the_bus_threads_get_the_loops_priority_or_a_reason():
+    """The tick waits on the servo-bus threads: share_fifo raises them (by native ID) with it."""
+    ready, done, out = threading.Event(), threading.Event(), {}
+
+    def bus_thread():
+        ready.set()
+        done.wait(5)
+        out["policy"] = os.sched_getscheduler(0)
+
+    t = threading.Thread(target=bus_thread)
+    t.start()
+    ready.wait(5)
+    raised, err = share_fifo([t.native_id, None], 10)  # None: a thread not started yet
+    done.set()
+    t.join()
+    if raised:
+        assert err is None and out["policy"] == os.SCHED_FIFO
+    else:
+        assert "thread" in err and out["policy"] == os.SCHED_OTHER
+
+
+def test_a_refused_bus_thread_raise_is_reported(monkeypatch):
+    def refuse(*args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    raised, err = share_fifo([12345], 45)
+    assert raised == 0 and "12345" in err and "not permitted" in err

@@ -179,7 +179,7 @@ def test_a_full_config_parses(tmp_path):
     (tmp_path / "robot.toml").write_text("")
     cfg = parse_config({
         "robot": {"description": "robot.toml"},
-        "hal": {"kind": "mock", "terrain": "rough", "seed": 3},
+        "hal": {"kind": "mock", "terrain": "rough", "seed": 3, "packet_timeout_ms": 8},
         "endpoints": {"command": "tcp://127.0.0.1:7001", "telemetry": "ipc:///tmp/t.ipc"},
         "safety": {"deadman_timeout_s": 0.3, "max_consecutive_overruns": 10},
         "gait": {"gait": "wave", "mode": "regular", "swing": "rectangle"},
@@ -190,11 +190,13 @@ def test_a_full_config_parses(tmp_path):
     }, str(tmp_path / "scarabd.toml")).check()
     assert cfg.robot_description == str(tmp_path / "robot.toml")  # relative to the config file
     assert (cfg.hal, cfg.gait, cfg.fifo, cfg.rt_cpu, cfg.deadman_timeout) == ("mock", "wave", False, 1, 0.3)
+    assert cfg.packet_timeout_ms == 8.0
 
 
 @pytest.mark.parametrize("data, where", [
     ({"hal": {"kind": "serial"}}, "hal.kind"),
     ({"hal": {"sead": 1}}, "hal.sead: unknown key"),
+    ({"hal": {"packet_timeout_ms": 0}}, "hal.packet_timeout_ms"),
     ({"halx": {}}, "unknown section [halx]"),
     ({"safety": {"deadman_timeout_s": "0.5"}}, "safety.deadman_timeout_s"),
     ({"safety": {"deadman_timeout_s": math.inf}}, "safety.deadman_timeout_s"),

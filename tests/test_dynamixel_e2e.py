@@ -39,14 +39,15 @@ def _ctl(ep, *args):
 def _wait_standing(ep, timeout=60.0):
     """Stand-up takes 2-3 s of ticks; a slow host skips deadlines, so wait for the state."""
     deadline = time.monotonic() + timeout
+    status = None
     while time.monotonic() < deadline:
         r = _ctl(ep, "status", "--json")
         if r.returncode == 0:
-            s = json.loads(r.stdout)
-            if s["robot"]["state"] == "standing":
+            status = json.loads(r.stdout)
+            if status["robot"]["state"] == "standing":
                 return
         time.sleep(0.2)
-    raise AssertionError(f"not standing after {timeout} s")
+    raise AssertionError(f"not standing after {timeout} s; last status: {status}")
 
 
 class Telemetry:
@@ -78,10 +79,13 @@ def robot_on_the_bus(tmp_path, request):
         ep = {"cmd": f"ipc://{tmp_path}/c.ipc", "tel": f"ipc://{tmp_path}/t.ipc"}
         # The pty emulator is a Python process beside the daemon on the same cores: on a slow
         # host a bus cycle takes longer than the 10 ms tick (10-17 ms measured in one CI run,
-        # wire model 3.9 ms), and the overrun-storm stop, right on a robot, would end the walk
-        # these tests are about. It is tested on its own (test_daemon, test_systemd).
+        # wire model 3.9 ms), and a reply can come later than the 3 ms packet timeout (one CI
+        # run: five in a row from one servo, a false servo-lost stop before the stand ended).
+        # So these tests wait 20 ms for a reply and let ticks overrun: the overrun-storm stop,
+        # right on a robot, would end the walk they are about. It is tested on its own
+        # (test_daemon, test_systemd), and the default timeout by the HAL's own tests.
         config = tmp_path / "scarabd.toml"
-        config.write_text("[safety]\nmax_consecutive_overruns = 10000\n")
+        config.write_text("[hal]\npacket_timeout_ms = 20\n[safety]\nmax_consecutive_overruns = 10000\n")
         daemon, _ = _start([f"{BIN}/scarabd", "--config", str(config), "--hal", "dynamixel", "--port", f"left={ports['left']}",
                             "--port", f"right={ports['right']}", "--command-endpoint", ep["cmd"],
                             "--telemetry-endpoint", ep["tel"], "--log-format", "json"], tmp_path, "daemon")

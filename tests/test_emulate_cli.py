@@ -28,6 +28,7 @@ def scarab(*args, timeout=60):
     (["--faults", "missing=99"], "scarab emulate: --faults: fault spec names servo ID(s) [99] not on the served bus(es) left, right"),
     (["--bus", "right", "--faults", "missing=2"], "scarab emulate: --faults: fault spec names servo ID(s) [2] not on the served bus(es) right"),
     (["--bus", "middle"], "scarab emulate: --bus: unknown bus 'middle'; choose one of left, right, all"),
+    (["--priority", "99"], "scarab emulate: --priority: expected 1-98, got 99"),
 ])
 def test_bad_options_get_one_line_and_exit_2(args, message):
     r = scarab("emulate", *args)
@@ -90,6 +91,40 @@ def test_one_bus_alone():
             assert bus.ping(2).comm is Comm.TIMEOUT  # a left servo: not on this bus
         proc.terminate()
         assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _fifo_allowed() -> bool:
+    """Whether this process may take SCHED_FIFO (root or RLIMIT_RTPRIO), tried on a spare thread."""
+    from scarabd.clock import make_realtime
+
+    out = []
+    t = threading.Thread(target=lambda: out.append(make_realtime(True, 1).fifo))
+    t.start()
+    t.join()
+    return out[0]
+
+
+@pytest.mark.parametrize("realtime", [True, False])
+def test_the_emulated_servos_take_real_time_priority_when_allowed(realtime):
+    """The emulator stands in for hardware: on a busy host its serving threads, SCHED_FIFO,
+    answer before ordinary work runs; refused or declined, it serves as a normal process."""
+    proc = _start("--world", "flat", *(() if realtime else ("--no-realtime",)))
+    try:
+        _lines(proc, 2)
+        fifo = {tid for tid in os.listdir(f"/proc/{proc.pid}/task")
+                if os.sched_getscheduler(int(tid)) == os.SCHED_FIFO}
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+        stderr = proc.stderr.read()
+        if realtime and _fifo_allowed():
+            assert len(fifo) >= 3  # both pty buses and the physics thread
+        else:
+            assert not fifo
+            assert ("without real-time priority" in stderr) == realtime
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -2,6 +2,8 @@
 the control thread (stall_loop is the one fault defined next to the mechanism)."""
 from __future__ import annotations
 
+import time
+
 import msgpack
 import pytest
 
@@ -49,5 +51,8 @@ def test_a_stalled_loop_is_seen_as_skipped_deadlines(start_daemon):
     assert "stall_loop" in d.status()["faults"]
     before = d.status()["loop"]["skipped"]
     assert d.call("inject", fault="stall_loop", value=0.2)["stalled_s"] == 0.2
-    after = d.status()["loop"]
-    assert after["skipped"] - before >= 15  # ~20 deadlines passed while the thread slept
+    # the skip is counted when the stalled tick ends, which may be after the reply was sent
+    deadline = time.monotonic() + 10.0
+    while (skipped := d.status()["loop"]["skipped"]) == before and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert skipped - before >= 15  # ~20 deadlines passed while the thread slept
