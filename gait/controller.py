@@ -534,6 +534,16 @@ class Controller:
         self.feet = np.array([self.kin[k].fk_body(self.goals[3 * k : 3 * k + 3]) for k in range(6)])
         self.leg_states = [LegState.STANCE] * 6
 
+    def adopt(self, measured: np.ndarray) -> None:
+        """Take over a robot found holding torque in whatever pose it is (a previous controller
+        died): hold the measured joints; sit() or stand() move on from there."""
+        self.measured = np.asarray(measured, dtype=float).copy()
+        self.goals = self.measured.copy()
+        self.feet = np.array([self.kin[k].fk_body(self.goals[3 * k : 3 * k + 3]) for k in range(6)])
+        self.state = RobotState.HOLDING
+        self.velocity = Velocity()
+        self.leg_states = [LegState.STANCE] * 6
+
     def release(self) -> None:
         """Back on the ground after a hold: move the feet to the stand pose, then stand."""
         if self.state is RobotState.HOLDING:

@@ -296,11 +296,21 @@ class _BusWorker:
         self.bus.open()
         return report
 
-    def prime(self, now: float) -> None:
-        """RAM settings out, then one health read of every servo: each joint starts with a value."""
-        self.write_ram(torque_on=False)
+    def prime(self, now: float) -> bool:
+        """One health read of every servo (each joint starts with a value), then the RAM
+        settings out. Returns whether any servo was holding torque: a robot a previous daemon
+        left standing (killed by the watchdog, a crash). Such a robot is not dropped: every
+        servo is told to hold where it is and torque stays on; the caller decides what next."""
         for t in self.tracks.values():
             self._read(t, HEALTH, 0, now, reprobe=False)
+        held = any(t.torque_enable for t in self.tracks.values())
+        if held:  # goals first, so no servo moves when its torque comes (back) on
+            self.bus.write_goals({t.servo_id: t.position for t in self.tracks.values() if t.position is not None})
+        self.write_ram(torque_on=held)
+        if held:
+            for t in self.tracks.values():
+                self._read(t, HEALTH, 0, now, reprobe=False)  # see the RAM as it now is
+        return held
 
     # ---- the tick --------------------------------------------------------------------------
 
@@ -498,6 +508,7 @@ class DynamixelHAL:
         self._reapply_pending = False
         self._last_reapply = -np.inf
         self.torque_on = False
+        self.held_at_open = False  # open() found servos holding torque (a robot left standing)
         self.tick = 0
         self.is_open = False
         self.self_check_reports: dict[str, SelfCheckReport] = {}
@@ -505,8 +516,9 @@ class DynamixelHAL:
     # ---- lifecycle -------------------------------------------------------------------------
 
     def open(self) -> None:
-        """Open every bus, self-check it, send the RAM settings (torque off: the inactive state)
-        and read every servo once.
+        """Open every bus, self-check it, read every servo once and send the RAM settings:
+        torque off (the inactive state), unless servos were found holding torque
+        (`held_at_open`: a robot left standing), which then hold their present positions.
 
         Raises DynamixelHALError when a port cannot be used, SelfCheckFailed (with the
         formatted reports) when a bus is not fit to start; nothing is left open then."""
@@ -530,8 +542,8 @@ class DynamixelHAL:
             if bad:
                 raise SelfCheckFailed(self._refusal(bad), self.self_check_reports)
             now = self.clock()
-            for f in [w.thread.submit(w.prime, now) for w in self._workers.values()]:
-                f.result()
+            held = [f.result() for f in [w.thread.submit(w.prime, now) for w in self._workers.values()]]
+            self.torque_on = self.held_at_open = any(held)
         except BaseException:
             self._shutdown(torque_off=False)
             raise

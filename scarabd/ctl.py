@@ -433,6 +433,10 @@ def cmd_record(args) -> int:
         cmd += ["--duration", repr(args.duration)]
     if args.force:
         cmd.append("--force")
+    # key *files*, never keys, on the command line (ps shows it); the environment is inherited
+    for flag, value in (("--server-key", args.server_key), ("--client-key", args.client_key)):
+        if value:
+            cmd += [flag, value]
     proc = subprocess.Popen(cmd)
     while True:
         try:
@@ -528,15 +532,9 @@ def cmd_keygen(args) -> int:
 
 def curve_from_args(args):
     """(client KeyPair, server public key) when CURVE was asked for, else None; KeyFileError."""
-    from scarabd.security import KeyFileError, load_public_key, load_secret_key
+    from scarabd.security import client_curve
 
-    server = args.server_key or os.environ.get("SCARABD_SERVER_KEY")
-    client = args.client_key or os.environ.get("SCARABD_CLIENT_KEY")
-    if server is None and client is None:
-        return None
-    if server is None or client is None:
-        raise KeyFileError("CURVE needs both --server-key (the daemon's .key) and --client-key (your .key_secret)")
-    return load_secret_key(client), load_public_key(server)
+    return client_curve(args.server_key, args.client_key)
 
 
 def main(argv=None) -> int:

@@ -142,7 +142,7 @@ class Daemon:
         self.sup = Supervisor(make_controller, self.hal.torque, self.events.post,
                               int(cfg.deadman_timeout * 1e9))
         self.sup.configure_safety(cfg.safety_config())  # scarabd.safety: the [safety] watches
-        self.sup.configure()
+        self.sup.configure(held=bool(getattr(self.hal, "held_at_open", False)))
         if cfg.fault_injection:
             self.sup.inject = lambda args: apply_fault(FaultContext(self.hal, self.sup, self.loop), args)
         self.loop = ControlLoop(
@@ -519,7 +519,8 @@ class Daemon:
                 if t_ns - self._overrun_log_ns > 1_000_000_000:  # at most one line a second
                     self._overrun_log_ns = t_ns
                     self.log.warning("overrun", total=self.loop.stats.overruns, **fields)
-            elif name in ("deadman_stop", "overrun_stop", "safety", "estimator_fallback", "estimator_shadow_dropped"):
+            elif name in ("deadman_stop", "overrun_stop", "safety", "estimator_fallback", "estimator_shadow_dropped",
+                          "adopted"):
                 self.log.warning(name, **fields)
             elif name == "lifecycle" and fields["new"] == Lifecycle.ERROR.value:
                 self.log.error("lifecycle", **fields)

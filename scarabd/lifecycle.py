@@ -56,6 +56,7 @@ class Supervisor:
         self.error: str | None = None
         self.stop_reason: str | None = None
         self.shutdown_requested = False
+        self._adopt_pending = False  # configure(held=True): the first tick's measurement is adopted
         self._walk_expires_ns: int | None = None
         self.deadman_stops = 0
         self.last_walk_rx_ns: int | None = None
@@ -88,11 +89,21 @@ class Supervisor:
         old, self.state = self.state, state
         self._emit("lifecycle", old=old.value, new=state.value, **why)
 
-    def configure(self) -> None:
+    def configure(self, held: bool = False) -> None:
+        """UNCONFIGURED -> INACTIVE, torque off. held: the HAL found the servos holding torque
+        (a previous daemon died with the robot up): dropping it would slam it onto its belly,
+        so the robot is adopted where it is and sat down (then torque off, INACTIVE)."""
         if self.state is not Lifecycle.UNCONFIGURED:
             return
-        self._torque(False)
-        self._enter(Lifecycle.INACTIVE)
+        if not held:
+            self._torque(False)
+            self._enter(Lifecycle.INACTIVE)
+            return
+        self.torque_on = True
+        self._adopt_pending = True
+        self._emit("adopted", reason="servos holding torque at start: a previous run left the robot up")
+        self._enter(Lifecycle.ACTIVE, reason="adopted")
+        self.begin_stop("adopted at start")
 
     def begin_stop(self, reason: str) -> None:
         """Sit down and turn torque off (the controlled stop of SIGTERM, `sit`, overruns)."""
@@ -237,6 +248,9 @@ class Supervisor:
     # --- the tick ------------------------------------------------------------------------------
     def step(self, now_ns: int, measured: np.ndarray) -> np.ndarray | None:
         """Goals to write this tick, or None when nothing may be written (inactive, error)."""
+        if self._adopt_pending:
+            self._adopt_pending = False
+            self.ctl.adopt(measured)
         st = self.state
         if st is Lifecycle.ACTIVE:
             self._check_deadman(now_ns)

@@ -309,14 +309,16 @@ class TelemetryRecorder:
 
 def record(endpoint: str, path: Path, topics, *, duration: float | None = None, wait: float = 5.0,
            flush_interval: float = FLUSH_INTERVAL_S, overwrite: bool = False, stop: Stop | None = None,
-           out=sys.stderr) -> int:
-    """Record until `duration`, a signal or the daemon's exit. Returns the exit status."""
+           curve=None, out=None) -> int:
+    """Record until `duration`, a signal or the daemon's exit. Returns the exit status.
+    curve: None, or (client KeyPair, server public key) for a CURVE-protected daemon."""
     import msgpack
     import zmq
 
     from scarabd.endpoints import ipc_path
 
     stop = stop or Stop()
+    out = out or sys.stderr  # looked up now: a caller may have redirected it
     sock_path = ipc_path(endpoint)
     if sock_path is not None and not sock_path.exists():
         print(f"scarabd-recorder: scarabd is not running (no socket at {sock_path})", file=out)
@@ -324,6 +326,10 @@ def record(endpoint: str, path: Path, topics, *, duration: float | None = None, 
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.linger = 0
     sub.rcvhwm = RCVHWM
+    if curve is not None:
+        from scarabd.security import make_curve_client
+
+        make_curve_client(sub, *curve)
     sub.connect(endpoint)
     for topic in topics:
         sub.subscribe(topic.encode())
@@ -331,7 +337,8 @@ def record(endpoint: str, path: Path, topics, *, duration: float | None = None, 
     reason = "duration"
     try:
         if not sub.poll(int(wait * 1000)):
-            print(f"scarabd-recorder: no telemetry from {endpoint} within {wait:g} s; is scarabd running?", file=out)
+            hint = "is scarabd running?" if curve is None else "is scarabd running, and is this client's key authorized?"
+            print(f"scarabd-recorder: no telemetry from {endpoint} within {wait:g} s; {hint}", file=out)
             return 1
         # Only now, with telemetry flowing, is an old file replaced.
         recorder = TelemetryRecorder(McapRecording(path, topics, flush_interval=flush_interval, overwrite=overwrite))
@@ -394,11 +401,17 @@ def parse_args(argv):
     p.add_argument("--flush-interval", type=float, default=FLUSH_INTERVAL_S, metavar="S",
                    help="close and fsync a chunk at least this often (what a crash can lose)")
     p.add_argument("--force", action="store_true", help="overwrite an existing FILE")
+    p.add_argument("--server-key", metavar="FILE", default=None,
+                   help="CURVE: the daemon's public key file (or $SCARABD_SERVER_KEY)")
+    p.add_argument("--client-key", metavar="FILE", default=None,
+                   help="CURVE: this client's secret key file (or $SCARABD_CLIENT_KEY)")
     return p.parse_args(argv)
+
 
 
 def main(argv=None) -> int:
     from scarabd.endpoints import default_telemetry_endpoint
+    from scarabd.security import client_curve
 
     args = parse_args(argv)
     stop = Stop()
@@ -416,13 +429,14 @@ def main(argv=None) -> int:
         check_output_path(path)
         if path.exists() and not args.force:
             raise UserError(f"{path}: exists (pass --force to overwrite)")
-    except UserError as exc:
+        curve = client_curve(args.server_key, args.client_key)
+    except (UserError, ValueError) as exc:  # ValueError: KeyFileError
         print(f"scarabd-recorder: {exc}", file=sys.stderr)
         return 2
     endpoint = args.telemetry or os.environ.get("SCARABD_TELEMETRY") or default_telemetry_endpoint()
     try:
         return record(endpoint, path, topics, duration=args.duration, wait=args.wait,
-                      flush_interval=args.flush_interval, overwrite=args.force, stop=stop)
+                      flush_interval=args.flush_interval, overwrite=args.force, stop=stop, curve=curve)
     except OSError as exc:  # disk full, file removed under us: what is on disk stays readable
         print(f"scarabd-recorder: {path}: {exc.strerror or exc}", file=sys.stderr)
         return 1

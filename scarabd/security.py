@@ -155,6 +155,18 @@ def load_secret_key(path: str | Path) -> KeyPair:
     return pair
 
 
+def client_curve(server_key: str | None, client_key: str | None):
+    """A client's CURVE keys from key files (flags, else $SCARABD_SERVER_KEY / $SCARABD_CLIENT_KEY):
+    (client KeyPair, server public key), or None when neither is given; KeyFileError."""
+    server = server_key or os.environ.get("SCARABD_SERVER_KEY")
+    client = client_key or os.environ.get("SCARABD_CLIENT_KEY")
+    if server is None and client is None:
+        return None
+    if server is None or client is None:
+        raise KeyFileError("CURVE needs both --server-key (the daemon's .key) and --client-key (your .key_secret)")
+    return load_secret_key(client), load_public_key(server)
+
+
 def load_public_key(path: str | Path) -> bytes:
     return read_certificate(path).public
 

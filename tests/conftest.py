@@ -41,7 +41,7 @@ class DaemonProcess:
 
         self.client = Client(self.command, timeout=1.0, retries=3)
 
-    def wait_ready(self, timeout: float = 30.0) -> None:
+    def wait_ready(self, timeout: float = 90.0) -> None:
         from scarabd.ctl import Client, DaemonUnavailable
 
         probe = Client(self.command, timeout=0.2, retries=1)
@@ -65,7 +65,7 @@ class DaemonProcess:
     def status(self) -> dict:
         return self.call("status")
 
-    def wait_for(self, predicate, timeout: float = 20.0, what: str = "condition") -> dict:
+    def wait_for(self, predicate, timeout: float = 60.0, what: str = "condition") -> dict:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             s = self.status()

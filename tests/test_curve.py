@@ -175,6 +175,19 @@ def test_curve_daemon_serves_an_authorized_client_and_refuses_others(start_daemo
     r = scarabctl_here(capsys, *common, "--server-key", str(kdir / "server.key"), "status")
     assert r.returncode == 2 and "--client-key" in r.stderr
 
+    # The recorder is a client too: with the keys it records, without them it hears nothing.
+    from scarabd.mcap_export import read_recording
+    from scarabd.recorder import main as recorder
+
+    tmp = kdir.parent
+    r = run_in_process(recorder, capsys, "--telemetry", d.telemetry, "--mcap", str(tmp / "keyed.mcap"),
+                       "--duration", "1", *keyed)
+    assert r.returncode == 0, r.stderr
+    assert len(read_recording(tmp / "keyed.mcap").ticks) > 10
+    r = run_in_process(recorder, capsys, "--telemetry", d.telemetry, "--mcap", str(tmp / "clear.mcap"),
+                       "--duration", "1", "--wait", "1")
+    assert r.returncode == 1 and "no telemetry" in r.stderr and not (tmp / "clear.mcap").exists()
+
     # A second daemon on the same ipc paths finds the first through CURVE instead of stealing them.
     second = subprocess.run([str(VENV_BIN / "scarabd"), "--config", str(cfg), "--hal", "mock", "--log-format", "json",
                              "--command-endpoint", d.command, "--telemetry-endpoint", d.telemetry],

@@ -86,6 +86,31 @@ def test_lifecycle_stand_walk_sit_and_torque_only_off_when_seated():
     assert ("lifecycle", "stopping") in names and ("lifecycle", "inactive") in names
 
 
+def test_a_robot_found_holding_torque_is_adopted_where_it_is_and_sat_down_gently():
+    """After a crash or a watchdog kill the servos still hold the robot up: the new daemon
+    starts from the measured pose (no jump, no torque off under it), sits, then goes limp."""
+    torque, events = Torque(), EventQueue()
+    sup = Supervisor(make_controller, torque, events.post, int(0.5e9))
+    sup.configure(held=True)
+    assert torque.calls == [] and sup.torque_on and sup.state is Lifecycle.STOPPING
+    standing = make_controller()._ik_all(make_controller().stand_feet())
+    q = standing + 0.02 * np.sin(np.arange(18))  # wherever the last run left it
+    goals = sup.step(0, q)
+    assert np.abs(goals - q).max() < 0.01  # the first goals hold the measured pose
+    steps, now = [], 0
+    while sup.state is not Lifecycle.INACTIVE and now < 30_000 * MS:
+        now += 10 * MS
+        g = sup.step(now, q)
+        if g is not None:
+            steps.append(np.abs(g - q).max())
+            q = g.copy()
+    assert sup.state is Lifecycle.INACTIVE and sup.ctl.state is RobotState.SITTING
+    assert torque.calls == [False]  # torque off once, when seated
+    assert max(steps) < 0.05  # a smooth sit, no jump (rad per tick)
+    names = [n for _, n, _ in events.drain()]
+    assert names.index("adopted") < names.index("torque")
+
+
 def test_deadman_stops_walking_and_a_refresh_keeps_it_going():
     sup, torque, events = supervisor(deadman_s=0.5)
     q, now = sup.ctl.sit_joints(), 0

@@ -50,6 +50,15 @@ def _wait_standing(ep, timeout=60.0):
     raise AssertionError(f"not standing after {timeout} s; last status: {status}")
 
 
+def _wait_answering(ep, log_path, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if _ctl(ep, "status").returncode == 0:
+            return
+        time.sleep(0.2)
+    raise AssertionError(log_path.read_text())
+
+
 class Telemetry:
     def __init__(self, endpoint):
         self.ctx = zmq.Context.instance()
@@ -86,15 +95,12 @@ def robot_on_the_bus(tmp_path, request):
         # (test_daemon, test_systemd), and the default timeout by the HAL's own tests.
         config = tmp_path / "scarabd.toml"
         config.write_text("[hal]\npacket_timeout_ms = 20\n[safety]\nmax_consecutive_overruns = 10000\n")
-        daemon, _ = _start([f"{BIN}/scarabd", "--config", str(config), "--hal", "dynamixel", "--port", f"left={ports['left']}",
-                            "--port", f"right={ports['right']}", "--command-endpoint", ep["cmd"],
-                            "--telemetry-endpoint", ep["tel"], "--log-format", "json"], tmp_path, "daemon")
-        for _ in range(100):
-            if _ctl(ep, "status").returncode == 0:
-                break
-            time.sleep(0.2)
-        else:
-            raise AssertionError((tmp_path / "daemon.log").read_text())
+        args = [f"{BIN}/scarabd", "--config", str(config), "--hal", "dynamixel", "--port", f"left={ports['left']}",
+                "--port", f"right={ports['right']}", "--command-endpoint", ep["cmd"],
+                "--telemetry-endpoint", ep["tel"], "--log-format", "json"]
+        daemon, _ = _start(args, tmp_path, "daemon")
+        _wait_answering(ep, tmp_path / "daemon.log")
+        ep["restart"] = lambda: _start(args, tmp_path, "daemon2")[0]  # a second daemon, same robot
         yield ep, daemon
     finally:
         for p in (daemon, emu):
@@ -157,3 +163,39 @@ def test_a_servo_lost_mid_walk_is_reported_and_the_robot_stops_safely(robot_on_t
     assert first > 0 and not ticks[first - 1]["lost"], [(m["tick"], m["lifecycle"], m["lost"]) for m in ticks[:5]]
     assert ticks[-1]["lifecycle"] == "inactive" and ticks[-1]["torque"] is False
     assert daemon.poll() is None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot_on_the_bus", [""], indirect=True)
+def test_a_daemon_killed_with_the_robot_up_is_replaced_without_dropping_it(robot_on_the_bus, tmp_path):
+    """A watchdog kill (SIGABRT) or a crash leaves the servos holding the robot up; systemd
+    restarts scarabd, which must adopt the standing robot and sit it down, not go limp under it."""
+    ep, daemon = robot_on_the_bus
+    assert _ctl(ep, "stand").returncode == 0
+    _wait_standing(ep)
+    daemon.kill()
+    daemon.wait(10)
+    second = ep["restart"]()
+    try:
+        _wait_answering(ep, tmp_path / "daemon2.log")
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            r = _ctl(ep, "status", "--json")
+            if r.returncode == 0 and json.loads(r.stdout)["lifecycle"] == "inactive":
+                break
+            time.sleep(0.2)
+        events = [json.loads(line) for line in (tmp_path / "daemon2.log").read_text().splitlines()
+                  if line.startswith("{")]
+        names = [(e["event"], e.get("new", e.get("enabled"))) for e in events]
+        assert ("adopted", None) in names, names
+        # torque goes off once, at the end of the sit, never at start: the robot was not dropped
+        assert names.count(("torque", False)) == 1
+        assert names.index(("adopted", None)) < names.index(("lifecycle", "stopping")) < names.index(("torque", False))
+        status = json.loads(_ctl(ep, "status", "--json").stdout)
+        assert status["robot"]["state"] == "sitting"
+    finally:
+        second.send_signal(signal.SIGTERM)
+        try:
+            second.wait(15)
+        except subprocess.TimeoutExpired:
+            second.kill()

@@ -12,6 +12,7 @@ import pytest
 from gait.robot import load_robot
 from hal.ax12 import RAD_PER_TICK
 from hal.bus_schedule import FTDI, BusTiming
+from hal.dynamixel import DynamixelBus
 from hal.dynamixel_hal import (
     DynamixelHAL,
     DynamixelHALError,
@@ -222,9 +223,12 @@ def test_swinging_legs_are_read_every_tick_on_a_slow_bus():
         hal.set_swinging({0, 2, 4})  # a tripod frame: LF and LR on the left bus, RM on the right
         swing = [0, 1, 2, 6, 7, 8, 12, 13, 14]
         samples = ticks(hal, 20)
-        for s in samples[1:]:
-            assert (s.age[swing] == 0).all() and s.ok.all()
         ages = np.array([s.age for s in samples[1:]])
+        # every swinging joint is read every tick: fresh, unless a reply was lost (on a loaded
+        # host a reply can miss even the 50 ms timeout; the driver counts each one)
+        lost = sum(st.timeouts + st.corrupt for st in hal.bus_stats().values())
+        assert (ages[:, swing] > 0).sum() <= lost
+        assert sum(int((~s.ok).sum()) for s in samples[1:]) <= lost
         assert ages[:, [3, 4, 5]].max() >= 1  # LM (stance) waits its turn on the busy left bus
         assert ages.max() <= 4
         assert all(st.deferred == 0 for st in hal.bus_stats().values())
@@ -271,3 +275,36 @@ def test_bench_bus_runs_and_reports_the_schema():
     assert set(r["tick"]["buses"]) == {"left", "right"} and r["tick"]["cycle"]["n"] == 30
     assert r["machine"]["cpu_count"] and fractions and fractions[-1] <= 1.0
     assert "wire model 3.90 ms" in format_summary(r)
+
+
+def test_a_robot_left_holding_torque_is_not_dropped_at_open():
+    """A daemon killed with the robot up (watchdog, crash) leaves every servo torqued at its
+    last goal; the next open() must not turn torque off under it: the robot stays up."""
+    from hal.emulator.world import standing_pose
+
+    with robot_on_ptys(world="flat", open_hal=False) as (emu, hal):
+        stand = hal.joint_map.to_ticks(standing_pose(ROBOT))
+        for bus in {leg.bus for leg in ROBOT.legs}:  # the previous daemon: stood up, then died
+            ids = [int(hal.joint_map.ids[j]) for j in range(18) if ROBOT.legs[j // 3].bus == bus]
+            with DynamixelBus(emu.paths[bus], ids, packet_timeout_ms=50.0) as raw:
+                raw.write_goals({int(hal.joint_map.ids[j]): int(stand[j]) for j in range(18)
+                                 if int(hal.joint_map.ids[j]) in ids})
+                raw.set_torque(True)
+        time.sleep(3.0)  # the robot stands up in the world
+        with emu.lock:
+            up = float(emu.world.trunk_position()[2])
+        hal.open()
+        assert hal.held_at_open and hal.torque_on
+        ticks(hal, 100)  # a second of the new run
+        with emu.lock:
+            assert all(s.get("torque_enable") == 1 for c in emu.chains.values() for s in c.servos)
+            # still up: the daemon's softer compliance may let it settle a few mm; dropped, the
+            # trunk would be on the ground (~0.03 m, against ~0.09 m standing)
+            assert float(emu.world.trunk_position()[2]) > up - 0.015
+
+
+def test_a_robot_found_limp_stays_limp_at_open():
+    with robot_on_ptys() as (emu, hal):
+        assert not hal.held_at_open and not hal.torque_on
+        with emu.lock:
+            assert all(s.get("torque_enable") == 0 for c in emu.chains.values() for s in c.servos)

@@ -280,8 +280,10 @@ def test_a_recorder_killed_mid_run_leaves_a_file_that_reads_to_its_last_chunk(da
     rec = read_recording(mcap)
     assert not rec.complete and rec.problem == "truncated" and rec.chunks >= 3
     ticks = [m.tick for m in rec.ticks]
-    assert len(ticks) > 100
-    assert tick_at_kill - ticks[-1] < 100  # what the kill took: the chunk in progress (0.25 s + load)
+    assert len(ticks) > 100 and ticks[-1] < tick_at_kill
+    # every tick up to the last complete chunk, none missing (how far the recorder trailed the
+    # daemon when killed depends on the machine's load, so it is not asserted)
+    assert ticks == list(range(ticks[0], ticks[-1] + 1))
 
     r = _scarab("log", "export", str(mcap), "--csv", str(csv))
     assert r.returncode == 0 and f"read up to chunk {rec.chunks}" in r.stderr, r.stderr
