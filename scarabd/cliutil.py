@@ -56,7 +56,8 @@ def _plain(obj):
 class Progress:
     """A bar on a terminal, a line every few seconds otherwise."""
 
-    def __init__(self, label: str, stream=sys.stderr, every: float = 5.0):
+    def __init__(self, label: str, stream=None, every: float = 5.0):
+        stream = stream or sys.stderr  # looked up now: the caller may have redirected it
         self.label, self.stream, self.every = label, stream, every
         self.tty = stream.isatty()
         self._last = 0.0

@@ -178,3 +178,24 @@ def subscribe():
     for s in socks:
         s.close()
 
+
+
+def scarab(*argv) -> int:
+    """`scarab ARGV` in-process (no interpreter start-up); returns the exit status."""
+    from scarabd import toolbox
+
+    return toolbox.main([str(a) for a in argv])
+
+
+def standing_controller(**kw):
+    """A controller with the threshold estimator and ideal servos, stood up: (controller, joints)."""
+    from estimator.threshold import ThresholdEstimator
+    from gait.controller import Controller, RobotState
+    from gait.robot import load_robot
+
+    c = Controller(load_robot(), ThresholdEstimator(), **kw)
+    q = c.sit_joints()
+    c.stand()
+    while c.state is not RobotState.STANDING:
+        q = c.step(q).copy()
+    return c, q

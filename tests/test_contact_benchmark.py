@@ -11,18 +11,8 @@ from estimator.experiments.contact_benchmark import SCHEMA, must_show
 from estimator.touchdowns import SwingOutcome
 from gait.kinematics import robot_kinematics
 from gait.robot import load_robot
-from scarabd import toolbox
 
-MODULE = "scarabd.cmd_estimators"
-
-
-def scarab(*argv) -> int:
-    saved = toolbox.SUBCOMMAND_MODULES
-    toolbox.SUBCOMMAND_MODULES = tuple(dict.fromkeys(saved + (MODULE,)))
-    try:
-        return toolbox.main([str(a) for a in argv])
-    finally:
-        toolbox.SUBCOMMAND_MODULES = saved
+from conftest import scarab
 
 
 def swing(kind, latency=None, push=None):

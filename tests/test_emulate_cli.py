@@ -10,11 +10,7 @@ import pytest
 
 from hal.dynamixel import Comm, DynamixelBus
 
-# `scarab` with the emulate module registered (a no-op once toolbox lists it)
-SCARAB = [sys.executable, "-c",
-          "import sys, scarabd.toolbox as t; m = 'scarabd.cmd_emulate'; "
-          "t.SUBCOMMAND_MODULES = tuple(t.SUBCOMMAND_MODULES) + (() if m in t.SUBCOMMAND_MODULES else (m,)); "
-          "sys.exit(t.main(sys.argv[1:]))"]
+SCARAB = [os.path.join(os.path.dirname(sys.executable), "scarab")]  # the installed entry point
 
 
 def scarab(*args, timeout=60):

@@ -7,16 +7,11 @@ from gait.controller import CommandRejected, Controller, LegState, RobotState
 from gait.patterns import GAITS, parse_patterns
 from gait.robot import load_robot
 
+from conftest import standing_controller
+
 ROBOT = load_robot()
 
-
-def _standing(**kw):
-    c = Controller(ROBOT, ThresholdEstimator(), **kw)
-    q = c.sit_joints()
-    c.stand()
-    while c.state is not RobotState.STANDING:
-        q = c.step(q).copy()
-    return c, q
+_standing = standing_controller
 
 
 @pytest.mark.parametrize("gait, support", [("tripod", 3), ("wave", 4), ("pentapod", 5)])

@@ -4,20 +4,14 @@ import numpy as np
 import pytest
 
 import gait.controller as controller_module
-from estimator.threshold import ThresholdEstimator
-from gait.controller import Controller, FramePhase, RobotState
+from gait.controller import FramePhase
 from gait.robot import load_robot
+
+from conftest import standing_controller
 
 ROBOT = load_robot()
 
-
-def _standing(**kw):
-    c = Controller(ROBOT, ThresholdEstimator(), **kw)
-    q = c.sit_joints()
-    c.stand()
-    while c.state is not RobotState.STANDING:
-        q = c.step(q).copy()
-    return c, q
+_standing = standing_controller
 
 
 def _count_plans(monkeypatch):

@@ -5,19 +5,8 @@ import numpy as np
 import pytest
 
 from estimator.logio import JointLog, read_log, write_log
-from scarabd import toolbox
 
-MODULE = "scarabd.cmd_estimators"
-
-
-def scarab(*argv) -> int:
-    """`scarab ARGV` in-process, with our subcommands registered (toolbox lists them once wired)."""
-    saved = toolbox.SUBCOMMAND_MODULES
-    toolbox.SUBCOMMAND_MODULES = tuple(dict.fromkeys(saved + (MODULE,)))
-    try:
-        return toolbox.main([str(a) for a in argv])
-    finally:
-        toolbox.SUBCOMMAND_MODULES = saved
+from conftest import scarab
 
 
 def one_error_line(capsys) -> str:
