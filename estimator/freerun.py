@@ -176,6 +176,12 @@ class LegModel:
         self.fn = G * grav.femur_near
         self.tf = G * grav.tibia_far
 
+    def copy(self) -> "LegModel":
+        out = LegModel.__new__(LegModel)
+        out.rows = [list(row) for row in self.rows]
+        out.fn, out.tf = self.fn, self.tf
+        return out
+
     def regressors(self, th, w, u) -> list[tuple]:
         s = math.sin(th[1] + th[2])
         grav = (0.0, -(self.fn * math.cos(th[1]) + self.tf * s), -self.tf * s)
@@ -230,21 +236,29 @@ class FastRecursivePredictionError:
         self.s_th = np.zeros((3, m))
         self.s_w = np.zeros((3, m))
 
+    def reset_position_sensitivity(self) -> None:
+        """The position was re-anchored on a measurement but the velocity kept (the descent's
+        anchor): the velocity still depends on the parameters."""
+        self.s_th = np.zeros_like(self.s_th)
+
     def propagate(self, phis, d_th, d_w) -> None:
         psi = np.array([[f[i] for i in ADAPTED_INDEX] for f in phis])
         jac = np.array([d_th, d_w])
         self.s_w = psi + jac[0][:, None] * self.s_th + jac[1][:, None] * self.s_w
         self.s_th += self.s_w
 
-    def update(self, error) -> None:
-        """error (3,): measured - predicted position at this tick."""
+    def update(self, error, weight: float = 1.0) -> None:
+        """error (3,): measured - predicted position at this tick; `weight`: how many ordinary
+        samples this one counts as (weighted least squares)."""
         lam = self.forgetting
-        x = self.s_th
+        x = self.s_th if weight == 1.0 else self.s_th * math.sqrt(weight)
         px = (self.p @ x[:, :, None])[:, :, 0]
         denom = lam + (x * px).sum(axis=1)  # >= lam: P stays positive semi-definite
         gain = px / denom[:, None]
         m = self.max_error
         err = [m if e > m else (-m if e < -m else e) for e in error]
+        if weight != 1.0:
+            err = [e * math.sqrt(weight) for e in err]
         delta = (gain * np.array(err)[:, None]).tolist()
         for j in range(3):
             row = self.leg.rows[j]

@@ -12,15 +12,25 @@ model's free-run residuals on free motion of the same kind as the decision is ma
 descents of swings in the air, `calibrate`), never from a hand-set constant: drift_j is a high
 quantile of d_j, h_j the largest CUSUM the free data produced times a safety factor.
 
-Adaptation. While a leg swings up (the contact check is off, the foot has left the ground)
-its model's parameters follow a recursive prediction-error method (RLS on the free run's own
-parameter sensitivities). The adapted parameters stay per leg and can be reset. Known limit
-(measured, rough terrain, tripod): a payload or a lighter link is followed, but a rubber band
-(spring), mud (Coulomb friction) or a loosened joint (backlash) is not: what the ascent teaches
-does not carry over the apex, where the goal reverses and such a leg lingers where the model
-moves on, so the descent's residual grows as under a contact (premature stops). Tried and
-measured worse: a Kalman observer with a per-swing load state, and an EKF adapting the
-parameters as states (both learn the ascent, both fail the descent).
+Adaptation (`estimator.freerun_adapt`). Each swing's goals and measurements from the lift-off
+re-anchor on are recorded; when the leg's next swing starts, the part known to be free (up to
+`MARGIN` ticks before the detection, or the ascent alone if nothing was detected) is replayed
+through a recursive prediction-error update of a candidate copy of the leg's parameters, spread
+over the following update calls. The candidate is projected into a region around the trained
+parameters and replaces them (from the next swing start on) only if its free-run error on that
+segment and on the last accepted one is no larger than the trained model's. Why descents too:
+learning from the ascent alone (the earlier design, live RPEM after LIFT_OFF_TICKS) does not
+carry over the apex, where the goal reverses and a leg with a spring, friction or play lingers
+where the model moves on, so the descent's residual grew as under a contact (premature stops;
+measured: weight(t) 29/100, loosen(t) 28.7/100 against 0 unadapted). Also tried and measured
+worse: a Kalman observer with a per-swing load state, an EKF adapting the parameters as states.
+
+Thresholds under adaptation. drift, h and r_max stay those calibrated on the trained model: the
+acceptance rule only admits a model whose free-run error on the leg's recent free motion is no
+larger than the trained model's, so the trained model's free-motion residual levels remain an
+upper bound for it and the decision does not become more trigger-happy. (Re-estimating them from
+the adapted model's own recent residuals would need many swings per leg to reach the 0.99
+quantile and the CUSUM peak it is set from; not done.)
 
 State. Reset from the measurement (at rest) at swing start, as the gait requires; the position is
 re-anchored on the measurement twice more, never the velocity: after the lift-off ticks (a loaded
@@ -36,7 +46,8 @@ from pathlib import Path
 import numpy as np
 
 from estimator import model_store
-from estimator.freerun import N_FEATURES, FastRecursivePredictionError, GravityShape, LegModel
+from estimator.freerun import N_FEATURES, GravityShape, LegModel
+from estimator.freerun_adapt import MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
 from gait.contact import Estimate
 from gait.robot import JOINT_NAMES
 from hal.ax12 import RAD_PER_TICK
@@ -46,7 +57,7 @@ DRIFT_QUANTILE = 0.99  # free-motion d below this level does not accumulate
 H_SAFETY = 1.5  # h_j = H_SAFETY x the largest free-motion CUSUM, and at least H_MIN
 H_MIN = 2 * RAD_PER_TICK
 R_MAX_SAFETY = 1.3
-LIFT_OFF_TICKS = 25  # swing ticks before adaptation starts: the foot is still unloading
+LIFT_OFF_TICKS = 25  # swing ticks before the first re-anchor: the foot is still unloading
 MOVING = 1e-4  # rad per tick: below this the model is "at rest" and |r| is used unsigned
 
 
@@ -94,7 +105,8 @@ def calibrate(residuals: list[np.ndarray], velocities: list[np.ndarray],
 class _LegState:
     """One swinging leg, in plain floats: the free run's state and the decision's CUSUM."""
 
-    __slots__ = ("th", "w", "last_measured", "cusum", "ticks", "checking")
+    __slots__ = ("th", "w", "last_measured", "cusum", "ticks", "checking",
+                 "goals", "meas", "anchor", "descent", "detected")
 
     def __init__(self, measured: list[float]):
         self.th = list(measured)
@@ -103,6 +115,28 @@ class _LegState:
         self.cusum = [0.0, 0.0, 0.0]
         self.ticks = 0
         self.checking = False
+        # the swing's record for adaptation (from the lift-off re-anchor on)
+        self.goals: list | None = None
+        self.meas: list | None = None
+        self.anchor: tuple | None = None
+        self.descent: int | None = None
+        self.detected: int | None = None
+
+    def free_segment(self) -> FreeSegment | None:
+        """The part of this swing known to be free of contact (module doc), or None."""
+        if self.goals is None:
+            return None
+        if self.detected is not None:
+            end = self.detected - MARGIN
+        elif self.descent is not None:
+            end = self.descent  # nothing detected: a missed contact could be anywhere after
+        else:
+            return None  # never checked (an open-loop swing): where it touched down is unknown
+        end = min(end, MAX_SAMPLES)
+        if end <= 0:
+            return None
+        d = self.descent if self.descent is not None and 0 < self.descent < end else None
+        return FreeSegment(tuple(self.goals[:end]), tuple(self.meas[:end]), self.anchor[0], self.anchor[1], d)
 
 
 class FreeRunModel:
@@ -157,8 +191,9 @@ class FreeRunModel:
 class FreeRunEstimator:
     """ContactEstimator over a FreeRunModel, with per-leg online adaptation.
 
-    The per-tick path runs on plain floats (`LegModel`) and the adaptation on arrays batched
-    over the joints (`FastRecursivePredictionError`): `time_update` measures it."""
+    The per-tick path runs on plain floats (`LegModel`); adaptation records the swing and
+    spends a bounded amount of work per call on finished swings (`SwingReplayAdaptation`):
+    `time_update` measures it."""
 
     def __init__(self, model: FreeRunModel, *, adapt: bool = True, name: str = KIND):
         self.model = model
@@ -166,7 +201,7 @@ class FreeRunEstimator:
         self.adapt = adapt
         self._legs: dict[int, _LegState] = {}
         self._models: dict[int, LegModel] = {}
-        self._rls: dict[int, FastRecursivePredictionError] = {}
+        self._adapt: dict[int, SwingReplayAdaptation] = {}
         cal = model.calibration
         self._drift = cal.drift.tolist()
         self._h = cal.cusum_h.tolist()
@@ -185,16 +220,31 @@ class FreeRunEstimator:
 
     def reset_adaptation(self) -> None:
         self._models.clear()
-        self._rls.clear()
+        self._adapt.clear()
+
+    def adaptation(self, leg: int) -> SwingReplayAdaptation:
+        ad = self._adapt.get(leg)
+        if ad is None:
+            ad = self._adapt[leg] = SwingReplayAdaptation(LegModel(self.model.params, self.model.grav),
+                                                          self.model.psi_rms)
+        return ad
 
     def adaptation_updates(self, leg: int) -> int:
-        rls = self._rls.get(leg)
-        return 0 if rls is None else rls.updates
+        """Replayed samples in the accepted updates of `leg` so far."""
+        ad = self._adapt.get(leg)
+        return 0 if ad is None else ad.stats["steps"]
 
     def model_velocity(self, leg: int) -> np.ndarray:
         return np.array(self._legs[leg].w)
 
     def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
+        if self.adapt:
+            ad = self.adaptation(leg)
+            prev = self._legs.get(leg)
+            seg = prev.free_segment() if prev is not None else None
+            if seg is not None:
+                ad.submit(seg)
+            self._models[leg] = ad.accepted  # a swing runs on one model from start to end
         # A swing starts from rest: the state is the measurement with zero velocity.
         self._legs[leg] = _LegState([float(v) for v in measured])
 
@@ -206,21 +256,22 @@ class FreeRunEstimator:
         model = self._model(leg)
         y = measured.tolist() if isinstance(measured, np.ndarray) else [float(v) for v in measured]
         u = goal.tolist() if isinstance(goal, np.ndarray) else [float(v) for v in goal]
-        adapting = self.adapt and not checking and st.ticks >= LIFT_OFF_TICKS
-        rls = self._rpe(leg, model) if adapting else None
         if st.ticks == LIFT_OFF_TICKS or (checking and not st.checking):
             # Re-anchor the position on the last measurement known to be free of contact: once
             # the foot has unloaded (the lift-off transient of a loaded leg is not in the model)
             # and when the descent begins. The velocity stays the model's own: no measured
             # derivative (10-bit, noisy) enters the free run.
             st.th = list(st.last_measured)
-            if rls is not None:
-                rls.reset_sensitivity()
+            if self.adapt and st.ticks == LIFT_OFF_TICKS:
+                st.goals, st.meas, st.anchor = [], [], (tuple(st.th), tuple(st.w))
+            if checking and not st.checking and st.goals is not None:
+                st.descent = len(st.goals)
         st.checking = checking
+        if st.goals is not None and st.detected is None and len(st.goals) <= MAX_SAMPLES + MARGIN:
+            st.goals.append(u)
+            st.meas.append(y)
         th, w = st.th, st.w
         phis = model.regressors(th, w, u)
-        if rls is not None:
-            d_th, d_w = model.jacobians(th, w, u, phis)
         v = model.velocities(phis)
         r = [0.0, 0.0, 0.0]
         for j in range(3):
@@ -239,38 +290,38 @@ class FreeRunEstimator:
                 cusum[j] = c if c > 0.0 else 0.0
                 if c > self._h[j] or abs(rj) > self._r_max[j]:
                     contact = True
-        elif rls is not None:
-            rls.propagate(phis, d_th, d_w)
-            rls.update([-r[0], -r[1], -r[2]])
+            if contact and st.goals is not None and st.detected is None:
+                st.detected = len(st.goals) - 1
+        if self.adapt:
+            ad = self._adapt.get(leg)
+            if ad is not None and ad.busy:
+                ad.work()
         return Estimate(np.array(th), np.array(r), contact)
-
-    def _rpe(self, leg: int, model: LegModel) -> FastRecursivePredictionError:
-        rls = self._rls.get(leg)
-        if rls is None:
-            rls = self._rls[leg] = FastRecursivePredictionError(model, self.model.psi_rms)
-        return rls
 
 
 def time_update(model: FreeRunModel, n: int = 2000, *, adapting: bool = True, repeats: int = 5,
                 clock: str = "wall") -> float:
-    """Median microseconds per `FreeRunEstimator.update` of one leg (prediction, decision and,
-    with adapting=True, the adaptation step), over `repeats` runs of n calls on a moving goal.
+    """Median microseconds per `FreeRunEstimator.update` of one leg, over `repeats` runs of n
+    calls: swings of 100 ticks on a moving goal (80 ascending, 20 checked), the leg 3 mrad off
+    the model (a changed leg). adapting=True: adaptation on, so most calls also replay a finished
+    swing (the first swing's calls have none; steady state ~3/4 of the calls do work).
     clock="cpu": process CPU time instead of wall time (for a loaded machine)."""
     from estimator.freerun import time_update as _time
 
-    est = FreeRunEstimator(model, adapt=True)
+    est = FreeRunEstimator(model, adapt=adapting)
     q = np.array([0.0, 0.3, -0.3])
-    est.start_swing(0, q, q)
     goals = [q + np.array([0.1 * np.sin(0.05 * i), 0.2 * np.sin(0.03 * i), 0.2 * np.sin(0.04 * i)])
-             for i in range(256)]
-    for _ in range(LIFT_OFF_TICKS):
-        est.update(0, q, q, False)
-    state = {"k": 0, "meas": q}  # the leg moves as the model says, 3 mrad off (a changed leg)
+             for i in range(100)]
+    state = {"k": 0, "meas": q}
 
     def call():
-        k = state["k"]
-        state["k"] = k + 1
-        e = est.update(0, goals[k & 255], state["meas"], not adapting)
+        k = state["k"] % 100
+        state["k"] += 1
+        if k == 0:
+            est.start_swing(0, state["meas"], goals[0])
+        e = est.update(0, goals[k], state["meas"], k >= 80)
         state["meas"] = e.expected + 0.003
 
+    for _ in range(200):  # two swings: the adaptation's queue is in its steady state
+        call()
     return 1e6 * _time(call, n, repeats, clock)

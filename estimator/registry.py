@@ -33,10 +33,14 @@ NEEDS_MODEL = ("linear", "poly", "relu")
 # Trained by `scarab train vanilla.csv --kind oe --air-swings 60 --seed 0` on the seed's vanilla
 # dataset (LF, on the block); see estimator/models/README.md.
 DEFAULT_OE_MODEL = Path(__file__).with_name("models") / "oe-vanilla.model"
-# Online adaptation of oe stays off by name: measured (rough, tripod, seed 1, shipped model), the
-# recursive prediction-error adaptation drifts over a long walk on an unchanged leg (2.5 m: 7
-# premature stops; 5 m: a fall at 3.6 m) where the fixed model walks 5 m with 256/256 touchdowns.
-# FreeRunEstimator(model, adapt=True) keeps it for experiments.
+# Online adaptation of oe (estimator.freerun_adapt: free segments of finished swings, projected,
+# accepted only if no worse than the trained model) stays off by name. Measured in the contact
+# benchmark of 2026-12-12 06:49Z (docs/contact-benchmark.md): adapted = vanilla on halved(t),
+# weight(t), weight(f), loosen(t) (all meet the criteria), fewer premature stops on rubber(t)
+# 17.2 vs 80.7, rubber(f) 81.4 vs 88.5, rubber(f,t) 75.3 vs 88.9 per 100 swings, but lower recall
+# on rubber(f) 95.8 % and rubber(f,t) 88.4 % against 100 % (late detections): not at least as good
+# everywhere. With adaptation on, 5 m rough tripod walks (seeds 1 and 2, shipped model) do not
+# fall, 256/256 touchdowns, 0 premature. FreeRunEstimator(model, adapt=True) for experiments.
 OE_ADAPT = False
 NO_MODEL = ("threshold",)
 

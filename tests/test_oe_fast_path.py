@@ -7,7 +7,7 @@ import pytest
 
 from estimator import registry
 from estimator.air_calibration import NEVER, replace_calibration
-from estimator.freerun import GravityShape, RecursivePredictionError, state_jacobians, step
+from estimator.freerun import GravityShape, step
 from estimator.oe import LIFT_OFF_TICKS, Calibration, FreeRunEstimator, FreeRunModel, time_update
 from gait.robot import load_robot
 
@@ -21,28 +21,6 @@ PARAMS = np.array([
 PSI_RMS = np.full_like(PARAMS, 0.5)
 
 
-def reference_swing(params, rpe, goals, meas, descent):
-    """The estimator's algorithm written with the array functions (the original implementation)."""
-    th, w, last = meas[0].copy(), np.zeros(3), meas[0].copy()
-    out = []
-    for k in range(len(goals)):
-        checking = k >= descent
-        adapting = not checking and k >= LIFT_OFF_TICKS
-        if k == LIFT_OFF_TICKS or k == descent:
-            th = last.copy()
-            rpe.reset_sensitivity()
-        p = rpe.params
-        if adapting:
-            d_th, d_w = state_jacobians(th, w, goals[k], p, GRAV)
-        th, w, phi = step(th, w, goals[k], p, GRAV)
-        last = meas[k].copy()
-        if adapting:
-            rpe.propagate(phi, d_th, d_w)
-            rpe.update(meas[k] - th)
-        out.append(th.copy())
-    return np.array(out)
-
-
 def swing(seed):
     rng = np.random.default_rng(seed)
     t = np.arange(90)[:, None]
@@ -51,20 +29,28 @@ def swing(seed):
     return goals, meas
 
 
-def test_fast_path_computes_what_the_array_reference_computes_adaptation_included():
+def test_the_fast_path_computes_what_the_array_step_computes_and_adaptation_changes_models_between_swings():
     model = FreeRunModel(PARAMS, GRAV, replace_calibration(FreeRunModel(PARAMS, GRAV, None), NEVER).calibration,
                          psi_rms=PSI_RMS)
     est = FreeRunEstimator(model, adapt=True)
-    rpe = RecursivePredictionError(PARAMS, PSI_RMS)
     for seed in range(4):  # adaptation carries over from swing to swing
         goals, meas = swing(seed)
-        expected = reference_swing(PARAMS, rpe, goals, meas, descent=60)
+        params = est.params(2) if seed else PARAMS
         est.start_swing(2, meas[0], goals[0])
+        used = est.params(2)  # the model this swing runs on, fixed until the next swing starts
+        th, w, last, expected = meas[0].copy(), np.zeros(3), meas[0].copy(), []
+        for k in range(len(goals)):
+            if k in (LIFT_OFF_TICKS, 60):
+                th = last.copy()
+            th, w, _ = step(th, w, goals[k], used, GRAV)
+            last = meas[k].copy()
+            expected.append(th.copy())
         fast = np.array([est.update(2, goals[k], meas[k], k >= 60).expected for k in range(len(goals))])
-        assert np.allclose(fast, expected, atol=1e-12, rtol=0)
-    assert np.allclose(est.params(2), rpe.params, atol=1e-12, rtol=0)
-    assert est.adaptation_updates(2) == rpe.updates > 0
-    assert not np.allclose(est.params(2), PARAMS)  # it did adapt
+        assert np.allclose(fast, np.array(expected), atol=1e-12, rtol=0)
+        assert np.array_equal(est.params(2), used)
+        if seed == 0:
+            assert np.array_equal(used, params)
+    assert est.adaptation_updates(2) > 0 and not np.allclose(est.params(2), PARAMS)  # it did adapt
     est.reset_adaptation()
     assert np.array_equal(est.params(2), PARAMS)
 

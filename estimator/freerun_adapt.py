@@ -1,0 +1,222 @@
+"""Online adaptation of one leg's free-run model from the free part of its finished swings.
+
+Why after the fact. The contact decision runs on the descent, so the descent is what the model
+must get right; but while a leg descends nobody knows yet which samples are free. Once the swing
+is over they are known: a detection never comes before the contact it reports except when it is
+premature, and then everything before it was free too; a true detection comes at most a few ticks
+(`MARGIN`) after the contact. So each swing's samples from the lift-off re-anchor up to `MARGIN`
+ticks before the detection are a free segment (a swing that ended without a detection gives its
+ascent only: a missed contact cannot be located). Learning from the ascent alone does not carry
+over the apex (oe.py); the segment spans ascent, apex and the free descent.
+
+What a segment does. It is replayed, exactly as the live estimator ran it (same state anchors),
+through a recursive prediction-error update (`FastRecursivePredictionError`) of a *candidate*
+copy of the accepted parameters, a descent sample weighing DESCENT_WEIGHT ascent samples; the decision keeps using the accepted parameters meanwhile.
+The work is spread over later `update` calls (`WORK_PER_CALL`), never done in one tick.
+
+Bounds, so it cannot drift:
+  * projection: after every step each adapted parameter stays within
+    |p - p_trained| <= BOUND_RAD / psi_rms (psi_rms: the RMS sensitivity of the predicted position
+    to that parameter on training motion), i.e. no single parameter can move the free run by more
+    than about BOUND_RAD (10 AX-12 ticks) over training-like motion;
+  * covariance: after each segment, each joint's trace(P) is brought back between COV_FLOOR x
+    and 1 x its prior trace (forgetting cannot inflate it past the prior, nor can it collapse
+    so that the adaptation stops tracking);
+  * acceptance: the candidate replaces the accepted parameters only if its free-run squared error
+    is no larger than the *trained* model's on the segment it learned from and on the last
+    accepted segment (held out from this fit). A segment that holds contact teaches a model that
+    predicts a blocked leg; such a model loses on free motion, so it is refused. An unchanged leg
+    therefore never ends up with a model that is worse than the trained one on its recent motion.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimator.freerun import ADAPTED_INDEX, FastRecursivePredictionError, LegModel
+
+MARGIN = 2  # ticks before a detection that may already hold the contact: covers a latency of 2
+# (the benchmark's median; a 3-tick detection leaves its first contact sample in, where the
+# deflection is still within the error clip)
+MIN_SAMPLES = 20  # shorter free segments carry too little to learn from
+MAX_SAMPLES = 400  # a segment longer than this (a stuck swing) is cut to its first MAX_SAMPLES
+BOUND_RAD = 0.05  # projection region, in rad of free-run position per parameter (see above)
+COV_FLOOR = 0.02  # trace(P) >= COV_FLOOR x prior trace: adaptation keeps tracking
+FORGETTING = 0.998
+# A free descent sample counts as this many ascent samples in the update: the decision runs on
+# the descent, and a premature stop leaves only a few of them per swing.
+DESCENT_WEIGHT = 20.0
+PRIOR_SAMPLES = 300.0  # the trained parameters count as this many samples (a few swings)
+MAX_ERROR = 0.01  # rad: per-sample error clip of the update (one wild sample cannot throw the
+# candidate far; measured: a 0.05 clip with a 100-sample prior did worse on rubber(f))
+# Work units per `update` call: one replayed RPEM step costs 1 (~40 us), one evaluation tick of a
+# free run 0.1 (~4 us), so a call spends at most ~40-50 us on adaptation.
+WORK_PER_CALL = 1.0
+FIT_COST = 1.0
+EVAL_COST = 0.1
+
+
+@dataclass(frozen=True)
+class FreeSegment:
+    """Free samples of one swing: goal and measurement of each tick from the lift-off re-anchor
+    on, the state the live run had there, and where the descent's re-anchor happened."""
+
+    goals: tuple  # T x 3 floats
+    meas: tuple  # T x 3 floats
+    anchor_th: tuple  # 3 floats: the position the run was re-anchored on before tick 0
+    anchor_w: tuple  # 3 floats: the model velocity it kept
+    descent: int | None  # index of the first descent tick (re-anchored on meas[descent - 1])
+
+    def __len__(self) -> int:
+        return len(self.goals)
+
+
+def free_run_sse(model: LegModel, seg: FreeSegment):
+    """Generator: the squared free-run error of `model` on `seg`, summed over ticks and joints,
+    run as the live estimator runs it. Yields once per tick; the total is its return value."""
+    th, w = list(seg.anchor_th), list(seg.anchor_w)
+    sse = 0.0
+    for k in range(len(seg)):
+        if k == seg.descent:
+            th = list(seg.meas[k - 1])
+        v = model.velocities(model.regressors(th, w, seg.goals[k]))
+        y = seg.meas[k]
+        for j in range(3):
+            w[j] = v[j]
+            th[j] += v[j]
+            sse += (th[j] - y[j]) ** 2
+        yield
+    return sse
+
+
+def _run(gen, stats: dict, key: str):
+    """Drive a generator to its end, yielding EVAL_COST per step; store its return value."""
+    while True:
+        try:
+            next(gen)
+        except StopIteration as done:
+            stats[key] = done.value
+            return
+        yield EVAL_COST
+
+
+class SwingReplayAdaptation:
+    """One leg's adaptation: accepted parameters, the covariance, the queue of free segments."""
+
+    def __init__(self, trained: LegModel, psi_rms: np.ndarray):
+        self.trained = trained
+        self.accepted = trained.copy()
+        rms = np.asarray(psi_rms, dtype=float)
+        base = np.array(trained.rows)
+        with np.errstate(divide="ignore"):
+            bound = np.where(rms > 1e-12, BOUND_RAD / rms, 0.0)
+        self.lower = (base - bound).tolist()
+        self.upper = (base + bound).tolist()
+        probe = FastRecursivePredictionError(trained, psi_rms, forgetting=FORGETTING, prior_samples=PRIOR_SAMPLES,
+                                             max_error=MAX_ERROR)
+        self.p = probe.p.copy()
+        self.p_prior_trace = probe.p.trace(axis1=1, axis2=2).copy()
+        self.p_prior = probe.p.copy()
+        self.held_out: FreeSegment | None = None
+        self.pending: FreeSegment | None = None
+        self._job = None
+        self._credit = 0.0
+        self.stats = {"accepted": 0, "refused": 0, "dropped": 0, "steps": 0}
+        self.last_decision: dict | None = None
+
+    # --- segments in -------------------------------------------------------------------------
+
+    def submit(self, seg: FreeSegment) -> None:
+        """A finished swing's free segment. While one is being worked on, the newest waits and
+        an older waiting one is dropped (the leg's latest motion matters most)."""
+        if len(seg) < MIN_SAMPLES:
+            return
+        if self.pending is not None:
+            self.stats["dropped"] += 1
+        self.pending = seg
+
+    @property
+    def busy(self) -> bool:
+        return self._job is not None or self.pending is not None
+
+    def work(self, budget: float = WORK_PER_CALL) -> None:
+        """Spend up to `budget` work units on the queued segments (called once per tick)."""
+        self._credit = min(self._credit + budget, budget)
+        while self._credit > 0.0:
+            if self._job is None:
+                if self.pending is None:
+                    self._credit = 0.0
+                    return
+                self._job = self._process(self.pending)
+                self.pending = None
+            try:
+                self._credit -= next(self._job)
+            except StopIteration:
+                self._job = None
+
+    def finish(self) -> None:
+        """Do all queued work now (tests, offline use)."""
+        while self.busy:
+            self.work(1e9)
+
+    # --- the job -----------------------------------------------------------------------------
+
+    def _project(self, rows) -> None:
+        lo, hi = self.lower, self.upper
+        for j in range(3):
+            row, a, b = rows[j], lo[j], hi[j]
+            for f in ADAPTED_INDEX:
+                v = row[f]
+                row[f] = a[f] if v < a[f] else (b[f] if v > b[f] else v)
+
+    def _bound_covariance(self, p: np.ndarray) -> None:
+        tr = p.trace(axis1=1, axis2=2)
+        for j in range(3):
+            top = self.p_prior_trace[j]
+            if tr[j] > top:
+                p[j] *= top / tr[j]
+            elif tr[j] < COV_FLOOR * top:
+                p[j] += self.p_prior[j] * ((COV_FLOOR * top - tr[j]) / top)
+
+    def _process(self, seg: FreeSegment):
+        cand = self.accepted.copy()
+        rpe = FastRecursivePredictionError(cand, None, forgetting=FORGETTING, max_error=MAX_ERROR)
+        rpe.p = self.p.copy()
+        th, w = list(seg.anchor_th), list(seg.anchor_w)
+        for k in range(len(seg)):
+            if k == seg.descent:
+                th = list(seg.meas[k - 1])
+                rpe.reset_position_sensitivity()
+            u, y = seg.goals[k], seg.meas[k]
+            phis = cand.regressors(th, w, u)
+            d_th, d_w = cand.jacobians(th, w, u, phis)
+            v = cand.velocities(phis)
+            for j in range(3):
+                w[j] = v[j]
+                th[j] += v[j]
+            rpe.propagate(phis, d_th, d_w)
+            rpe.update([y[0] - th[0], y[1] - th[1], y[2] - th[2]],
+                       DESCENT_WEIGHT if seg.descent is not None and k >= seg.descent else 1.0)
+            self._project(cand.rows)
+            yield FIT_COST
+        # once per segment: within a segment forgetting can inflate P by 1/0.998^T (~1.2x)
+        self._bound_covariance(rpe.p)
+        sse: dict = {}
+        yield from _run(free_run_sse(cand, seg), sse, "candidate")
+        yield from _run(free_run_sse(self.trained, seg), sse, "trained")
+        ok = sse["candidate"] <= sse["trained"]
+        if ok and self.held_out is not None:
+            yield from _run(free_run_sse(cand, self.held_out), sse, "candidate_held_out")
+            yield from _run(free_run_sse(self.trained, self.held_out), sse, "trained_held_out")
+            ok = sse["candidate_held_out"] <= sse["trained_held_out"]
+        self.last_decision = {"accepted": ok, **sse}
+        if ok:
+            self.accepted = cand
+            self.p = rpe.p
+            self.held_out = seg
+            self.stats["accepted"] += 1
+            self.stats["steps"] += len(seg)
+        else:
+            self.stats["refused"] += 1
+
