@@ -117,6 +117,43 @@ def test_segments_never_span_a_time_gap_and_the_split_interleaves():
     assert len(held) == 2 and segs[2] in held and segs[5] in held and not set(map(id, fit)) & set(map(id, held))
 
 
+def test_segments_carry_the_log_header_and_the_rows_before_them_within_a_run():
+    n = 500
+    t = np.arange(n) * 0.01
+    t[250:] += 1.0  # a pause
+    q = np.arange(n, dtype=float)[:, None] * np.ones(3)
+    log = JointLog({"period": "0.01", "source": "bench day 2", "kp": "32"}, t, None, ("coxa", "femur", "tibia"), q, q)
+    segs = make_segments(log, 100)
+    assert all(s.info["source"] == "bench day 2" and s.info["kp"] == "32" for s in segs)
+    assert [s.info["row"] for s in segs[:2]] == ["0", "100"]
+    assert len(segs[0].before_set) == 0
+    assert np.array_equal(segs[1].before_meas[:, 0], np.arange(70, 100))  # HISTORY rows, past only
+    assert len(segs[3].before_set) == 0  # the first segment after the pause: no history across it
+
+
+def test_backlash_replay_finds_the_motor_inside_the_play_from_the_history(plant):
+    """The measured start shows the link, not where the motor sits in the play; fitted on the
+    rows before each segment, the replay of a limit-cycling loose coxa (the plant's own,
+    quantised like the sensor) is at least twice as close as the gravity-side guess."""
+    from gait.robot import load_robot
+    from hal.emulator.world import standing_pose
+
+    site = _site(plant, "backlash:coxa")
+    n = 650
+    pose = standing_pose(load_robot())[:3]
+    goal = np.tile(pose, (n, 1))
+    goal[:, 0] += 0.1 * ((np.arange(n) // 130) % 2)  # steps that set the loose joint cycling
+    truth = plant.simulate([Segment(goal, np.tile(pose, (n, 1)), 0.0, {})], {}, [(site, [0.09])])[0]
+    log = JointLog({"period": "0.01", "source": "plant"}, np.arange(n) * 0.01, None, plant.joints, goal,
+                   np.round(truth / RAD_PER_TICK) * RAD_PER_TICK)
+    rmse = {}
+    for h in (0, 30):
+        segs = make_segments(log, history=h)[1:]
+        r = residuals(plant.simulate(segs, {}, [(site, [0.09])]), segs)
+        rmse[h] = np.sqrt(np.mean(r[:, 0] ** 2))
+    assert rmse[30] < 0.5 * rmse[0], rmse
+
+
 def test_checks_catch_missing_joints_short_logs_constant_joints_and_other_legs(logs):
     log = read_log(logs["vanilla"])
     two = JointLog(dict(log.meta), log.t, None, ("coxa", "femur"), log.set[:, :2], log.meas[:, :2])

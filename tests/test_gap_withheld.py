@@ -1,7 +1,7 @@
 """The withheld-effect suite of `scarab gap` (issue 7, "Must show"): logs made in the MuJoCo
 world with DESIGN 5.3 effects at random sites and magnitudes (seeded; ranges in
 estimator/gap/withheld.py), diagnosed blind by the fast leg plant against a vanilla reference.
-Slow: ~10 diagnoses of ~30-70 s each on this machine; the logs are generated once per session."""
+Slow: 10 diagnoses of ~30-70 s each on this machine; the logs are generated once per session."""
 from __future__ import annotations
 
 import json
@@ -37,25 +37,39 @@ def calibration(suite_dir):
     return withheld.calibration_for(suite_dir)
 
 
-def test_single_effects_are_named_with_their_site_and_the_gap_shrinks(suite_dir, calibration):
+@pytest.fixture(scope="session")
+def single_rows(suite_dir, calibration):
+    """Every effect once (8 logs, the first rows of the table in docs/gap.md), diagnosed blind."""
     cases = [c for c in withheld.draw_cases(SEED, draws=1, pairs=0, offsets=0) if c.truth]
-    rows = [withheld.run_case(c, suite_dir, calibration) for c in cases]
-    summary = withheld.summarize(rows)
-    detail = "\n".join(f"{r['case']}: truth {r['truth']} top1 {r['top1']} shrink {r['top1_shrink']} "
-                       f"above floor {r['top1_shrink_above_floor']}" for r in rows)
-    # every effect once (8 logs); docs/gap.md has the larger run. Logs whose gap the diagnosis
-    # itself finds below its threshold (e.g. a torque cap the motion never reaches) say none.
-    assert summary["visible_top1_accuracy"] >= 0.85, detail
-    assert all(r["status"] == "none" for r in rows if r["gap_before"] < withheld_min_gap()), detail
-    # Known limitation, not met (docs/gap.md, "Backlash"): a loose joint near zero gravity
-    # load limit-cycles on the servo, a free-run replay cannot match the cycle's phase, so
-    # backlash ranks first but its shrink is not held to 70 %.
-    # Shrink is counted against the floor the calibrated plant leaves on the vanilla reference
-    # (~0.35 mrad): a 1.5 mrad gap cannot shrink by more than ~75 % in plain terms, however right
-    # the effect. docs/gap.md lists the plain shrink too.
-    for r in rows:
-        if r["top1_correct"] and not r["truth"][0].startswith("backlash"):
-            assert r["top1_shrink_above_floor"] >= 0.7, detail
+    return [withheld.run_case(c, suite_dir, calibration) for c in cases]
+
+
+def _detail(rows) -> str:
+    return "\n".join(f"{r['case']}: truth {r['truth']} top1 {r['top1']} shrink {r['top1_shrink']} "
+                      f"gap before {r['gap_before']}" for r in rows)
+
+
+def test_single_effects_are_named_with_their_site(single_rows):
+    # Issue 7: top-1 effect and site right in >= 90 % of the single-effect logs whose gap the
+    # diagnosis itself finds worth explaining (decided from the log, not the truth); the others
+    # (e.g. a torque cap the motion never reaches) say none.
+    summary = withheld.summarize(single_rows)
+    assert summary["visible_top1_accuracy"] >= 0.9, _detail(single_rows)
+    assert all(r["status"] == "none" for r in single_rows if r["gap_before"] < withheld_min_gap()), _detail(single_rows)
+
+
+def test_held_out_gap_shrinks_by_70_percent_when_the_effect_is_right(single_rows):
+    # Issue 7: plain held-out shrink >= 70 % whenever top-1 is right (backlash: next test)
+    rows = [r for r in single_rows if r["top1_correct"] and not r["truth"][0].startswith("backlash")]
+    assert rows and all(r["top1_shrink"] >= 0.7 for r in rows), _detail(rows)
+
+
+@pytest.mark.xfail(reason="docs/gap.md, Limitations: a loose tibia near zero gravity load limit-cycles, and "
+                          "from the world's exact state the plant loses the cycle's phase within a second, "
+                          "so no free-run replay reproduces it (the coxa's is reproduced)", strict=False)
+def test_held_out_gap_shrinks_by_70_percent_when_backlash_is_right(single_rows):
+    rows = [r for r in single_rows if r["top1_correct"] and r["truth"][0].startswith("backlash")]
+    assert all(r["top1_shrink"] >= 0.7 for r in rows), _detail(rows)
 
 
 def test_vanilla_against_vanilla_says_none(suite_dir, calibration):

@@ -16,10 +16,13 @@ What it models, as the world does (hal/emulator/world.py, servo_model.py):
   * the DESIGN 5.3 effects at the sites a leg on a block can show them: payload (mass at the
     link's centre of mass; femur and tibia only - gravity does not load the coxa axis and its
     inertia change is < 1 % of the rotor's), spring (on the link angle), backlash (a separate
-    motor body and link body with a free play between them; an inelastic tooth contact at the
+    motor body and link body with a free play between them; a soft tooth contact at the
     ends), coulomb/viscous friction, gain, torque_limit, delay (goal line in 1 ms steps), offset.
-Coulomb friction sticks when the net torque cannot overcome it (MuJoCo's frictionloss is a soft
-constraint instead: the `friction` calibration parameter absorbs the difference).
+Coulomb friction and the backlash teeth are MuJoCo's soft constraints, as in the world (a hard
+stick-slip friction left the calibrated plant 0.34 mrad from a vanilla reference, the soft one
+0.16; a rigid inelastic tooth let a loose coxa's limit cycle drift out of phase). Where the
+motor sits inside a backlash at a segment's start is fitted on the log's rows before the
+segment (`_initial_motor`).
 
 Calibration parameters (what `--reference` fits): a torque scale of the servo drive, the gear
 damping and friction, and a transport delay, all global to the leg.
@@ -41,11 +44,58 @@ from hal.emulator.servo_model import MotorConstants
 PERIOD = 0.01  # s, the leg logs' sample period
 SUBSTEPS = 5  # 2 ms steps: as accurate as the firmware's 1 kHz against the world (docs/gap.md), half the cost
 MAX_DELAY = 0.1  # s, upper bound of the delay parameters
+START_GUESSES = 7  # motor places across the play tried on a segment's history (LegPlant._initial_motor)
+MIN_HISTORY = 10  # rows of history needed to fit them
 
 
 def _stick(v, d):
     """Coulomb friction over one step: velocity change d (>= 0) removed, never reversing."""
     return np.where(np.abs(v) <= d, 0.0, v - np.copysign(d, v))
+
+
+# MuJoCo's frictionloss is a soft constraint (default solref 0.02 1, solimp 0.9 0.95): below
+# the friction limit it does not stop the joint, it pulls the velocity towards a slow creep,
+# a = (1 - d) a0 - d b v with d = 0.9, b = 2 / (0.95 * 0.02 s). A gravity-loaded joint in the
+# servo's dead band therefore creeps to where the drive holds it, instead of sticking anywhere
+# the friction could hold (the hard-stick model leaves ~1 mrad there: docs/gap.md, "Floor").
+SOFT_IMPEDANCE = 0.9
+SOFT_B = 2.0 / (0.95 * 0.02)
+
+
+# The world's backlash tooth is a MuJoCo joint limit, solref "0.004 1" (world.PLAY_SOLREF),
+# default solimp (0.9 0.95 0.001 0.5 2): a critically damped contact of 4 ms that the link
+# penetrates, not a rigid inelastic stop. Over a limit cycle of the loose joint the difference
+# decides whether the cycle lasts.
+TOOTH_TC = 0.004
+TOOTH_IMP = (0.9, 0.95, 0.001)  # impedance at zero / full penetration, width (rad)
+TOOTH_B = 2.0 / (TOOTH_IMP[1] * TOOTH_TC)
+TOOTH_K = 1.0 / (TOOTH_IMP[1] ** 2 * TOOTH_TC ** 2)
+
+
+def _soft_tooth(r, v, vm, vn, vmn, half, has_play, jr, ilink, dt):
+    """Link and motor velocities after a step with the tooth contact at |r| = half (r = link -
+    motor angle): the relative acceleration is pulled towards the limit's reference, as
+    MuJoCo's soft constraint does (a = (1 - d) a0 + d a_ref, pushing only). The impulse is
+    shared by the link (its diagonal inertia `ilink`) and the rotor; passing it on through the
+    links' full mass matrix tracked the world's tibia limit cycles worse (docs/gap.md)."""
+    pen = np.abs(r) - half
+    touch = has_play & (pen > 0)
+    if not touch.any():
+        return vn, vmn
+    s = np.sign(r)
+    a0 = s * ((vn - v) - (vmn - vm)) / dt  # outward relative acceleration without the tooth
+    x = np.clip(pen / TOOTH_IMP[2], 0.0, 1.0)
+    imp = TOOTH_IMP[0] + (TOOTH_IMP[1] - TOOTH_IMP[0]) * np.where(x < 0.5, 2 * x * x, 1 - 2 * (1 - x) ** 2)
+    aref = -TOOTH_B * s * (v - vm) - TOOTH_K * imp * pen
+    dvr = np.where(touch, dt * np.minimum(imp * (aref - a0), 0.0), 0.0)  # outward change, <= 0
+    return vn + s * dvr * jr / (jr + ilink), vmn - s * dvr * ilink / (jr + ilink)
+
+
+def _soft_friction(v0, v_free, d, dt):
+    """Friction over one step as MuJoCo's soft frictionloss: v0 the velocity before the step,
+    v_free after it without friction, d (>= 0) the most friction can remove (F dt / m)."""
+    need = SOFT_IMPEDANCE * (SOFT_B * dt * v0 + (v_free - v0))
+    return v_free - np.clip(need, -d, d)
 
 
 @dataclass(frozen=True)
@@ -256,19 +306,71 @@ class LegPlant:
         out[0] = np.tile(meas0, (M, 1))
         q = out[0] - p.offset  # link angles
         v = np.tile(vel0, (M, 1))
-        qm, vm = q.copy(), v.copy()  # motor angles where there is play
-        if (p.play > 0).any():
-            # a free link rests on the tooth gravity pushes it against (its own inertia is
-            # tiny next to the rotor's, so gravity decides the side)
-            *_, gf, gt = p.leg.terms(tuple(q.T), tuple(v.T), _ARRAY)
-            load = np.column_stack([np.zeros(R), gf, gt])
-            qm = q + np.sign(load) * (p.play / 2)
+        qm, vm = self._initial_motor(p, q, v, segments, M)
         self._run(p, goal_ticks, q, v, qm, vm, out)
         return [[out[:n, m * S + i].copy() for i, n in enumerate(lengths)] for m in range(M)]
+
+    soft_friction = True  # MuJoCo's soft frictionloss (as the world); False: hard stick-slip
+    soft_tooth = True  # backlash teeth as the world's soft joint limit; False: inelastic, rigid
+
+    def _friction_law(self, dt):
+        """(v0, v_free, d) -> velocity after a step with friction."""
+        if self.soft_friction:
+            return lambda v0, v_free, d: _soft_friction(v0, v_free, d, dt)
+        return lambda v0, v_free, d: _stick(v_free, d)
+
+    def _initial_motor(self, p: _Folded, q, v, segments, M):
+        """Motor angle and speed at row 0 where there is play (elsewhere the link's).
+
+        The measured start shows the link, not where the motor sits inside the play, and a
+        wrong guess offsets the replay by up to the play or puts the loose joint's limit cycle
+        out of phase. So the hidden state is fitted on the log's rows before the segment
+        (`before_*`, past data only): the plant is replayed over them from START_GUESSES motor
+        places across the play, and the one that matches the history best gives the motor's
+        place and speed relative to the link at row 0. Without history: the tooth gravity
+        pushes the link against (its inertia is tiny next to the rotor's)."""
+        play = p.play > 0
+        if not play.any():
+            return q.copy(), v.copy()
+        half = p.play / 2
+        *_, gf, gt = p.leg.terms(tuple(q.T), tuple(np.zeros_like(q).T), _ARRAY)
+        resting = np.where(play, q + np.sign(np.column_stack([np.zeros(len(q)), gf, gt])) * half, q)
+        lengths = np.array([0 if s.before_set is None else len(s.before_set) for s in segments])
+        H = int(lengths.max())
+        if H < MIN_HISTORY:
+            return resting, v.copy()
+        S, K = len(segments), START_GUESSES
+        # history rows and row 0, padded at the front by holding the first history row
+        hq = np.empty((H + 1, S, 3))
+        hg = np.empty((H + 1, S, 3))
+        for i, (s, n) in enumerate(zip(segments, lengths)):
+            hq[H, i], hg[H, i] = s.meas[0], s.set[0]
+            if n:
+                hq[H - n:H, i], hg[H - n:H, i] = s.before_meas, s.before_set
+            first_q, first_g = (s.before_meas[0], s.before_set[0]) if n else (s.meas[0], s.set[0])
+            hq[:H - n, i], hg[:H - n, i] = first_q, first_g
+        hq = np.tile(hq, (1, M * K, 1))  # rows: guess-major, then set, then segment
+        ticks = np.clip(np.rint(CENTER_TICK + self._sign * (np.tile(hg, (1, M * K, 1)) + self._map_offset) / RAD_PER_TICK),
+                        0, MAX_TICK)
+        pk = _repeat(p, K)
+        hk = pk.play / 2
+        frac = np.repeat(np.linspace(-1.0, 1.0, K), M * S)[:, None]
+        qh = hq[0] - pk.offset
+        vh = np.tile(np.array([_initial_velocity(hq[:, i], self.period) for i in range(S)]), (M * K, 1))
+        qmh, vmh = qh + frac * hk, vh.copy()
+        out = np.empty_like(hq)
+        out[0] = hq[0]
+        self._run(pk, ticks, qh, vh, qmh, vmh, out)
+        sse = ((out - hq) ** 2).sum(axis=(0, 2)).reshape(K, M * S)
+        best = sse.argmin(axis=0) * (M * S) + np.arange(M * S)
+        rel, vmb = (qmh - qh)[best], vmh[best]
+        has = np.tile(lengths >= MIN_HISTORY, M)[:, None] & play
+        return np.where(has, q + np.clip(rel, -half, half), resting), np.where(has, vmb, v)
 
     def _run(self, p: _Folded, goal_ticks, q, v, qm, vm, out) -> None:
         n_max, S, _ = goal_ticks.shape
         dt = self.period / self.substeps
+        fr = self._friction_law(dt)
         jr = self._armature
         sign = self._sign
         bias = CENTER_TICK + 0.5 + sign * (self._map_offset + p.offset) / RAD_PER_TICK
@@ -310,9 +412,9 @@ class LegPlant:
             mcc, mff, mtt = dcc + arm[:, 0], dff + arm[:, 1], dtt + arm[:, 2]
             det = mff * mtt - dft * dft
             vn = np.empty_like(v0)
-            vn[:, 0] = _stick(v0[:, 0] + dt * rc / mcc, fric[:, 0] * dt / mcc)
-            vn[:, 1] = _stick(v0[:, 1] + dt * (mtt * rf - dft * rt) / det, fric[:, 1] * dt / mff)
-            vn[:, 2] = _stick(v0[:, 2] + dt * (mff * rt - dft * rf) / det, fric[:, 2] * dt / mtt)
+            vn[:, 0] = fr(v0[:, 0], v0[:, 0] + dt * rc / mcc, fric[:, 0] * dt / mcc)
+            vn[:, 1] = fr(v0[:, 1], v0[:, 1] + dt * (mtt * rf - dft * rt) / det, fric[:, 1] * dt / mff)
+            vn[:, 2] = fr(v0[:, 2], v0[:, 2] + dt * (mff * rt - dft * rf) / det, fric[:, 2] * dt / mtt)
             return vn
 
         for k in range(1, n_max):
@@ -343,10 +445,19 @@ class LegPlant:
                     v[:] = velocity_step(rigid0, tau, v, dm)
                     q += dt * v
                     continue
-                # play: motor and link move apart until a tooth closes the play; a closing
-                # tooth makes the pair one body for the step (active set), momentum kept
+                # play: motor and link move apart until a tooth closes the play; the soft
+                # tooth pushes them back as the world's joint limit does; the rigid one
+                # (soft_tooth False) makes the pair one body for the step, momentum kept
                 vn = velocity_step(rigid0, tau, v, dm)
-                vmn = _stick(vm + dt * (tau - damp_motor * vm) / jr, fric_motor * dt / jr)
+                vmn = fr(vm, vm + dt * (tau - damp_motor * vm) / jr, fric_motor * dt / jr)
+                if self.soft_tooth:
+                    vn, vmn = _soft_tooth(q - qm, v, vm, vn, vmn, half, has_play, jr,
+                                          np.column_stack([dm[0], dm[1], dm[3]]), dt)
+                    q += dt * vn
+                    qm += dt * vmn
+                    vm[:] = vmn
+                    v[:] = vn
+                    continue
                 d = (q + dt * vn) - (qm + dt * vmn)
                 over = has_play & (np.abs(d) > half)
                 if over.any():
@@ -381,6 +492,18 @@ def _stack(folds: list[_Folded], S: int) -> _Folded:
         col(lambda f: f.play), col(lambda f: f.offset),
         col(lambda f: f.delay_steps)[:, 0].astype(np.int64),
     )
+
+
+def _repeat(p: _Folded, k: int) -> _Folded:
+    """The per-row parameters of `p` repeated k times (rows: copy-major)."""
+    def t(x):
+        return np.concatenate([x] * k)
+
+    leg = LegDynamics(p.leg.a_c, p.leg.a_f, p.leg.a_t, tuple(t(c) for c in p.leg.com),
+                      tuple(t(m) for m in p.leg.mass), False, p.leg.g)
+    return _Folded(leg, tuple(t(i) for i in p.inertia), t(p.drive), t(p.brake), t(p.cap), t(p.damping),
+                   t(p.friction), t(p.extra_damping), t(p.extra_friction), t(p.spring_k), t(p.spring_moment),
+                   t(p.play), t(p.offset), t(p.delay_steps))
 
 
 def _initial_velocity(meas: np.ndarray, period: float, window: int = 4) -> np.ndarray:

@@ -12,7 +12,9 @@ noted here):
   measured positions (rad). The replay is free-run: it starts from the segment's measured state
   (row 0 of the result is meas[0]; a plant may also use meas[1] to start with the measured
   velocity) and from then on sees only the commanded positions `set`, never `meas`.
-  It must be deterministic and must not modify its inputs.
+  It must be deterministic and must not modify its inputs. State the measured start does not
+  show (a motor's place inside its backlash) may be estimated from `before_set`/`before_meas`,
+  the log's rows before the segment (past only; added later, optional for plants).
 * `calibration` maps names of `calibration_params()` to values; a missing name means its
   `start`. These are the nominal-model parameters that `--reference` calibrates on the lab log.
 * `effects` is a sequence of (EffectSite, values) pairs, values in the order of
@@ -79,7 +81,12 @@ class Segment:
     set: np.ndarray  # (n, J) commanded, rad
     meas: np.ndarray  # (n, J) measured, rad
     t0: float  # s, time of row 0 in the log
-    info: Mapping[str, str] = field(default_factory=dict)  # free-form (e.g. source log, leg)
+    info: Mapping[str, str] = field(default_factory=dict)  # the log header (source=, key=value) and row
+    # The log's rows just before row 0 (same run, no time gap; may be empty): past data a plant
+    # may use to estimate hidden state at row 0 (where a motor sits inside its backlash). Never
+    # the segment's own future.
+    before_set: np.ndarray | None = None
+    before_meas: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.set)

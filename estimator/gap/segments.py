@@ -9,17 +9,23 @@ from estimator.logio import JointLog
 SEGMENT_LENGTH = 100  # rows (1 s at 100 Hz): long enough to show lag, drift and sag, short enough to stay bounded
 MIN_SEGMENT = 30  # rows; a shorter run between time gaps is not replayed
 HELD_OUT_EVERY = 3  # every third segment is held out
+HISTORY = 30  # rows before a segment it carries (0.3 s: a few backlash tooth contacts) for hidden start state
 
 
-def make_segments(log: JointLog, length: int = SEGMENT_LENGTH, min_length: int = MIN_SEGMENT) -> list[Segment]:
+def make_segments(log: JointLog, length: int = SEGMENT_LENGTH, min_length: int = MIN_SEGMENT,
+                  history: int = HISTORY) -> list[Segment]:
     """Windows of `length` consecutive rows; runs are cut at time gaps (JointLog.segment_bounds)
-    so no replay spans a gap; a run's tail shorter than `min_length` is dropped."""
+    so no replay spans a gap; a run's tail shorter than `min_length` is dropped. Each carries
+    the log header and its first row in `info`, and up to `history` rows before it from the
+    same run (`before_set`/`before_meas`)."""
     out = []
     for a, b in log.segment_bounds():
         for s in range(a, b, length):
             e = min(s + length, b)
             if e - s >= min_length:
-                out.append(Segment(log.set[s:e], log.meas[s:e], float(log.t[s]), {"row": str(s)}))
+                h = max(a, s - history)
+                out.append(Segment(log.set[s:e], log.meas[s:e], float(log.t[s]), {**log.meta, "row": str(s)},
+                                   log.set[h:s], log.meas[h:s]))
     return out
 
 

@@ -34,33 +34,41 @@ class Case:
     seed: int
 
 
+# What a field robot plausibly meets, fixed before any diagnosis was run (docs/gap.md has the
+# table): effect -> uniform ranges of its world parameters, drawn in this order.
+RANGES = {
+    "spring": ((0.1, 0.4), (-1.2, 1.2)),  # N*m/rad about a rest angle, rad (rubber bands)
+    "backlash": ((0.05, 0.2),),  # rad of play (a loose horn)
+    "coulomb_friction": ((0.05, 0.2),),  # N*m added (nominal 0.06: dust, mud, wear)
+    "viscous_friction": ((0.1, 0.4),),  # N*m*s/rad added (nominal 0.2)
+    "gain": ((0.3, 0.7),),  # torque factor (heat, supply sag)
+    "torque_limit": ((0.15, 0.5),),  # N*m cap
+    "delay": ((0.01, 0.05),),  # s, all joints
+}
+PAYLOAD_ADDED = (0.02, 0.08)  # kg (mud, a sensor)
+PAYLOAD_REMOVED = (-0.03, -0.01)  # kg (a sawn-off tip), with probability PAYLOAD_P_REMOVED
+PAYLOAD_P_REMOVED = 0.25
+PAYLOAD_POSITION = (0.3, 1.0)  # along the link, fraction of its length
+OFFSET = (0.05, 0.2)  # rad, either sign
+
+
 def draw_effect(kind: str, rng: np.random.Generator) -> tuple[str, str]:
     """(world spec, effect:site) for one effect at a random site and magnitude."""
     robot = load_robot()
-    joint = str(rng.choice(JOINT_NAMES))
+    joint = str(rng.choice(JOINT_NAMES))  # drawn for every kind: seeded suites stay as they were
     if kind == "payload":
         link = str(rng.choice(("femur", "tibia")))
         L = robot.links[JOINT_NAMES.index(link)]
-        mass = rng.uniform(-0.03, -0.01) if rng.random() < 0.25 else rng.uniform(0.02, 0.08)  # mud, a sensor; a sawn-off part
-        pos = rng.uniform(0.3, 1.0) * L.length
+        mass = rng.uniform(*PAYLOAD_REMOVED) if rng.random() < PAYLOAD_P_REMOVED else rng.uniform(*PAYLOAD_ADDED)
+        pos = rng.uniform(*PAYLOAD_POSITION) * L.length
         return f"payload:{link}:{mass:.4f},{pos:.4f}", f"payload:{link}"
-    if kind == "spring":
-        return f"spring:{joint}:{rng.uniform(0.1, 0.4):.4f},{rng.uniform(-1.2, 1.2):.4f}", f"spring:{joint}"
-    if kind == "backlash":
-        return f"backlash:{joint}:{rng.uniform(0.05, 0.2):.4f}", f"backlash:{joint}"
-    if kind == "coulomb_friction":
-        return f"coulomb_friction:{joint}:{rng.uniform(0.05, 0.2):.4f}", f"coulomb_friction:{joint}"
-    if kind == "viscous_friction":
-        return f"viscous_friction:{joint}:{rng.uniform(0.1, 0.4):.4f}", f"viscous_friction:{joint}"
-    if kind == "gain":
-        return f"gain:{joint}:{rng.uniform(0.3, 0.7):.4f}", f"gain:{joint}"
-    if kind == "torque_limit":
-        return f"torque_limit:{joint}:{rng.uniform(0.15, 0.5):.4f}", f"torque_limit:{joint}"
-    if kind == "delay":
-        return f"delay:all:{rng.uniform(0.01, 0.05):.4f}", "delay:all"
     if kind == "offset":
-        return f"offset:{joint}:{rng.choice((-1, 1)) * rng.uniform(0.05, 0.2):.4f}", f"offset:{joint}"
-    raise ValueError(kind)
+        return f"offset:{joint}:{rng.choice((-1, 1)) * rng.uniform(*OFFSET):.4f}", f"offset:{joint}"
+    if kind not in RANGES:
+        raise ValueError(kind)
+    site = "all" if kind == "delay" else joint
+    values = [rng.uniform(lo, hi) for lo, hi in RANGES[kind]]
+    return f"{kind}:{site}:{','.join(f'{v:.4f}' for v in values)}", f"{kind}:{site}"
 
 
 def draw_cases(seed: int, draws: int, pairs: int, offsets: int = 1) -> list[Case]:
