@@ -83,6 +83,7 @@ class TickPlan:
     reads: tuple[ScheduledRead, ...]  # in the order to perform them
     estimated_s: float  # bus time of the reads plus the goal sync write
     deferred: tuple[int, ...] = ()  # swinging joints that did not fit the budget
+    must: int = 0  # the first `must` reads (the swinging joints) are done whatever the clock says
 
     def joints(self, kind: ReadKind | None = None) -> tuple[int, ...]:
         return tuple(r.joint for r in self.reads if kind is None or r.kind is kind)
@@ -122,6 +123,7 @@ class BusSchedule:
         self._health_rate = len(self.joints) * tick_s / health_period_s
         self._health_credit = 1.0  # the first tick reads one servo's health
         self._last_read = {j: -math.inf for j in self.joints}
+        self._before: dict[int, float] = {}
         self._last_health = {j: -math.inf for j in self.joints}
 
     @property
@@ -149,6 +151,8 @@ class BusSchedule:
 
         swing = [j for leg in swinging for j in self.legs.get(leg, ()) if j not in lost]
         deferred = tuple(j for j in order(swing) if not take(j, POSITION, timing.read_s(POSITION)))
+        must = len(planned)
+        self._before = dict(self._last_read)  # for cut(): the reads not performed are still due
 
         # one health read: an urgent servo first, else the least recently checked one when due
         candidates = [j for j in urgent if j in self._last_read and j not in lost]
@@ -184,7 +188,20 @@ class BusSchedule:
             self._last_read[j] = tick
         reads = tuple(planned.values())
         estimated = self.write_s + sum(timing.timeout_s if r.reprobe else timing.read_s(r.kind) for r in reads)
-        return TickPlan(tick, reads, estimated, deferred)
+        return TickPlan(tick, reads, estimated, deferred, must)
+
+    def cut(self, joints: Collection[int]) -> None:
+        """A timeout made the bus late and the latest plan's reads of `joints` were left out: they
+        count as not read, so they come first next time."""
+        for j in joints:
+            self._last_read[j] = self._before.get(j, -math.inf)
+
+    def waited(self, joint: int, tick: int) -> float:
+        """Ticks since `joint` was last planned, before the latest plan."""
+        return tick - self._before.get(joint, -math.inf)
+
+    def read_cost(self, r: ScheduledRead) -> float:
+        return self.timing.timeout_s if r.reprobe else self.timing.read_s(r.kind)
 
 
 def worst_case_cycle_s(schedule: BusSchedule, swinging: Collection[int]) -> float:

@@ -13,7 +13,8 @@ Per tick each bus thread performs the reads `hal.bus_schedule.BusSchedule` plans
 legs every tick, stance legs round-robin, a health read now and then) and the HAL assembles
 the 18 joints: `age` = ticks since that joint's last good read, `ok` = False for a joint whose
 servo is lost, did not answer its latest read, or was never read. Stale values are the last
-good ones.
+good ones. After a timeout in a tick, a stance read that would end past the bus budget is left
+for the next tick (`BusStats.cut`) rather than making the tick overrun.
 
 Recovery, without stopping the bus:
 * alarm shutdown (overload/overheat zero the Torque Limit): detected from the status error
@@ -50,6 +51,7 @@ __all__ = [
 
 SHUTDOWN_MASK = int(ErrorBit.OVERHEAT | ErrorBit.OVERLOAD)  # factory Alarm Shutdown (18) = 0x24
 NEVER = np.iinfo(np.int32).max  # the age of a joint never read
+MAX_CUT_WAIT = 4  # ticks a stance read may be put off after timeouts (the schedule's own wait is <= 3)
 
 
 class DynamixelHALError(RuntimeError):
@@ -112,6 +114,7 @@ class BusStats:
     max_cycle_s: float
     over_budget: int  # ticks whose cycle exceeded the schedule's budget
     estimated_cycle_s: float  # the schedule's estimate of the latest tick
+    cut: int = 0  # stance reads left for the next tick: after a timeout they would overrun this one
 
 
 def ram_settings(robot: Robot) -> RamSettings:
@@ -262,6 +265,7 @@ class _Counters:
     over_budget: int = 0
     estimated_cycle_s: float = 0.0
     failed_ticks: int = 0  # consecutive ticks in which every transaction failed at the port
+    cut: int = 0
 
 
 class _BusWorker:
@@ -325,9 +329,25 @@ class _BusWorker:
         lost = [j for j, t in self.tracks.items() if t.lost]
         plan = self.schedule.plan(tick, swinging, lost, self.urgent)
         failed = 0
-        for r in plan.reads:
-            if self._read(self.tracks[r.joint], r.kind, tick, now, r.reprobe) is Outcome.FAILED:
-                failed += 1
+        budget, late, cut = self.schedule.budget_s, False, []
+        for k, r in enumerate(plan.reads):
+            # The plan holds when every servo answers. A timeout costs the packet timeout
+            # (~3 ms) the plan did not count: from then on the clock decides, and a stance read
+            # that would end past the bus budget waits for the next tick instead of making this
+            # one overrun. Swinging joints (the first plan.must reads), a re-probe (planned
+            # within the budget) and a joint already kept waiting MAX_CUT_WAIT ticks (so a
+            # run of timeouts cannot starve a stance leg into stale data) are always done.
+            if late and k >= plan.must and not r.reprobe and \
+                    self.schedule.waited(r.joint, tick) < MAX_CUT_WAIT and \
+                    time.perf_counter() - t0 + self.schedule.read_cost(r) > budget:
+                cut.append(r.joint)
+                continue
+            outcome = self._read(self.tracks[r.joint], r.kind, tick, now, r.reprobe)
+            failed += outcome is Outcome.FAILED
+            late = late or outcome in (Outcome.TIMEOUT, Outcome.FAILED)
+        if cut:
+            self.schedule.cut(cut)
+            self.stats.cut += len(cut)
         s = self.stats
         s.ticks += 1
         s.deferred += len(plan.deferred)
@@ -441,7 +461,7 @@ class _BusWorker:
         lost = tuple(sorted(t.servo_id for t in self.tracks.values() if t.lost))
         return BusStats(self.name, port, s.ticks, s.reads, s.timeouts, s.corrupt, s.refused, s.failed, lost,
                         s.reprobes, s.deferred, s.shutdowns, s.recoveries, s.ram_reapplied, s.last_read_s,
-                        s.last_write_s, s.last_cycle_s, s.max_cycle_s, s.over_budget, s.estimated_cycle_s)
+                        s.last_write_s, s.last_cycle_s, s.max_cycle_s, s.over_budget, s.estimated_cycle_s, s.cut)
 
 
 # --------------------------------------------------------------------------------------------

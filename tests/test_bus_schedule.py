@@ -61,6 +61,16 @@ def test_stance_joints_are_read_round_robin():
     assert worst <= 2
 
 
+def test_reads_cut_by_a_late_bus_are_served_first_next_tick_and_swing_reads_are_never_cut():
+    s = BusSchedule(LEFT, FTDI)
+    run(s, 10, swinging=(0,))
+    p = s.plan(11, (0,))
+    assert p.must == 3 and set(p.joints()[:3]) == {0, 1, 2}  # the swinging leg leads the plan
+    not_read = set(p.joints()[4:])
+    s.cut(not_read)  # a timeout ate the tick after the swing reads and one stance read
+    assert not_read and not_read <= set(s.plan(12, (0,)).joints())  # still due: read next tick
+
+
 def test_swing_reads_that_do_not_fit_are_deferred_and_served_first_next_tick():
     s = BusSchedule(LEFT, FTDI)
     p1, p2 = run(s, 2, swinging=(0, 1, 2))

@@ -121,7 +121,8 @@ def test_a_missing_servo_is_not_ok_within_one_tick_and_the_others_are_unaffected
             emu.chains["left"].servo(10).missing = True
         s = hal.read()
         assert not s.ok[LR_FEMUR] and s.age[LR_FEMUR] == 1
-        assert np.delete(s.ok, LR_FEMUR).all() and (np.delete(s.age, LR_FEMUR) == 0).all()
+        # the others answer; a read the timeout pushed past the bus budget waits one tick
+        assert np.delete(s.ok, LR_FEMUR).all() and (np.delete(s.age, LR_FEMUR) <= 1).all()
         ticks(hal, 3)
         stats = hal.bus_stats()
         assert stats["left"].lost == (10,) and stats["right"].lost == ()
@@ -308,3 +309,19 @@ def test_a_robot_found_limp_stays_limp_at_open():
         assert not hal.held_at_open and not hal.torque_on
         with emu.lock:
             assert all(s.get("torque_enable") == 0 for c in emu.chains.values() for s in c.servos)
+
+
+def test_a_late_bus_leaves_stance_reads_for_the_next_tick_but_never_swing_reads():
+    """Timeouts (here 1 reply in 5 dropped, 6 ms each) would push the bus past its budget and
+    the tick past its deadline: the stance reads left are cut and come first next tick. (No
+    servo is declared lost here: that has its own rules, tested above.)"""
+    with robot_on_ptys(faults="drop=0.2,seed=2", timing=FTDI, packet_timeout_ms=6.0, lost_after=1000) as (emu, hal):
+        hal.set_swinging({0, 2, 4})
+        samples = ticks(hal, 60)
+        stats = hal.bus_stats()
+        assert sum(st.cut for st in stats.values()) > 0
+        # swing reads are never cut: a swinging joint is stale only when its own reply was lost
+        swing = [0, 1, 2, 6, 7, 8, 12, 13, 14]
+        ages = np.array([s.age for s in samples[1:]])
+        assert (ages[:, swing] > 0).sum() <= sum(st.timeouts + st.corrupt for st in stats.values())
+        assert all(st.deferred == 0 for st in stats.values())
