@@ -54,13 +54,14 @@ def _plain(obj):
 
 
 class Progress:
-    """A bar on a terminal, a line every few seconds otherwise."""
+    """A bar on a terminal, a line every few seconds otherwise (the first after `every` s: a
+    job that ends sooner prints nothing)."""
 
     def __init__(self, label: str, stream=None, every: float = 5.0):
         stream = stream or sys.stderr  # looked up now: the caller may have redirected it
         self.label, self.stream, self.every = label, stream, every
         self.tty = stream.isatty()
-        self._last = 0.0
+        self._last = time.monotonic()
 
     def __call__(self, fraction: float) -> None:
         now = time.monotonic()

@@ -234,9 +234,10 @@ class Daemon:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         self._log_events()
-        # A short linger lets the last replies and the exit event reach local peers.
-        self.router.close(linger=200)
-        self.pub.close(linger=200)
+        # A linger lets the last replies and the exit event reach local peers (behind a backlog
+        # of ticks on a slow host, 200 ms was seen to be too short); the loop is over by now.
+        self.router.close(linger=1000)
+        self.pub.close(linger=1000)
         self._stop_authenticator()
         self.zctx.term()
         self.log.info("exit", code=self.exit_code)
