@@ -23,7 +23,7 @@ import numpy as np
 
 from gait.body import FootTransform, body_step, fit_plane, plane_normal
 from gait.contact import ContactEstimator, Estimate
-from gait.kinematics import LegKinematics, robot_kinematics
+from gait.kinematics import LegKinematics, ik_nearest_all, robot_kinematics
 from gait.odometry import LegOdometry
 from gait.patterns import GaitPattern, gait_pattern, without_leg
 from gait.robot import LEG_NAMES, Robot
@@ -135,6 +135,7 @@ class Controller:
     ):
         self.robot = robot
         self.kin: tuple[LegKinematics, ...] = robot_kinematics(robot)
+        self._stand_feet: np.ndarray | None = None
         self.g = robot.gait
         self.estimator = estimator
         self.settings = GaitSettings(gait_pattern(gait), GaitMode(mode), SwingShape(swing))
@@ -174,14 +175,16 @@ class Controller:
         return self._pose(self.g.sit_reach, self.g.sit_height)
 
     def stand_feet(self) -> np.ndarray:
-        return self._pose(self.g.stand_reach, self.g.stand_height)
+        if self._stand_feet is None:  # planned from in control ticks: computed once
+            self._stand_feet = self._pose(self.g.stand_reach, self.g.stand_height)
+        return self._stand_feet.copy()
 
     def sit_joints(self) -> np.ndarray:
         """The 18 joint angles of the sitting pose (the robot's power-up pose)."""
         return self._ik_all(self.sit_feet())
 
     def _ik_all(self, feet: np.ndarray) -> np.ndarray:
-        return np.concatenate([self._ik(i, feet[i]) for i in range(6)])
+        return ik_nearest_all(self.kin, feet)
 
     def _ik(self, leg: int, p_body: np.ndarray) -> np.ndarray:
         # Planned feet stay inside the workspace (clamped strides); the nearest-point IK only

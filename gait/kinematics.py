@@ -46,6 +46,13 @@ class LegKinematics:
             upper=np.array([j.upper for j in leg.joints]),
         )
 
+    def __post_init__(self):
+        # Plain floats for the per-tick IK (`ik_nearest_body`): element access on the numpy
+        # fields costs more than the trigonometry.
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        object.__setattr__(self, "_frame", (c, s, *map(float, self.mount)))
+        object.__setattr__(self, "_limits", tuple(zip(map(float, self.lower), map(float, self.upper))))
+
     # --- forward -----------------------------------------------------------------------
     def fk(self, q) -> np.ndarray:
         """Foot position in the leg frame for joint angles q = (coxa, femur, tibia)."""
@@ -100,27 +107,43 @@ class LegKinematics:
         """IK of the nearest reachable point: the target is pulled onto the reachable annulus
         around the femur joint and the angles are clipped to the limits. For planners that must
         never stop the robot on a slightly infeasible sample; exact targets use `ik`."""
-        x, y, z = (float(v) for v in p)
-        if not all(math.isfinite(v) for v in (x, y, z)):
+        return np.array(self.nearest_angles(float(p[0]), float(p[1]), float(p[2])))
+
+    def nearest_angles(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        """`ik_nearest` in plain floats (leg frame), the control tick's IK."""
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             raise UnreachableError(f"{self.name}: target {x, y, z} is not finite")
+        a_c, a_f, a_t = self.a_c, self.a_f, self.a_t
         rho = math.hypot(x, y)
         tc = math.atan2(y, x) if rho > 1e-6 else 0.0
-        r = rho - self.a_c
+        r = rho - a_c
         d = math.hypot(r, z)
-        d_min = abs(self.a_t - self.a_f) * 1.0001
-        d_max = (self.a_f + self.a_t) * 0.9999
+        d_min = abs(a_t - a_f) * 1.0001
+        d_max = (a_f + a_t) * 0.9999
         if d < 1e-9:
             r, z, d = d_min, 0.0, d_min
         k = min(max(d, d_min), d_max) / d
-        rho = max(self.a_c + r * k, 1e-3)  # stay off the coxa axis
-        q = self._solve((rho * math.cos(tc), rho * math.sin(tc), z * k))
-        return np.clip(q, self.lower, self.upper)
+        # Off the coxa axis; a target pulled within 1 mm of it may leave the annulus again,
+        # so the knee angle is clipped too.
+        r = max(a_c + r * k, 1e-3) - a_c
+        z *= k
+        s = min(max((r * r + z * z - a_f * a_f - a_t * a_t) / (2.0 * a_f * a_t), -1.0), 1.0)
+        tt = math.asin(s)
+        tf = math.atan2(z, r) - math.atan2(-a_t * math.cos(tt), a_f + a_t * s)
+        tf = (tf + math.pi) % (2 * math.pi) - math.pi
+        (lc, uc), (lf, uf), (lt, ut) = self._limits
+        return min(max(tc, lc), uc), min(max(tf, lf), uf), min(max(tt, lt), ut)
 
     def ik_body(self, p_body) -> np.ndarray:
         return self.ik(self.body_to_leg(p_body))
 
     def ik_nearest_body(self, p_body) -> np.ndarray:
-        return self.ik_nearest(self.body_to_leg(p_body))
+        return np.array(self.nearest_angles_body(float(p_body[0]), float(p_body[1]), float(p_body[2])))
+
+    def nearest_angles_body(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        c, s, mx, my, mz = self._frame
+        dx, dy = x - mx, y - my
+        return self.nearest_angles(c * dx + s * dy, -s * dx + c * dy, z - mz)
 
     def reachable(self, p) -> bool:
         try:
@@ -138,6 +161,16 @@ class LegKinematics:
         d = np.asarray(p, dtype=float) - self.mount
         c, s = math.cos(self.yaw), math.sin(self.yaw)
         return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
+
+
+def ik_nearest_all(legs: tuple[LegKinematics, ...], feet_body: np.ndarray) -> np.ndarray:
+    """(n, 3) body-frame foot targets -> (3n,) joint angles, `ik_nearest_body` of each leg:
+    a stance tick's 18 joints in one array (plain floats inside; six numpy round trips
+    cost more than the solves)."""
+    out = []
+    for k, (x, y, z) in zip(legs, feet_body.tolist()):
+        out += k.nearest_angles_body(x, y, z)
+    return np.array(out)
 
 
 def robot_kinematics(robot: Robot) -> tuple[LegKinematics, ...]:

@@ -116,51 +116,87 @@ def swing_waypoints(
     return np.array(pts), touchdown
 
 
-def _corner_arclengths(points: np.ndarray, cum: np.ndarray, angle: float) -> np.ndarray:
-    """Arc lengths of the path start and of interior waypoints turning by more than `angle`."""
-    d = np.diff(points, axis=0)
-    n = np.linalg.norm(d, axis=1)
-    keep = n > 1e-12
-    u = d[keep] / n[keep, None]
-    idx = np.flatnonzero(keep)
+def _corner_arclengths(points: np.ndarray, cum: np.ndarray, angle: float) -> list[float]:
+    """Arc lengths of the path start and of interior waypoints turning by more than `angle`
+    (plain floats: a swing has a handful of waypoints, and this runs in a control tick)."""
     corners = [0.0]
-    for a, b, i in zip(u[:-1], u[1:], idx[1:]):
-        if math.acos(max(-1.0, min(1.0, float(a @ b)))) > angle:
-            corners.append(cum[i])
-    return np.array(corners)
+    prev = None
+    rows = points.tolist()
+    for i in range(len(rows) - 1):
+        d = [b - a for a, b in zip(rows[i], rows[i + 1])]
+        n = math.sqrt(sum(c * c for c in d))
+        if n <= 1e-12:
+            continue
+        u = [c / n for c in d]
+        if prev is not None and math.acos(max(-1.0, min(1.0, sum(a * b for a, b in zip(prev, u))))) > angle:
+            corners.append(float(cum[i]))
+        prev = u
+    return corners
+
+
+def _ramp_distance(tau: np.ndarray, v0: float, step: float, accel: float) -> np.ndarray:
+    """Arc length travelled `tau` ticks after leaving a corner at speed v0, accelerating at
+    `accel` up to the cruise `step` (the inverse of `_ramp_time`)."""
+    tau_r = (step - v0) / accel
+    tr = np.minimum(tau, tau_r)
+    return tr * (v0 + 0.5 * accel * tr) + np.maximum(tau - tau_r, 0.0) * step
+
+
+def _ramp_time(d: float, v0: float, step: float, ramp: float, accel: float) -> float:
+    """Ticks to travel arc length d from a corner (see `_ramp_distance`)."""
+    dr = min(d, ramp)
+    return (math.sqrt(v0 * v0 + 2.0 * accel * dr) - v0) / accel + max(d - ramp, 0.0) / step
 
 
 def sample_with_corner_ramps(
     points: np.ndarray, step: float, ramp: float, min_fraction: float = 0.25,
     corner_angle: float = math.radians(20.0),
 ) -> np.ndarray:
-    """Samples along the path, `step` apart at cruise, slowing down into sharp corners.
+    """Samples along the path, one per tick, `step` apart at cruise, slowing down into sharp
+    corners.
 
     The speed follows v = sqrt(v0^2 + 2 a d) with d the arc length to the nearest corner (or the
     start), reaching the cruise step `ramp` metres away from it: the constant-acceleration ramps
     a servo can follow without the overshoot a velocity jump causes at the apex of a swing.
+    Around each corner the path is two pieces where d shrinks, then grows, linearly (up to the
+    midpoints between corners), so the time t(s) = integral of ds / v(s) and its inverse are
+    closed-form on each. This runs in a control tick (the plan of one swing), where the
+    numerical integral it replaced cost ~250 us.
     """
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    seg = np.sqrt(np.square(np.diff(points, axis=0)).sum(axis=1))
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     total = float(cum[-1])
     if total <= 0.0:
         return points[-1:].copy()
-    corners = _corner_arclengths(points, cum, corner_angle)
-    v0 = step * min_fraction
-    # Time along the path, t(s) = integral of ds / v(s), on a fine arc-length grid (vectorised:
-    # this runs in the control tick that starts a gait frame), then one sample per tick.
-    grid = np.linspace(0.0, total, max(2, int(total / step * 8) + 2))
     if ramp > 0:
-        accel = (step**2 - v0**2) / (2.0 * ramp)
-        dist = np.min(np.abs(grid[:, None] - corners[None, :]), axis=1)
-        v = np.minimum(step, np.sqrt(v0**2 + 2.0 * accel * dist))
+        corners = _corner_arclengths(points, cum, corner_angle)
+        v0 = step * min_fraction
+        accel = (step * step - v0 * v0) / (2.0 * ramp)
+        # Piece p covers the ticks [start_p, start_p + length_p); in it, the arc length is
+        # s = base_p + sign_p * D(tau), tau = tau0_p + rate_p * (t - start_p), D = _ramp_distance.
+        start, base, sign, tau0, rate = [], [], [], [], []
+        t = 0.0
+        for j, c in enumerate(corners):
+            before = c - (0.0 if j == 0 else (corners[j - 1] + c) / 2.0)
+            after = (total if j + 1 == len(corners) else (c + corners[j + 1]) / 2.0) - c
+            t_in = _ramp_time(before, v0, step, ramp, accel)
+            start += [t, t + t_in]
+            base += [c, c]
+            sign += [-1.0, 1.0]
+            tau0 += [t_in + t, -(t + t_in)]  # approaching: tau = t_in - (t - start); leaving: t - start
+            rate += [-1.0, 1.0]
+            t += t_in + _ramp_time(after, v0, step, ramp, accel)
+        n = max(1, math.ceil(t - 1e-9))
+        ticks = np.arange(1, n + 1, dtype=float)
+        piece = np.searchsorted(np.array(start), ticks, side="right") - 1
+        tau = np.array(tau0)[piece] + np.array(rate)[piece] * ticks
+        s = np.array(base)[piece] + np.array(sign)[piece] * _ramp_distance(np.maximum(tau, 0.0), v0, step, accel)
     else:
-        v = np.full_like(grid, step)
-    ticks = np.concatenate([[0.0], np.cumsum(np.diff(grid) / (0.5 * (v[1:] + v[:-1])))])
-    n = max(1, math.ceil(ticks[-1] - 1e-9))
-    s_arr = np.interp(np.arange(1, n + 1, dtype=float), ticks, grid)
-    s_arr[-1] = total
-    return np.stack([np.interp(s_arr, cum, points[:, k]) for k in range(points.shape[1])], axis=1)
+        n = max(1, math.ceil(total / step - 1e-9))
+        s = np.arange(1, n + 1, dtype=float) * step
+    s = np.minimum(s, total)
+    s[-1] = total
+    return np.stack([np.interp(s, cum, points[:, k]) for k in range(points.shape[1])], axis=1)
 
 
 def plan_swing(

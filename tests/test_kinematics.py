@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from gait.kinematics import UnreachableError, robot_kinematics
+from gait.kinematics import UnreachableError, ik_nearest_all, robot_kinematics
 from gait.robot import load_robot
 
 KIN = robot_kinematics(load_robot())
@@ -70,3 +70,27 @@ def test_ik_nearest_never_returns_nan():
         q = k.ik_nearest(target)
         assert np.isfinite(q).all()
         assert (q >= k.lower).all() and (q <= k.upper).all()
+
+
+def test_ik_nearest_never_raises_for_a_finite_target_near_the_coxa_axis():
+    # a target pulled within 1 mm of the coxa axis leaves the reachable annulus again; the
+    # planner's IK must still answer (it used to raise "too close to reach" there)
+    rng = np.random.default_rng(7)
+    for k in KIN:
+        for _ in range(500):
+            q = k.ik_nearest(rng.normal(size=3) * 0.03)
+            assert np.isfinite(q).all() and (q >= k.lower).all() and (q <= k.upper).all()
+
+
+def test_all_legs_at_once_is_each_leg_on_its_own():
+    rng = np.random.default_rng(3)
+    stand = np.array([k.leg_to_body((0.12, 0.0, -0.08)) for k in KIN])
+    for scale in (0.01, 0.05, 0.2):
+        for _ in range(200):
+            feet = stand + rng.normal(size=(6, 3)) * scale
+            each = np.concatenate([k.ik_nearest_body(p) for k, p in zip(KIN, feet)])
+            assert np.array_equal(ik_nearest_all(KIN, feet), each)
+            # and each leg's body-frame IK is its leg-frame IK after the mount transform
+            assert np.allclose(each[:3], KIN[0].ik_nearest(KIN[0].body_to_leg(feet[0])), atol=1e-12)
+    with pytest.raises(UnreachableError, match="not finite"):
+        ik_nearest_all(KIN, np.full((6, 3), np.nan))

@@ -6,7 +6,7 @@ import pytest
 
 from gait.trajectory import (
     SwingShape, interpolate_by_density, interpolate_by_duration, interpolate_by_step, plan_swing,
-    polyline_length,
+    polyline_length, sample_with_corner_ramps, swing_waypoints,
 )
 
 SQUARE = np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0]], dtype=float)
@@ -59,6 +59,40 @@ def test_corner_ramps_slow_the_apex_and_keep_the_descent_steady():
     assert steps[apex] < 0.5 * 0.0015 and steps[0] < 0.5 * 0.0015
     # from 2 cm past the apex to the end, the foot moves at the cruise step
     assert np.allclose(steps[path.touchdown_index - 5 : -1], 0.0015)
+
+
+def _ramped_samples_by_quadrature(points, step, ramp, min_fraction=0.25, corner_angle=math.radians(20.0)):
+    """The speed law of `sample_with_corner_ramps` integrated numerically on a very fine grid."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    u = np.diff(points, axis=0) / seg[:, None]
+    turns = np.arccos(np.clip((u[:-1] * u[1:]).sum(axis=1), -1, 1))
+    corners = np.concatenate([[0.0], cum[1:-1][turns > corner_angle]])
+    v0 = step * min_fraction
+    accel = (step**2 - v0**2) / (2 * ramp)
+    grid = np.linspace(0.0, cum[-1], 200_001)
+    dist = np.min(np.abs(grid[:, None] - corners[None, :]), axis=1)
+    v = np.minimum(step, np.sqrt(v0**2 + 2 * accel * dist))
+    ticks = np.concatenate([[0.0], np.cumsum(np.diff(grid) * 0.5 * (1 / v[1:] + 1 / v[:-1]))])
+    n = math.ceil(ticks[-1] - 1e-9)
+    s = np.interp(np.arange(1, n + 1, dtype=float), ticks, grid)
+    s[-1] = cum[-1]
+    return np.stack([np.interp(s, cum, points[:, k]) for k in range(3)], axis=1)
+
+
+@pytest.mark.parametrize("shape", list(SwingShape))
+def test_ramped_sampling_follows_its_speed_law_exactly(shape):
+    # the closed-form time law against quadrature: one sample per tick, at the same places
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        start = rng.normal(size=3) * 0.05
+        end = start + np.array([0.06, 0.0, 0.0]) + rng.normal(size=3) * 0.01
+        waypoints, _ = swing_waypoints(shape, start, end, height=0.04, depth=0.03, circumradius=0.05)
+        step = float(rng.uniform(0.001, 0.003))
+        fast = sample_with_corner_ramps(waypoints, step, 0.02)
+        slow = _ramped_samples_by_quadrature(waypoints, step, 0.02)
+        assert fast.shape == slow.shape
+        assert np.abs(fast - slow).max() < 1e-6  # m
 
 
 def test_triangle_is_the_seed_equilateral_when_the_stride_matches():
