@@ -65,8 +65,12 @@ async def _drive(daemon, task, seconds: float, out: dict) -> None:
     daemon._stop.set()  # the normal shutdown: sit down, torque off
 
 
-def bench_loop(seconds: float, fifo: bool | None, load: bool, hal: str = "emulator") -> dict:
-    """One run: `seconds` of walking; fifo True/False/None (= try); load = one busy core."""
+def bench_loop(seconds: float, fifo: bool | None, load: bool, hal: str = "emulator",
+               floor_seconds: float = 0.0) -> dict:
+    """One run: `seconds` of walking; fifo True/False/None (= try); load = one busy core.
+    With `floor_seconds`, the host's floor (`bench_floor`) is measured first under the same
+    load and scheduling, and reported beside the daemon's numbers."""
+    from scarabd.bench_floor import run_floor
     from scarabd.config import DaemonConfig
     from scarabd.daemon_main import Daemon
     from scarabd.logging_setup import configure_logging
@@ -76,6 +80,8 @@ def bench_loop(seconds: float, fifo: bool | None, load: bool, hal: str = "emulat
     out: dict = {"fifo_requested": fifo, "load": "one busy process" if load else "idle",
                  "seconds": seconds, "hal": hal}
     try:
+        if floor_seconds > 0:
+            out["host_floor"] = run_floor(floor_seconds, fifo is not False)
         with tempfile.TemporaryDirectory(prefix="scarab-bench-") as tmp:
             cfg = replace(DaemonConfig(), hal=hal, fifo=fifo,
                           command_endpoint=f"ipc://{tmp}/c.ipc", telemetry_endpoint=f"ipc://{tmp}/t.ipc").check()
@@ -125,6 +131,13 @@ def machine_info() -> dict:
     }
 
 
+def _over_floor(r: dict, q: str) -> float | None:
+    """The daemon's jitter quantile minus the bare sleeper's in the same run and conditions."""
+    floor = _get(r, ("host_floor", "jitter_us", q))
+    own = _get(r, ("jitter_us", q))
+    return None if floor is None or own is None else own - floor
+
+
 def _config_key(r: dict) -> str:
     return f"fifo_{'on' if r.get('fifo') else 'off'}_{'load' if r['load'] != 'idle' else 'idle'}"
 
@@ -155,11 +168,20 @@ def summarize(runs: list[dict]) -> dict:
                 "jitter_us": {q: med(("jitter_us", q)) for q in ("p50", "p99", "p999", "max")},
                 "overruns": med(("overruns",)),
                 "control_cpu_us": {q: med(("control_cpu_us", q)) for q in ("p50", "p99", "p999", "max")},
+                "host_floor_jitter_us": {q: med(("host_floor", "jitter_us", q)) for q in ("p50", "p99", "max")},
+                "jitter_over_floor_us": {q: _median([_over_floor(r, q) for r in rs]) for q in ("p50", "p99")},
             },
             "worst": {"jitter_p99_us": worst(("jitter_us", "p99")), "overruns": worst(("overruns",)),
                       "control_cpu_max_us": worst(("control_cpu_us", "max"))},
         }
     return out
+
+
+def _median(vals):
+    import statistics
+
+    vals = [v for v in vals if v is not None]
+    return statistics.median(vals) if vals else None
 
 
 def _get(d: dict, path: tuple):
@@ -178,7 +200,10 @@ def verdict(summary: dict) -> dict:
             continue
         m = s["median"]
         p99, cpu = m["jitter_us"]["p99"], m["control_cpu_us"]["max"]
+        floor = m.get("host_floor_jitter_us", {}).get("p99")
         out[key] = {
+            # the host alone, measured beside the run: when it misses, no daemon can pass here
+            "host_floor_jitter_p99_ok": None if floor is None else floor <= TARGETS["fifo_jitter_p99_us"],
             "jitter_p99_ok": p99 is not None and p99 <= TARGETS["fifo_jitter_p99_us"],
             "overruns_ok": m["overruns"] is not None and m["overruns"] <= TARGETS["fifo_overruns"],
             "controller_cpu_ok": cpu is not None and cpu <= TARGETS["controller_cpu_max_us"],
@@ -186,18 +211,22 @@ def verdict(summary: dict) -> dict:
     return out
 
 
-def run_all(seconds: float = 60.0, progress=None, repeat: int = 1) -> dict:
+def run_all(seconds: float = 60.0, progress=None, repeat: int = 1, floor_seconds: float | None = None) -> dict:
     """The matrix: SCHED_FIFO off/on x idle/one busy core, `repeat` times (interleaved, so a
-    slow spell of the host spreads over the configurations); each run `seconds` of walking."""
+    slow spell of the host spreads over the configurations); each run `seconds` of walking,
+    after `floor_seconds` (default: a third of a run, at most 20 s) of the host's floor."""
+    if floor_seconds is None:
+        floor_seconds = min(20.0, seconds / 3.0)
     runs = []
     for i in range(repeat):
         for fifo in (False, True):
             for load in (False, True):
                 if progress:
                     progress(f"run {i + 1}/{repeat}: fifo={'on' if fifo else 'off'} load={'busy' if load else 'idle'}")
-                runs.append(bench_loop(seconds, fifo=fifo, load=load))
+                runs.append(bench_loop(seconds, fifo=fifo, load=load, floor_seconds=floor_seconds))
     summary = summarize(runs)
     return {"schema": SCHEMA, "machine": machine_info(), "seconds_per_run": seconds, "repeat": repeat,
+            "host_floor_seconds_per_run": floor_seconds,
             "load_before": os.getloadavg(), "targets": TARGETS, "runs": runs, "summary": summary,
             "verdict": verdict(summary)}
 
@@ -212,7 +241,8 @@ def format_row(r: dict) -> str:
     return (f"fifo {'on ' if r.get('fifo') else 'off'} {r['load']:16s} jitter p50/p99/p99.9/max "
             f"{f(j, 'p50')}/{f(j, 'p99')}/{f(j, 'p999')}/{f(j, 'max')} us  late p99 {f(late, 'p99')}  "
             f"overruns {r.get('overruns')}  ctl cpu p50/p99/max {f(cpu, 'p50')}/{f(cpu, 'p99')}/{f(cpu, 'max')}  "
-            f"world p50 {f(ph.get('world', {}), 'p50')} us")
+            f"world p50 {f(ph.get('world', {}), 'p50')} us  host floor jitter p99 "
+            f"{f(r.get('host_floor', {}).get('jitter_us', {}), 'p99')} us")
 
 
 def main(argv=None) -> int:
@@ -221,10 +251,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m scarabd.bench_loop")
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--floor-seconds", type=float, default=None)
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args(argv)
     result = run_all(args.seconds, progress=lambda s: print(f"bench loop: {s}", file=sys.stderr, flush=True),
-                     repeat=args.repeat)
+                     repeat=args.repeat, floor_seconds=args.floor_seconds)
     for r in result["runs"]:
         print(format_row(r))
     if args.json:

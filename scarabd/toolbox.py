@@ -79,13 +79,19 @@ def _cmd_bench(args) -> int:
             raise UserError(f"--seconds must be in [5, 3600], got {args.seconds}")
         if not 1 <= args.repeat <= 20:
             raise UserError(f"--repeat must be in [1, 20], got {args.repeat}")
-        result = run_all(args.seconds, progress=lambda line: print(line, file=sys.stderr), repeat=args.repeat)
+        if args.floor_seconds is not None and not 0.0 <= args.floor_seconds <= 600.0:
+            raise UserError(f"--floor-seconds must be in [0, 600], got {args.floor_seconds}")
+        result = run_all(args.seconds, progress=lambda line: print(line, file=sys.stderr), repeat=args.repeat,
+                         floor_seconds=args.floor_seconds)
         for run in result["runs"]:
             print(format_row(run))
         for key, s in result["summary"].items():
             m = s["median"]
-            print(f"{key}: median of {s['runs']}: jitter p99 {m['jitter_us']['p99']:.0f} us, "
-                  f"overruns {m['overruns']:g}, controller cpu max {m['control_cpu_us']['max']:.0f} us")
+            floor = m["host_floor_jitter_us"]["p99"]
+            print(f"{key}: median of {s['runs']}: jitter p99 {m['jitter_us']['p99']:.0f} us "
+                  f"(host floor {'-' if floor is None else f'{floor:.0f}'} us), "
+                  f"overruns {m['overruns']:g}, controller cpu p99 {m['control_cpu_us']['p99']:.0f} "
+                  f"max {m['control_cpu_us']['max']:.0f} us")
     elif args.what == "bus":
         from scarabd.bench_bus import bench_bus, format_summary
 
@@ -148,6 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seconds", type=float, default=20.0,
                    help="world: simulated seconds per run; loop: seconds per configuration (60 for the targets)")
     b.add_argument("--repeat", type=int, default=1, help="loop: runs per configuration (medians reported)")
+    b.add_argument("--floor-seconds", type=float, default=None,
+                   help="loop: seconds of a bare deadline sleeper (the host's own jitter) before each run "
+                        "(default: a third of a run, at most 20 s; 0 = none)")
     b.add_argument("--minutes", type=float, default=10.0, help="soak: minutes of walking (default 10)")
     b.add_argument("--faults", default="drop=0.01,corrupt=0.01",
                    help="soak: bus faults of scarab emulate (default drop=0.01,corrupt=0.01)")

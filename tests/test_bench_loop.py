@@ -23,13 +23,25 @@ def test_one_disturbed_run_does_not_decide_the_verdict_but_is_reported_as_the_wo
     assert s["fifo_on_load"]["worst"] == {"jitter_p99_us": 2500.0, "overruns": 4, "control_cpu_max_us": 3000.0}
     v = verdict(s)
     assert set(v) == {"fifo_on_load"}  # the targets are for SCHED_FIFO runs
-    assert v["fifo_on_load"] == {"jitter_p99_ok": True, "overruns_ok": True, "controller_cpu_ok": True}
+    assert v["fifo_on_load"] == {"jitter_p99_ok": True, "overruns_ok": True, "controller_cpu_ok": True,
+                                 "host_floor_jitter_p99_ok": None}  # no floor measured in these runs
 
 
 def test_medians_beyond_the_targets_fail_the_verdict():
     over = TARGETS["fifo_jitter_p99_us"] * 2
     v = verdict(summarize([_run(True, False, over, 3, 1500.0)]))["fifo_on_idle"]
-    assert v == {"jitter_p99_ok": False, "overruns_ok": False, "controller_cpu_ok": False}
+    assert v == {"jitter_p99_ok": False, "overruns_ok": False, "controller_cpu_ok": False,
+                 "host_floor_jitter_p99_ok": None}
+
+
+def test_the_host_floor_is_reported_beside_each_configuration():
+    runs = [{**_run(True, True, p99, 0, 700.0), "host_floor": {"jitter_us": {"p50": 2.0, "p99": floor, "max": 900.0}}}
+            for p99, floor in ((300.0, 250.0), (320.0, 200.0), (500.0, 260.0))]
+    s = summarize(runs)["fifo_on_load"]["median"]
+    assert s["host_floor_jitter_us"]["p99"] == 250.0
+    assert s["jitter_over_floor_us"]["p99"] == 120.0  # median of 50, 120, 240 (per run, not of medians)
+    v = verdict(summarize(runs))["fifo_on_load"]
+    assert v["host_floor_jitter_p99_ok"] is False and v["jitter_p99_ok"] is False
 
 
 @pytest.mark.slow
@@ -43,5 +55,6 @@ def test_the_bench_runs_and_writes_its_json(tmp_path):
     for run in result["runs"]:
         assert run["exit_code"] == 0 and run["ticks"] >= 100  # up to 500; fewer on a loaded machine (skipped)
         assert run["robot_state_at_end"] == "walking"
+        assert run["host_floor"]["jitter_us"]["n"] >= 100  # the bare sleeper ran before it
     assert set(result["summary"]) == {"fifo_off_idle", "fifo_off_load", "fifo_on_idle", "fifo_on_load"} or \
         set(result["summary"]) == {"fifo_off_idle", "fifo_off_load"}  # where SCHED_FIFO is refused
