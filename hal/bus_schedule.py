@@ -152,7 +152,6 @@ class BusSchedule:
         swing = [j for leg in swinging for j in self.legs.get(leg, ()) if j not in lost]
         deferred = tuple(j for j in order(swing) if not take(j, POSITION, timing.read_s(POSITION)))
         must = len(planned)
-        self._before = dict(self._last_read)  # for cut(): the reads not performed are still due
 
         # one health read: an urgent servo first, else the least recently checked one when due
         candidates = [j for j in urgent if j in self._last_read and j not in lost]
@@ -184,6 +183,8 @@ class BusSchedule:
         if probe is not None:
             planned[probe.joint] = probe
 
+        # for cut() and waited(): the planned joints' previous reads (a read cut is still due)
+        self._before = {j: self._last_read[j] for j in planned}
         for j in planned:
             self._last_read[j] = tick
         reads = tuple(planned.values())
@@ -197,8 +198,8 @@ class BusSchedule:
             self._last_read[j] = self._before.get(j, -math.inf)
 
     def waited(self, joint: int, tick: int) -> float:
-        """Ticks since `joint` was last planned, before the latest plan."""
-        return tick - self._before.get(joint, -math.inf)
+        """Ticks since `joint` (one of the latest plan's) was last planned before that plan."""
+        return tick - self._before.get(joint, self._last_read.get(joint, -math.inf))
 
     def read_cost(self, r: ScheduledRead) -> float:
         return self.timing.timeout_s if r.reprobe else self.timing.read_s(r.kind)

@@ -66,7 +66,7 @@ async def _drive(daemon, task, seconds: float, out: dict) -> None:
 
 
 def bench_loop(seconds: float, fifo: bool | None, load: bool, hal: str = "emulator",
-               floor_seconds: float = 0.0) -> dict:
+               floor_seconds: float = 0.0, spin_us: int | None = None) -> dict:
     """One run: `seconds` of walking; fifo True/False/None (= try); load = one busy core.
     With `floor_seconds`, the host's floor (`bench_floor`) is measured first under the same
     load and scheduling, and reported beside the daemon's numbers."""
@@ -83,7 +83,9 @@ def bench_loop(seconds: float, fifo: bool | None, load: bool, hal: str = "emulat
         if floor_seconds > 0:
             out["host_floor"] = run_floor(floor_seconds, fifo is not False)
         with tempfile.TemporaryDirectory(prefix="scarab-bench-") as tmp:
-            cfg = replace(DaemonConfig(), hal=hal, fifo=fifo,
+            base = DaemonConfig() if spin_us is None else replace(DaemonConfig(), spin_us=spin_us)
+            out["spin_us"] = base.spin_us
+            cfg = replace(base, hal=hal, fifo=fifo,
                           command_endpoint=f"ipc://{tmp}/c.ipc", telemetry_endpoint=f"ipc://{tmp}/t.ipc").check()
             daemon = Daemon(cfg, stats_capacity=int(seconds * 100) + 2000)
 

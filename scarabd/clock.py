@@ -42,14 +42,32 @@ if _CLOCK_NANOSLEEP is not None:
 
 class DeadlineSleeper:
     """Sleeps until an absolute CLOCK_MONOTONIC time. One per thread: it reuses its timespec,
-    so a tick allocates nothing here."""
+    so a tick allocates nothing here.
 
-    def __init__(self):
+    With `spin_ns`, it sleeps until `spin_ns` before the deadline and spins the rest with the
+    GIL held. Two delays fall into that margin instead of into the tick: the wake-up itself
+    (a vCPU the hypervisor halted, ~tens to hundreds of us late on these VMs) and taking the
+    GIL back from whichever thread holds it (the switch interval). The cost is up to `spin_ns`
+    of CPU per tick, and the asyncio thread may wait that long for the GIL.
+    """
+
+    def __init__(self, spin_ns: int = 0):
         self._ts = _Timespec()
         self._ref = ctypes.byref(self._ts)
         self.precise = _CLOCK_NANOSLEEP is not None
+        self.spin_ns = max(0, int(spin_ns))
 
     def sleep_until(self, deadline_ns: int) -> None:
+        """Returns at `deadline_ns` or later, never before."""
+        if self.spin_ns:
+            self._sleep(deadline_ns - self.spin_ns)
+            clock = time.monotonic_ns
+            while clock() < deadline_ns:
+                pass
+            return
+        self._sleep(deadline_ns)
+
+    def _sleep(self, deadline_ns: int) -> None:
         if not self.precise:  # pragma: no cover - fallback off Linux
             delay = deadline_ns - time.monotonic_ns()
             if delay > 0:

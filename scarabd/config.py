@@ -17,6 +17,7 @@ endpoints. Unknown sections and keys are errors (a typo must not silently become
     [estimator]  name = "recommended"
     [realtime]   fifo = "auto" | true | false; priority = 45; cpu = -1 (no pinning)
                  mlock = false; timer_slack_ns = 1000; switch_interval_s = 0.0005
+                 spin_us = 200   (the tick's last microseconds spun, not slept: scarabd.clock)
     [telemetry]  decimation = 10; hwm = 1000
     [log]        level = "info"; format = "auto" | "json" | "console"
     [systemd]    heartbeat_timeout_s = 0.25; stale_bus_s = 1.0; overrun_storm_fraction = 0.5
@@ -107,6 +108,7 @@ class DaemonConfig:
     mlock: bool = False
     timer_slack_ns: int = 1000
     switch_interval: float = 0.0005  # s; bounds how long the asyncio thread can hold the GIL
+    spin_us: int = 200  # the control thread wakes this early and spins to the deadline (clock.DeadlineSleeper)
     telemetry_decimation: int = 10
     telemetry_hwm: int = 1000  # per subscriber, ~10 s of ticks: a recorder that stalls briefly loses none
     log_level: str = "info"
@@ -268,6 +270,7 @@ _KEYS: dict[str, dict[str, tuple[str, Callable, Callable]]] = {
         "mlock": ("mlock", _boolean, bool),
         "timer_slack_ns": ("timer_slack_ns", _integer(1, 10_000_000), int),
         "switch_interval_s": ("switch_interval", _number(0.0001, 0.1), float),
+        "spin_us": ("spin_us", _integer(0, 2000), int),
     },
     "telemetry": {
         "decimation": ("telemetry_decimation", _integer(1, 1000), int),

@@ -147,7 +147,7 @@ class Daemon:
             self.sup.inject = lambda args: apply_fault(FaultContext(self.hal, self.sup, self.loop), args)
         self.loop = ControlLoop(
             self.hal, self.sup, self.events, fifo=cfg.fifo, rt_priority=cfg.rt_priority,
-            rt_cpu=cfg.rt_cpu, mlock=cfg.mlock, timer_slack_ns=cfg.timer_slack_ns,
+            rt_cpu=cfg.rt_cpu, mlock=cfg.mlock, timer_slack_ns=cfg.timer_slack_ns, spin_ns=cfg.spin_us * 1000,
             max_consecutive_overruns=cfg.max_consecutive_overruns, stats_capacity=self.stats_capacity,
         )
 

@@ -113,6 +113,7 @@ class ControlLoop:
         rt_cpu: int | None = None,
         mlock: bool = False,
         timer_slack_ns: int = 1000,
+        spin_ns: int = 0,
         max_consecutive_overruns: int = 25,
         period_ns: int = PERIOD_NS,
         stats_capacity: int = 6000,
@@ -123,6 +124,7 @@ class ControlLoop:
         self.events = events
         self.period_ns = period_ns
         self._rt_request = (fifo, rt_priority, rt_cpu, timer_slack_ns, mlock)
+        self.spin_ns = spin_ns
         self.max_consecutive_overruns = max_consecutive_overruns
         self.commands_per_tick = commands_per_tick
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -195,7 +197,7 @@ class ControlLoop:
             if err:
                 extra["bus_threads_error"] = err
         self.events.post("realtime", **self.rt.as_dict(), **extra)
-        sleeper = DeadlineSleeper()
+        sleeper = DeadlineSleeper(self.spin_ns)
         clock = time.monotonic_ns
         deadline = clock() + self.period_ns
         prev_deadline = None

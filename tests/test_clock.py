@@ -7,6 +7,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -32,8 +33,9 @@ def test_next_deadline_is_in_the_future_on_the_grid_and_counts_the_skipped(d, la
     assert skipped == (nxt - d) // period - 1
 
 
-def test_the_sleeper_never_wakes_before_its_deadline():
-    sleeper = DeadlineSleeper()
+@pytest.mark.parametrize("spin_ns", [0, 300_000, 2_000_000])  # 2 ms: more than the sleep itself
+def test_the_sleeper_never_wakes_before_its_deadline(spin_ns):
+    sleeper = DeadlineSleeper(spin_ns)
     for _ in range(20):
         deadline = time.monotonic_ns() + 1_000_000
         sleeper.sleep_until(deadline)

@@ -184,13 +184,13 @@ def test_a_full_config_parses(tmp_path):
         "safety": {"deadman_timeout_s": 0.3, "max_consecutive_overruns": 10},
         "gait": {"gait": "wave", "mode": "regular", "swing": "rectangle"},
         "estimator": {"name": "threshold"},
-        "realtime": {"fifo": False, "priority": 40, "cpu": 1, "switch_interval_s": 0.001},
+        "realtime": {"fifo": False, "priority": 40, "cpu": 1, "switch_interval_s": 0.001, "spin_us": 0},
         "telemetry": {"decimation": 5, "hwm": 50},
         "log": {"level": "debug", "format": "json"},
     }, str(tmp_path / "scarabd.toml")).check()
     assert cfg.robot_description == str(tmp_path / "robot.toml")  # relative to the config file
     assert (cfg.hal, cfg.gait, cfg.fifo, cfg.rt_cpu, cfg.deadman_timeout) == ("mock", "wave", False, 1, 0.3)
-    assert cfg.packet_timeout_ms == 8.0
+    assert cfg.packet_timeout_ms == 8.0 and cfg.spin_us == 0
 
 
 @pytest.mark.parametrize("data, where", [
@@ -202,6 +202,7 @@ def test_a_full_config_parses(tmp_path):
     ({"safety": {"deadman_timeout_s": math.inf}}, "safety.deadman_timeout_s"),
     ({"realtime": {"priority": 99}}, "realtime.priority"),
     ({"realtime": {"fifo": "yes"}}, "realtime.fifo"),
+    ({"realtime": {"spin_us": 5000}}, "realtime.spin_us"),
     ({"estimator": {"name": "crystal-ball"}}, "estimator.name"),
     ({"gait": {"mode": "fast"}}, "gait.mode"),
     ({"endpoints": "ipc:///x"}, "endpoints: expected a [endpoints] table"),
