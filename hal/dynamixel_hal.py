@@ -51,7 +51,8 @@ __all__ = [
 
 SHUTDOWN_MASK = int(ErrorBit.OVERHEAT | ErrorBit.OVERLOAD)  # factory Alarm Shutdown (18) = 0x24
 NEVER = np.iinfo(np.int32).max  # the age of a joint never read
-MAX_CUT_WAIT = 4  # ticks a stance read may be put off after timeouts (the schedule's own wait is <= 3)
+MAX_CUT_WAIT = 4  # ticks a stance read may be put off (the schedule's own wait is <= 3)
+READ_COST_GAIN = 0.1  # weight of the newest answered read in the bus's measured read cost
 
 
 class DynamixelHALError(RuntimeError):
@@ -114,7 +115,8 @@ class BusStats:
     max_cycle_s: float
     over_budget: int  # ticks whose cycle exceeded the schedule's budget
     estimated_cycle_s: float  # the schedule's estimate of the latest tick
-    cut: int = 0  # stance reads left for the next tick: after a timeout they would overrun this one
+    cut: int = 0  # stance reads left for the next tick: they would have ended past the bus budget
+    read_s: float = 0.0  # the measured cost of an answered position read on this bus
 
 
 def ram_settings(robot: Robot) -> RamSettings:
@@ -282,6 +284,10 @@ class _BusWorker:
         self.urgent: set[int] = set()
         self.brownout_suspected = False
         self.thread = _BusThread(f"servo bus {name}")
+        # What an answered read really takes on this bus, per kind (starts at the timing model):
+        # a slower adapter or a loaded host makes the plan's estimate too short, and the clock
+        # decides with this (see cycle)
+        self.read_s = {kind: schedule.timing.read_s(kind) for kind in (POSITION, HEALTH)}
 
     # ---- set-up ----------------------------------------------------------------------------
 
@@ -329,22 +335,26 @@ class _BusWorker:
         lost = [j for j, t in self.tracks.items() if t.lost]
         plan = self.schedule.plan(tick, swinging, lost, self.urgent)
         failed = 0
-        budget, late, cut = self.schedule.budget_s, False, []
+        budget, cut = self.schedule.budget_s, []
         for k, r in enumerate(plan.reads):
-            # The plan holds when every servo answers. A timeout costs the packet timeout
-            # (~3 ms) the plan did not count: from then on the clock decides, and a stance read
-            # that would end past the bus budget waits for the next tick instead of making this
-            # one overrun. Swinging joints (the first plan.must reads), a re-probe (planned
-            # within the budget) and a joint already kept waiting MAX_CUT_WAIT ticks (so a
-            # run of timeouts cannot starve a stance leg into stale data) are always done.
-            if late and k >= plan.must and not r.reprobe and \
-                    self.schedule.waited(r.joint, tick) < MAX_CUT_WAIT and \
-                    time.perf_counter() - t0 + self.schedule.read_cost(r) > budget:
+            # The plan holds when every servo answers as fast as the timing model says. A
+            # timeout costs the packet timeout (~3 ms) the plan did not count, and a slow bus
+            # (adapter, loaded host) costs more per read than planned: the clock decides, and
+            # a stance read that would end past the bus budget at this bus's measured read cost
+            # waits for the next tick instead of making this one overrun. Swinging joints (the
+            # first plan.must reads), a re-probe (planned within the budget) and a joint already
+            # kept waiting MAX_CUT_WAIT ticks (so a run of timeouts or a slow bus cannot starve
+            # a stance leg into stale data) are always done.
+            elapsed = time.perf_counter() - t0
+            if k >= plan.must and not r.reprobe and self.schedule.waited(r.joint, tick) < MAX_CUT_WAIT and \
+                    elapsed + self.read_s[r.kind] > budget:
                 cut.append(r.joint)
                 continue
             outcome = self._read(self.tracks[r.joint], r.kind, tick, now, r.reprobe)
             failed += outcome is Outcome.FAILED
-            late = late or outcome in (Outcome.TIMEOUT, Outcome.FAILED)
+            if outcome is Outcome.OK and not r.reprobe:
+                took = time.perf_counter() - t0 - elapsed
+                self.read_s[r.kind] += READ_COST_GAIN * (took - self.read_s[r.kind])
         if cut:
             self.schedule.cut(cut)
             self.stats.cut += len(cut)
@@ -461,7 +471,8 @@ class _BusWorker:
         lost = tuple(sorted(t.servo_id for t in self.tracks.values() if t.lost))
         return BusStats(self.name, port, s.ticks, s.reads, s.timeouts, s.corrupt, s.refused, s.failed, lost,
                         s.reprobes, s.deferred, s.shutdowns, s.recoveries, s.ram_reapplied, s.last_read_s,
-                        s.last_write_s, s.last_cycle_s, s.max_cycle_s, s.over_budget, s.estimated_cycle_s, s.cut)
+                        s.last_write_s, s.last_cycle_s, s.max_cycle_s, s.over_budget, s.estimated_cycle_s, s.cut,
+                        self.read_s[POSITION])
 
 
 # --------------------------------------------------------------------------------------------

@@ -31,7 +31,9 @@ LR_FEMUR = 7  # joint index of servo ID 10 (left bus)
 
 @contextlib.contextmanager
 def robot_on_ptys(world="block", faults=None, open_hal=True, **hal_kw):
-    kw = dict(timing=FAST, packet_timeout_ms=50.0, reprobe_every=5)
+    # Every joint is planned every tick (FAST), and a 50 ms tick's budget is one no loaded host
+    # exceeds: the clock never puts a read off here unless a test asks for the 10 ms tick
+    kw = dict(timing=FAST, packet_timeout_ms=50.0, reprobe_every=5, tick_s=0.05)
     kw.update(hal_kw)
     with EmulatedRobot(ROBOT, world=world, faults=faults) as emu:
         hal = DynamixelHAL(ROBOT, emu.paths, **kw)
@@ -108,7 +110,10 @@ def test_dropped_and_corrupted_replies_leave_stale_flagged_samples_and_are_count
     assert all(s.lost == () for s in stats.values())
     stale = np.array([s.age > 0 for s in samples])
     assert stale.sum() >= 0.5 * (drops + corrupt)  # each bad reply leaves its joint a tick old
-    assert stale.mean() < 0.1
+    # and nothing else does, but the reads the clock put off (a 50 ms timeout, or a host so
+    # loaded that the reads themselves run past the bus budget): every stale sample is explained
+    cuts = sum(s.cut for s in stats.values())
+    assert stale.sum() <= timeouts + corrupt_seen + cuts
     for s in samples:
         assert np.isfinite(s.position).all()
         assert (s.age[~s.ok] > 0).all()  # a joint is only ever not-ok with a stale value
@@ -220,7 +225,7 @@ def test_ports_must_cover_the_buses_of_the_robot():
 
 def test_swinging_legs_are_read_every_tick_on_a_slow_bus():
     """With the FTDI cost model only 7 reads fit a tick: the swinging legs get them first."""
-    with robot_on_ptys(timing=FTDI) as (emu, hal):
+    with robot_on_ptys(timing=FTDI, tick_s=0.01) as (emu, hal):
         hal.set_swinging({0, 2, 4})  # a tripod frame: LF and LR on the left bus, RM on the right
         swing = [0, 1, 2, 6, 7, 8, 12, 13, 14]
         samples = ticks(hal, 20)
@@ -315,7 +320,8 @@ def test_a_late_bus_leaves_stance_reads_for_the_next_tick_but_never_swing_reads(
     """Timeouts (here 1 reply in 5 dropped, 6 ms each) would push the bus past its budget and
     the tick past its deadline: the stance reads left are cut and come first next tick. (No
     servo is declared lost here: that has its own rules, tested above.)"""
-    with robot_on_ptys(faults="drop=0.2,seed=2", timing=FTDI, packet_timeout_ms=6.0, lost_after=1000) as (emu, hal):
+    with robot_on_ptys(faults="drop=0.2,seed=2", timing=FTDI, tick_s=0.01, packet_timeout_ms=6.0,
+                       lost_after=1000) as (emu, hal):
         hal.set_swinging({0, 2, 4})
         samples = ticks(hal, 60)
         stats = hal.bus_stats()
@@ -325,3 +331,27 @@ def test_a_late_bus_leaves_stance_reads_for_the_next_tick_but_never_swing_reads(
         ages = np.array([s.age for s in samples[1:]])
         assert (ages[:, swing] > 0).sum() <= sum(st.timeouts + st.corrupt for st in stats.values())
         assert all(st.deferred == 0 for st in stats.values())
+
+
+def test_a_bus_slower_than_planned_puts_stance_reads_off_instead_of_overrunning():
+    """Every read here takes 1.5 ms more than the FTDI model plans: the bus measures that, and
+    stance reads that would end past the budget wait for the next tick. Swing reads are never
+    put off, and no stance joint waits longer than MAX_CUT_WAIT ticks for its turn."""
+    from hal.dynamixel_hal import MAX_CUT_WAIT
+
+    with robot_on_ptys(timing=FTDI, tick_s=0.01, packet_timeout_ms=50.0, lost_after=1000) as (emu, hal):
+        for worker in hal._workers.values():
+            read = worker.bus.read
+            worker.bus.read = lambda *a, _read=read, **k: (time.sleep(0.0015), _read(*a, **k))[1]
+        hal.set_swinging({0, 2, 4})
+        samples = ticks(hal, 40)
+        stats = hal.bus_stats()
+        assert all(st.cut > 0 for st in stats.values())
+        assert all(st.read_s > 0.0015 for st in stats.values())  # it measured its own bus
+        ages = np.array([s.age for s in samples[5:]])
+        swing = [0, 1, 2, 6, 7, 8, 12, 13, 14]
+        assert (ages[:, swing] == 0).all()
+        stance = [j for j in range(18) if j not in swing]
+        # ticks since a stance joint's last read: at most MAX_CUT_WAIT put-offs, plus the tick
+        # it is read in (the sample's age counts ticks, so waiting 4 shows as age <= 5)
+        assert ages[:, stance].max() <= MAX_CUT_WAIT + 1
