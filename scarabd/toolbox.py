@@ -8,9 +8,8 @@ from scarabd.cliutil import Progress, UserError, check_output_path, write_json_a
 
 
 def _cmd_walk(args) -> int:
-    from gait.patterns import GAIT_NAMES
+    from estimator.lockstep_walk import WalkConfig, run_walk
     from hal.emulator.effects import parse_effect
-    from scarabd.simulation import WalkConfig, run_walk
 
     check_output_path(args.json)
     if args.distance <= 0 or args.distance > 50:

@@ -3,7 +3,7 @@ import pytest
 
 from estimator.registry import ALIASES, make_estimator
 from gait.robot import load_robot
-from scarabd.simulation import WalkConfig, run_walk
+from estimator.lockstep_walk import WalkConfig, run_walk
 
 RECALL = 0.99  # the bar: touchdowns detected within 3 ticks of ground contact
 

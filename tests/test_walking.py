@@ -7,7 +7,7 @@ import pytest
 
 from estimator.registry import make_estimator
 from gait.robot import load_robot
-from scarabd.simulation import WalkConfig, run_walk
+from estimator.lockstep_walk import WalkConfig, run_walk
 
 ROBOT = load_robot()
 

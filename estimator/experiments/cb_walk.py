@@ -1,31 +1,23 @@
 """Contact benchmark: a scored lockstep walk that keeps what `scarab walk` summarises away.
 
-Like `scarabd.simulation.run_walk` (stand, settle, walk along +x, score swings against the
-world's ground truth), but it returns each swing's outcome, how far the commanded foot travelled
-past its first contact, and the time spent in the estimator, which the benchmark needs for
-latency distributions, late detections in millimetres and prediction time. It lives here, not in
-`scarabd`, because `estimator` may not import the process room; the walk itself is the same
-Controller against the same World.
+The walk of `estimator.lockstep_walk` (stand, settle, walk along +x), scored swing by swing
+against the world's ground truth: each swing's outcome, how far the commanded foot travelled past
+its first contact, and the time spent in the estimator, which the benchmark needs for latency
+distributions, late detections in millimetres and prediction time.
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from estimator.experiments.cb_metrics import Scored
-from estimator.touchdowns import classify_swing, observable_contacts
+from estimator.lockstep_walk import walk_in_world
+from estimator.touchdowns import classify_swing
 from gait.contact import ContactEstimator, Estimate
-from gait.controller import Controller, RobotState
 from gait.kinematics import robot_kinematics
 from gait.robot import Robot
-from hal.emulator.terrain import parse_terrain
-from hal.emulator.world import World
-from hal.mock import MockHAL
-
-FALL_TILT = math.radians(35.0)  # as scarab walk
 
 
 class TimedEstimator:
@@ -73,64 +65,19 @@ def scored_walk(robot: Robot, estimator: ContactEstimator, *, terrain: str, seed
                 gait: str = "tripod", swing: str = "triangle", effects=(), progress=None) -> WalkResult:
     """Walk `distance` m with `estimator` deciding every touchdown; every swing scored."""
     timed = TimedEstimator(estimator)
-    world = World(robot, terrain=parse_terrain(terrain, seed), effects=effects)
-    ctl = Controller(robot, timed, gait=gait, mode="adaptive", swing=swing, history=1_000_000)
-    hal = MockHAL(world)
-    goals_log: list[np.ndarray] = []
-
-    def tick() -> None:
-        goals = ctl.step(hal.read().position)
-        goals_log.append(np.array(goals, dtype=float))
-        hal.write(goals)
-
-    world.reset(ctl.sit_joints(), body_height=robot.gait.sit_height + robot.foot_radius + 0.002)
-    hal.open()
-    ctl.stand()
-    while ctl.state is not RobotState.STANDING:
-        tick()
-    for _ in range(50):
-        tick()
-    v = ctl.walk(ctl.max_speed(), 0.0, 0.0)
-    start = world.trunk_position().copy()
-    start_tick = ctl.tick
     # an estimator that stops legs early walks slowly; past twice the nominal time it has shown that
-    max_time = 2.0 * distance / max(v.vx, 1e-3) + 5.0
-    contact_during: list[np.ndarray] = []
-    fell, walked = None, 0.0
-    while True:
-        tick()
-        contact_during.append(world.contacts().copy())
-        walked = float(np.hypot(*(world.trunk_position() - start)[:2]))
-        t_walk = (ctl.tick - start_tick) * 0.01
-        tilt = world.trunk_tilt()
-        if tilt > FALL_TILT:
-            fell = f"trunk tilted {math.degrees(tilt):.0f} deg at t={t_walk:.1f} s"
-        elif world.trunk_on_ground():
-            fell = f"trunk on the ground at t={t_walk:.1f} s"
-        if fell or walked >= distance or t_walk >= max_time:
-            break
-        if progress and ctl.tick % 500 == 0:
-            progress(min(walked / distance, 1.0))
-    walk_ticks = ctl.tick - start_tick
-    ctl.stop()
-    if not fell:
-        for _ in range(2000):
-            if ctl.state is RobotState.STANDING:
-                break
-            tick()
-            contact_during.append(world.contacts().copy())
-
-    during = np.zeros((ctl.tick + 1, 6), dtype=bool)
-    during[start_tick + 1 : start_tick + 1 + len(contact_during)] = np.array(contact_during)
-    observable = observable_contacts(during)
-    goals = np.zeros((ctl.tick + 1, 18))
-    goals[1:] = np.array(goals_log)  # tick numbers start at 1
+    run = walk_in_world(robot, timed, terrain=terrain, seed=seed, distance=distance, gait=gait, swing=swing,
+                        effects=effects, max_time=lambda vx: 2.0 * distance / max(vx, 1e-3) + 5.0,
+                        history=1_000_000, record_goals=True, progress=progress)
+    observable = run.observable()
+    goals = np.zeros((run.ctl.tick + 1, 18))
+    goals[1:] = np.array(run.goals)  # tick numbers start at 1
     kin = robot_kinematics(robot)
     scored = []
-    for rec in (r for r in ctl.swings if r.start_tick > start_tick):
+    for rec in run.walking_swings():
         out = classify_swing(rec, observable)
         push = None
         if out.latency is not None:
             push = commanded_push(goals[:, 3 * rec.leg : 3 * rec.leg + 3], kin[rec.leg], out.ground_tick, rec.end_tick)
         scored.append(Scored(out, push))
-    return WalkResult(scored, walked, walk_ticks * 0.01, fell, timed.calls, timed.seconds)
+    return WalkResult(scored, run.walked, run.walk_ticks * 0.01, run.fall, timed.calls, timed.seconds)

@@ -234,7 +234,7 @@ def _loop_starts(log, cycles: int) -> list[int]:
 
 
 def run_deployment(ctx: Context) -> ExperimentResult:
-    from scarabd.simulation import WalkConfig, run_walk
+    from estimator.lockstep_walk import WalkConfig, run_walk
 
     t0 = time.perf_counter()
     names = ctx.deploy_names()
