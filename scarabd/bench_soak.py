@@ -72,6 +72,8 @@ class TelemetryTally:
         self.sub.connect(endpoint)
         self.period_us = np.zeros(capacity)
         self.late_us = np.zeros(capacity)
+        self.phase_us = {k: np.zeros(capacity) for k in ("read", "control", "write")}
+        self.cpu_us = np.zeros(capacity)
         self.n = 0
         self.first_tick = self.last_tick = None
         self.overruns = self.skipped = 0
@@ -108,6 +110,9 @@ class TelemetryTally:
         if self.n < len(self.period_us):
             self.period_us[self.n] = loop["period_us"]
             self.late_us[self.n] = loop["late_us"]
+            for k, col in self.phase_us.items():
+                col[self.n] = loop["phase_us"][k]
+            self.cpu_us[self.n] = loop["control_cpu_us"]
             self.n += 1
         self.first_tick = m["tick"] if self.first_tick is None else self.first_tick
         self.last_tick = m["tick"]
@@ -148,11 +153,17 @@ def account(events: list[dict]) -> tuple[list[dict], list[dict]]:
 
 
 def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[float], None] | None = None,
-             workdir: str | None = None) -> dict:
+             workdir: str | None = None, floor_seconds: float | None = None) -> dict:
     from scarabd.bench_loop import TARGETS, machine_info
     from scarabd.ctl import Client, CommandFailed, DaemonUnavailable
 
+    from scarabd.bench_floor import run_floor
+
     seconds = minutes * 60.0
+    # the host's own wake-up jitter right before, as in `bench loop`: a soak on a host whose
+    # bare sleeper misses the target cannot meet it either
+    floor = run_floor(min(20.0, seconds / 6.0), True) if floor_seconds is None else (
+        run_floor(floor_seconds, True) if floor_seconds > 0 else None)
     tmp = Path(workdir or tempfile.mkdtemp(prefix="scarab-soak-"))
     emu_log, daemon_log = tmp / "emulate.log", tmp / "scarabd.log"
     cmd_ep, tel_ep = f"ipc://{tmp}/command.ipc", f"ipc://{tmp}/telemetry.ipc"
@@ -259,7 +270,11 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
                   "by_lifecycle": tally.lifecycles},
         "loop": {"fifo": fifo, "jitter_us": jd, "late_us": _distribution(tally.late_us[: tally.n]),
                  "overruns": tally.overruns, "skipped": tally.skipped,
-                 "max_consecutive_overruns": (status or {}).get("loop", {}).get("max_consecutive_overruns")},
+                 "max_consecutive_overruns": (status or {}).get("loop", {}).get("max_consecutive_overruns"),
+                 # where the tick's time went: the servo reads are the part that overruns
+                 "phase_us": {k: _distribution(col[: tally.n]) for k, col in tally.phase_us.items()},
+                 "control_cpu_us": _distribution(tally.cpu_us[: tally.n]),
+                 "host_floor": floor},
         "events": by_name,
         "safety_actions": {"count": len(actions), "by_action": by_action, "list": actions},
         "unexplained_stops": unexplained,
@@ -295,8 +310,11 @@ def _terminate(proc: subprocess.Popen | None, timeout: float) -> int | None:
 def format_summary(r: dict) -> str:
     j = r["loop"]["jitter_us"]
     f = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
+    rd = r["loop"].get("phase_us", {}).get("read", {})
+    fl = (r["loop"].get("host_floor") or {}).get("jitter_us", {})
     return (f"soak {r['minutes']:g} min, faults {r['faults']}: {r['ticks']['received']} ticks, jitter "
             f"p50/p99/p99.9/max {f(j['p50'])}/{f(j['p99'])}/{f(j['p999'])}/{f(j['max'])} us "
+            f"(host floor p99 {f(fl.get('p99'))}), read phase p50/p99 {f(rd.get('p50'))}/{f(rd.get('p99'))} us "
             f"(fifo {'on' if r['loop']['fifo'] else 'off'}), overruns {r['loop']['overruns']}, "
             f"safety actions {r['safety_actions']['count']} {r['safety_actions']['by_action']}, "
             f"unexplained stops {len(r['unexplained_stops'])}, crashes {len(r['crashes'])}: {r['verdict']}")

@@ -59,6 +59,8 @@ def test_a_short_soak_walks_through_bus_faults_without_a_crash_and_accounts_for_
     # Periods are counted between consecutive ticks only: through the pty emulator on a slow
     # host most ticks overrun (a CI run here measured 10-17 ms per bus cycle), so few remain.
     assert j["n"] > 0 and 0 <= j["p50"] <= j["p99"] <= j["p999"] <= j["max"]
+    assert res["loop"]["phase_us"]["read"]["n"] == t["received"]  # where each tick's time went
+    assert res["loop"]["host_floor"]["jitter_us"]["n"] > 100  # the bare sleeper ran first
     assert res["safety_actions"]["count"] == len(res["safety_actions"]["list"])
     assert res["events"].get("safety", 0) == res["safety_actions"]["count"]
     assert res["verdict"] in ("pass", "fail", "not judged (no SCHED_FIFO)")
