@@ -201,9 +201,6 @@ class BusSchedule:
         """Ticks since `joint` (one of the latest plan's) was last planned before that plan."""
         return tick - self._before.get(joint, self._last_read.get(joint, -math.inf))
 
-    def read_cost(self, r: ScheduledRead) -> float:
-        return self.timing.timeout_s if r.reprobe else self.timing.read_s(r.kind)
-
 
 def worst_case_cycle_s(schedule: BusSchedule, swinging: Collection[int]) -> float:
     """Bus time of a tick in which every joint of `swinging` and one health read are due."""

@@ -154,10 +154,9 @@ def account(events: list[dict]) -> tuple[list[dict], list[dict]]:
 
 def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[float], None] | None = None,
              workdir: str | None = None, floor_seconds: float | None = None) -> dict:
+    from scarabd.bench_floor import run_floor
     from scarabd.bench_loop import TARGETS, machine_info
     from scarabd.ctl import Client, CommandFailed, DaemonUnavailable
-
-    from scarabd.bench_floor import run_floor
 
     seconds = minutes * 60.0
     # the host's own wake-up jitter right before, as in `bench loop`: a soak on a host whose
