@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from estimator.logio import JointLog
-from estimator.oe import Calibration, FreeRunEstimator, FreeRunModel, calibrate
+from estimator.oe import Calibration, FootLever, FreeRunEstimator, FreeRunModel, calibrate
 from gait.air_swings import plan_air_swings
 from gait.kinematics import robot_kinematics
 from gait.robot import JOINT_NAMES, LEG_NAMES, Robot
@@ -72,26 +72,28 @@ def swing_descents(log: JointLog, robot: Robot, leg: str) -> list[tuple[int, int
     return out
 
 
-def descent_residuals(model: FreeRunModel, log: JointLog, robot: Robot,
-                      leg: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Residuals (expected - measured) and model velocities over the descent of each swing,
-    computed by the estimator itself (no adaptation, no decision) fed the log row by row as the
-    gait feeds it: row k's goal is in force until row k + 1's measurement."""
-    probe = FreeRunEstimator(replace_calibration(model, NEVER), adapt=False)
-    res, vel = [], []
+def descent_residuals(model: FreeRunModel, log: JointLog, robot: Robot, leg: str,
+                      lever: FootLever | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Residuals (expected - measured) and touchdown directions (`FootLever.directions` of the
+    model's positions) over the descent of each swing, what `calibrate` takes; computed by the
+    estimator itself (no adaptation, no decision) fed the log row by row as the gait feeds it:
+    row k's goal is in force until row k + 1's measurement."""
+    lever = lever or FootLever.from_robot(robot)
+    probe = FreeRunEstimator(replace_calibration(model, NEVER), adapt=False, lever=lever)
+    res, dirs = [], []
     for a, d, b in swing_descents(log, robot, leg):
         probe.start_swing(0, log.meas[a], log.set[a])
-        r_swing, w_swing = [], []
+        r_swing, s_swing = [], []
         for k in range(a, b - 1):
             est = probe.update(0, log.set[k], log.meas[k + 1], checking=k >= d)
             if k >= d:
                 r_swing.append(est.error)
-                w_swing.append(probe.model_velocity(0))
+                s_swing.append(lever.directions(est.expected))
         res.append(np.array(r_swing))
-        vel.append(np.array(w_swing))
+        dirs.append(np.array(s_swing))
     if not res:
         raise ValueError("no swing descents in the log: not an air-swing log")
-    return res, vel
+    return res, dirs
 
 
 NEVER = Calibration(np.zeros(3), np.full(3, np.inf), np.full(3, np.inf), np.zeros(3, dtype=bool))
@@ -102,5 +104,5 @@ def replace_calibration(model: FreeRunModel, calibration: Calibration) -> FreeRu
 
 
 def calibrate_on_air_swings(model: FreeRunModel, log: JointLog, robot: Robot, leg: str) -> Calibration:
-    res, vel = descent_residuals(model, log, robot, leg)
-    return calibrate(res, vel, model.calibration.checked if model.calibration is not None else (False, True, True))
+    res, dirs = descent_residuals(model, log, robot, leg)
+    return calibrate(res, dirs, model.calibration.checked if model.calibration is not None else (False, True, True))

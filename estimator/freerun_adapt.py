@@ -45,8 +45,13 @@ BOUND_RAD = 0.05  # projection region, in rad of free-run position per parameter
 COV_FLOOR = 0.02  # trace(P) >= COV_FLOOR x prior trace: adaptation keeps tracking
 FORGETTING = 0.998
 # A free descent sample counts as this many ascent samples in the update: the decision runs on
-# the descent, and a premature stop leaves only a few of them per swing.
-DESCENT_WEIGHT = 20.0
+# the descent, and a premature stop leaves only a few of them per swing. Measured (contact
+# benchmark walks, adapted, foot-lever decision with its drift then set from the one-sided
+# residual): 20 -> rubber(f,t) 25 premature per 100 swings, 60 -> 1.0, 200 -> 7.6 (rubber(t)
+# 6.5 / 5.6 / 4.8); with the final calibration, 60 gives 0 and 0.98 (benchmark 09:37Z).
+DESCENT_WEIGHT = 60.0
+TIE = 1e-12  # rad^2 per sample: squared errors this close are equal (float rounding, far below
+# the 1-tick resolution, 2.6e-5 rad^2); a noise-free segment of the trained model ties with it
 PRIOR_SAMPLES = 300.0  # the trained parameters count as this many samples (a few swings)
 MAX_ERROR = 0.01  # rad: per-sample error clip of the update (one wild sample cannot throw the
 # candidate far; measured: a 0.05 clip with a 100-sample prior did worse on rubber(f))
@@ -205,11 +210,11 @@ class SwingReplayAdaptation:
         sse: dict = {}
         yield from _run(free_run_sse(cand, seg), sse, "candidate")
         yield from _run(free_run_sse(self.trained, seg), sse, "trained")
-        ok = sse["candidate"] <= sse["trained"]
+        ok = sse["candidate"] <= sse["trained"] + TIE * len(seg)
         if ok and self.held_out is not None:
             yield from _run(free_run_sse(cand, self.held_out), sse, "candidate_held_out")
             yield from _run(free_run_sse(self.trained, self.held_out), sse, "trained_held_out")
-            ok = sse["candidate_held_out"] <= sse["trained_held_out"]
+            ok = sse["candidate_held_out"] <= sse["trained_held_out"] + TIE * len(self.held_out)
         self.last_decision = {"accepted": ok, **sse}
         if ok:
             self.accepted = cand

@@ -141,7 +141,7 @@ def train_free_run(log: JointLog, robot, *, air_swings: JointLog | None = None,
     calibrate its decision on the descents of the air swings (else on held-out windows).
     progress(fraction) follows the fit."""
     from estimator.air_calibration import descent_residuals
-    from estimator.oe import Calibration, FreeRunModel, calibrate
+    from estimator.oe import FootLever, FreeRunModel, calibrate
 
     log = log.select_leg(leg)
     if log.contact is not None and log.contact.any():
@@ -156,13 +156,13 @@ def train_free_run(log: JointLog, robot, *, air_swings: JointLog | None = None,
     holdout_rmse = np.sqrt(np.mean((pred - win.meas) ** 2, axis=(0, 1)))
     model = FreeRunModel(fit.params, grav, None, psi_rms=sensitivity_rms(fit.params, fit_log, grav))
     if air_swings is not None:
-        res, vel = descent_residuals(model, air_swings, robot, leg)
+        res, sig = descent_residuals(model, air_swings, robot, leg)
         source = "air-swing descents"
     else:
         res = list(np.transpose(pred - win.meas, (1, 0, 2)))
-        vel = list(np.transpose(model_velocities(pred, win.th0), (1, 0, 2)))
+        sig = list(np.transpose(FootLever.from_robot(robot).directions(pred), (1, 0, 2)))
         source = "held-out random-target windows"
-    model.calibration = calibrate(res, vel)
+    model.calibration = calibrate(res, sig)
     model.meta = {
         "fit_seconds": round(fit.seconds, 3),
         "windows": fit.windows,

@@ -2,15 +2,25 @@
 online adaptation of each leg's model during free motion.
 
 Decision (per joint j, during the descent). The free-run residual r = expected - measured is
-signed along the model's own motion, d = r * sign(w): a blocked joint stays behind the model, so
-d grows positive; in free motion d is small (with a little bias where the model leads or lags).
+counted the way a touchdown moves the joint: the ground can only push the foot up, and a push
+turns femur and tibia the way their foot lever d z_foot / d theta points (`FootLever`, from the
+link lengths), so d = -r * lever_j (lever_j in [-1, 1], full from LEVER_FULL on). A contact
+makes d grow positive; in free motion d is small. A residual the other way is not a contact,
+however large: before this rule, d was signed along the model's own velocity, and a leg with a
+rubber band on the femur, held ~10 ticks below a goal parked at the femur limit at the apex
+while the model moved on towards it, read as blocked (measured, contact benchmark, rubber(t)
+unadapted: 80.7 premature stops per 100 swings before, 0 after; rubber(f) adapted 81.4 -> 0).
+The band's lead now costs recall instead on an unadapted femur (rubber(f), rubber(f,t): every
+touchdown late, the contact must first make up the offset); adaptation learns it within about
+two swings per leg (measured: the first 12 swings of the warm-up late, none after).
 A one-sided CUSUM accumulates what exceeds the free-motion level:
     S_j(k) = max(0, S_j(k-1) + d_j(k) - drift_j)
-Contact when S_j > h_j on a checked joint, or when |r_j| exceeds the largest free-motion
-residual r_max_j (a blow that needs no accumulation). drift_j, h_j and r_max_j all come from the
+Contact when S_j > h_j on a checked joint, or when d_j exceeds the largest free-motion level
+r_max_j (a blow that needs no accumulation). drift_j, h_j and r_max_j all come from the
 model's free-run residuals on free motion of the same kind as the decision is made on (the
 descents of swings in the air, `calibrate`), never from a hand-set constant: drift_j is a high
-quantile of d_j, h_j the largest CUSUM the free data produced times a safety factor.
+quantile of |r_j| (the residual's size in free motion, either way), h_j the largest CUSUM the
+free data produced times a safety factor, r_max_j the largest |r_j| times a safety factor.
 
 Adaptation (`estimator.freerun_adapt`). Each swing's goals and measurements from the lift-off
 re-anchor on are recorded; when the leg's next swing starts, the part known to be free (up to
@@ -40,6 +50,7 @@ itself does.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,7 +69,7 @@ H_SAFETY = 1.5  # h_j = H_SAFETY x the largest free-motion CUSUM, and at least H
 H_MIN = 2 * RAD_PER_TICK
 R_MAX_SAFETY = 1.3
 LIFT_OFF_TICKS = 25  # swing ticks before the first re-anchor: the foot is still unloading
-MOVING = 1e-4  # rad per tick: below this the model is "at rest" and |r| is used unsigned
+LEVER_FULL = 0.3  # normalised foot lever from which on a residual counts in full (FootLever)
 
 
 @dataclass(frozen=True)
@@ -74,9 +85,54 @@ class Calibration:
         return {"drift": self.drift, "cusum_h": self.cusum_h, "r_max": self.r_max, "checked": self.checked}
 
 
-def directional(r: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Residual signed along the model's motion; unsigned where the model is at rest."""
-    return np.where(np.abs(w) > MOVING, r * np.sign(w), np.abs(r))
+@dataclass(frozen=True)
+class FootLever:
+    """Which way an upward push of the ground on the foot turns femur and tibia: the sign of
+    d z_foot / d theta (DESIGN 4: z = a_f sin tf - a_t cos(tf + tt); the generalised force of a
+    vertical push F is F dz/dtheta). The ground can only push the foot up, so a touchdown moves
+    each joint the way its lever points, whatever the model is doing; a residual the other way
+    (a spring holding the femur below its goal at the apex, a model that leads the leg) is not
+    a contact."""
+
+    femur: float  # a_f, m
+    tibia: float  # a_t, m
+
+    @classmethod
+    def from_robot(cls, robot) -> FootLever:
+        return cls(robot.femur.length, robot.tibia.length)
+
+    def directions(self, th: np.ndarray) -> np.ndarray:
+        """(..., 3) joint angles -> (..., 3) directions in [-1, 1] (coxa 0: the push is vertical).
+        The lever, normalised by the longest it can be, over LEVER_FULL, clipped: where the
+        lever is short (the foot right below the knee for the tibia) a push hardly turns the
+        joint, and a residual there says little about contact either way."""
+        th = np.asarray(th, dtype=float)
+        s12 = np.sin(th[..., 1] + th[..., 2])
+        out = np.zeros_like(th)
+        lf = (self.femur * np.cos(th[..., 1]) + self.tibia * s12) / (self.femur + self.tibia)
+        out[..., 1] = np.clip(lf / LEVER_FULL, -1.0, 1.0)
+        out[..., 2] = np.clip(s12 / LEVER_FULL, -1.0, 1.0)
+        return out
+
+
+def directional(r: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Residual (expected - measured) counted the way a touchdown moves the joint
+    (`FootLever.directions`); the coxa, which the vertical push does not turn, unsigned."""
+    d = -r * directions
+    d[..., 0] = np.abs(r[..., 0])
+    return d
+
+
+_DEFAULT_LEVER: FootLever | None = None
+
+
+def default_lever() -> FootLever:
+    global _DEFAULT_LEVER
+    if _DEFAULT_LEVER is None:
+        from gait.robot import load_robot
+
+        _DEFAULT_LEVER = FootLever.from_robot(load_robot())
+    return _DEFAULT_LEVER
 
 
 def cusum_peaks(d_segments: list[np.ndarray], drift: np.ndarray) -> np.ndarray:
@@ -90,15 +146,22 @@ def cusum_peaks(d_segments: list[np.ndarray], drift: np.ndarray) -> np.ndarray:
     return peak
 
 
-def calibrate(residuals: list[np.ndarray], velocities: list[np.ndarray],
+def calibrate(residuals: list[np.ndarray], directions: list[np.ndarray],
               checked=(False, True, True)) -> Calibration:
     """Decision statistics from free-motion segments: residuals (expected - measured) and the
-    model's velocities, each a list of (T_i, 3) arrays over the checked part of a swing."""
-    d = [directional(r, w) for r, w in zip(residuals, velocities)]
-    d_all = np.concatenate(d)
-    drift = np.maximum(np.quantile(d_all, DRIFT_QUANTILE, axis=0), 0.0)
+    touchdown directions (`FootLever.directions` of the model's positions), each a list of
+    (T_i, 3) arrays over the checked part of a swing."""
+    if any(not (np.abs(s) <= 1.0).all() for s in directions):
+        # e.g. model velocities, what this took before the foot-lever rule
+        raise ValueError("calibrate: directions must lie in [-1, 1], as FootLever.directions gives")
+    d = [directional(r, s) for r, s in zip(residuals, directions)]
+    # The levels are those of the residual's size in free motion, either way: a quantile of the
+    # one-sided d alone is set by the few free samples that lean the contact's way (measured: the
+    # tibia's fell to the 2-tick floor and a held-out free air swing in 12 raised an alarm).
+    size = np.abs(np.concatenate(residuals))
+    drift = np.quantile(size, DRIFT_QUANTILE, axis=0)
     h = np.maximum(H_SAFETY * cusum_peaks(d, drift), H_MIN)
-    r_max = np.maximum(R_MAX_SAFETY * np.abs(np.concatenate(residuals)).max(axis=0), H_MIN)
+    r_max = np.maximum(R_MAX_SAFETY * size.max(axis=0), H_MIN)
     return Calibration(drift, h, r_max, np.asarray(checked, dtype=bool))
 
 
@@ -195,8 +258,12 @@ class FreeRunEstimator:
     spends a bounded amount of work per call on finished swings (`SwingReplayAdaptation`):
     `time_update` measures it."""
 
-    def __init__(self, model: FreeRunModel, *, adapt: bool = True, name: str = KIND):
+    def __init__(self, model: FreeRunModel, *, adapt: bool = True, name: str = KIND,
+                 lever: FootLever | None = None):
         self.model = model
+        lever = lever or default_lever()
+        self._a_f, self._a_t = lever.femur, lever.tibia
+        self._lf = 1.0 / ((lever.femur + lever.tibia) * LEVER_FULL)
         self.name = name
         self.adapt = adapt
         self._legs: dict[int, _LegState] = {}
@@ -283,12 +350,16 @@ class FreeRunEstimator:
         contact = False
         if checking:
             cusum = st.cusum
+            s12 = math.sin(th[1] + th[2])  # FootLever.directions, in floats
+            lf = self._lf * (self._a_f * math.cos(th[1]) + self._a_t * s12)
+            lt = s12 / LEVER_FULL
+            d = (abs(r[0]), -r[1] * (1.0 if lf > 1.0 else (-1.0 if lf < -1.0 else lf)),
+                 -r[2] * (1.0 if lt > 1.0 else (-1.0 if lt < -1.0 else lt)))
             for j in self._checked:
-                wj, rj = w[j], r[j]
-                dj = (rj if wj > 0 else -rj) if abs(wj) > MOVING else abs(rj)
+                dj = d[j]
                 c = cusum[j] + dj - self._drift[j]
                 cusum[j] = c if c > 0.0 else 0.0
-                if c > self._h[j] or abs(rj) > self._r_max[j]:
+                if c > self._h[j] or dj > self._r_max[j]:
                     contact = True
             if contact and st.goals is not None and st.detected is None:
                 st.detected = len(st.goals) - 1

@@ -9,7 +9,7 @@ import numpy as np
 from estimator.air_calibration import NEVER, replace_calibration
 from estimator.freerun import GravityShape, LegModel, step
 from estimator.freerun_adapt import FreeSegment, SwingReplayAdaptation, free_run_sse
-from estimator.oe import FreeRunEstimator, FreeRunModel, calibrate
+from estimator.oe import FreeRunEstimator, FreeRunModel, calibrate, default_lever
 from gait.robot import load_robot
 
 GRAV = GravityShape.from_robot(load_robot())
@@ -66,7 +66,8 @@ def calibrated_model():
     """The trained model with its decision calibrated on free swings of the unchanged leg."""
     probe = FreeRunEstimator(replace_calibration(FreeRunModel(TRAINED, GRAV, None, psi_rms=PSI_RMS), NEVER),
                              adapt=False)
-    res, vel = [], []
+    lever = default_lever()
+    res, dirs = [], []
     for seed in range(30):
         q0, goals, meas = swing(TRAINED, 1000 + seed)
         probe.start_swing(0, q0, goals[0])
@@ -75,10 +76,10 @@ def calibrated_model():
             e = probe.update(0, goals[k], meas[k], k >= ASCENT)
             if k >= ASCENT:
                 r.append(e.error.copy())
-                v.append(probe.model_velocity(0))
+                v.append(lever.directions(e.expected))
         res.append(np.array(r))
-        vel.append(np.array(v))
-    return FreeRunModel(TRAINED, GRAV, calibrate(res, vel), psi_rms=PSI_RMS)
+        dirs.append(np.array(v))
+    return FreeRunModel(TRAINED, GRAV, calibrate(res, dirs), psi_rms=PSI_RMS)
 
 
 MODEL = calibrated_model()
