@@ -25,23 +25,30 @@ from gait.robot import LEG_NAMES, Robot
 KINDS = ("threshold", "dynamic", "linear", "poly", "relu", "oe")
 ALIASES = {
     "ols": "linear",
-    # The estimator the project recommends. For now the seed's analytic baseline; to be pointed
-    # at our own output-error estimator once it exists and beats it.
-    "recommended": "dynamic",
+    # The estimator the project recommends: our output-error estimator with online adaptation.
+    # Contact benchmark (docs/contact-benchmark.md), rough terrain, tripod, triangular swings,
+    # trained on the vanilla leg only: it meets recall >= 99 %, <= 1 premature stop per 100
+    # swings and a median latency <= 2 ticks on all 7 Table 3 modifications, where the seed's
+    # analytic model (the recommendation before) stops early 32-89 times per 100 swings on the
+    # three rubber-band legs; on flat, steps and rough ground both detect >= 97 % and oe has the
+    # lower latency. The analytic model stays better on the block trials T1-T6 (single swings
+    # checked from the first row, outside the gait's descent-only check): `dynamic` by name.
+    "recommended": "oe",
 }
 NEEDS_MODEL = ("linear", "poly", "relu")
 # Trained by `scarab train vanilla.csv --kind oe --air-swings 60 --seed 0` on the seed's vanilla
 # dataset (LF, on the block); see estimator/models/README.md.
 DEFAULT_OE_MODEL = Path(__file__).with_name("models") / "oe-vanilla.model"
 # Online adaptation of oe (estimator.freerun_adapt: free segments of finished swings, projected,
-# accepted only if no worse than the trained model) stays off by name. Measured in the contact
-# benchmark of 2026-12-12 06:49Z (docs/contact-benchmark.md): adapted = vanilla on halved(t),
-# weight(t), weight(f), loosen(t) (all meet the criteria), fewer premature stops on rubber(t)
-# 17.2 vs 80.7, rubber(f) 81.4 vs 88.5, rubber(f,t) 75.3 vs 88.9 per 100 swings, but lower recall
-# on rubber(f) 95.8 % and rubber(f,t) 88.4 % against 100 % (late detections): not at least as good
-# everywhere. With adaptation on, 5 m rough tripod walks (seeds 1 and 2, shipped model) do not
-# fall, 256/256 touchdowns, 0 premature. FreeRunEstimator(model, adapt=True) for experiments.
-OE_ADAPT = False
+# accepted only if no worse than the trained model) is on. Measured in the contact benchmark
+# (docs/contact-benchmark.md, foot-lever decision): adapted meets all three criteria on 7 of 7
+# modifications, unadapted on 5 (rubber(f), rubber(f,t): recall 0 %, every touchdown late, the
+# band's offset must first be made up); equal on halved(t), weight(t), weight(f), loosen(t);
+# rubber(t) 1 premature stop in 102 swings (the walk's first) against 0 unadapted, within the
+# bar. With adaptation on, 5 m rough tripod walks (seeds 1 and 2, shipped model) do not fall,
+# 256/256 touchdowns, 0 premature, median latency 2. FreeRunEstimator(model, adapt=False) for
+# the unadapted model.
+OE_ADAPT = True
 NO_MODEL = ("threshold",)
 
 

@@ -202,7 +202,8 @@ def test_registry_names(tmp_path):
     assert isinstance(make_estimator("threshold", ROBOT), ThresholdEstimator)
     dyn = make_estimator("dynamic", ROBOT)
     assert isinstance(dyn, PerLegEstimator) and dyn.name == "dynamic"
-    assert make_estimator("recommended", ROBOT).name == "dynamic"  # for now; see registry.ALIASES
+    rec = make_estimator("recommended", ROBOT)  # our free-run estimator, adapting (registry.ALIASES)
+    assert rec.name == "oe" and all(e.adapt for e in rec.estimators)
     MODELS["linear"].save(tmp_path / "lf.model")
     ols = make_estimator(f"ols:{tmp_path / 'lf.model'}", ROBOT)
     assert isinstance(ols, PerLegEstimator) and ols.name.startswith("linear:")
@@ -228,7 +229,7 @@ def test_registry_rejects_bad_files(tmp_path):
     MODELS["linear"].save(tmp_path / "lin.model")
     with pytest.raises(EstimatorSpecError, match="holds a 'linear' model, not 'poly'"):
         make_estimator(f"poly:{tmp_path / 'lin.model'}", ROBOT)
-    with pytest.raises(EstimatorSpecError, match="holds a 'linear' model, not 'dynamic'"):
+    with pytest.raises(EstimatorSpecError, match="holds a 'linear' model, not 'oe'"):
         make_estimator(f"recommended:{tmp_path / 'lin.model'}", ROBOT)
     (tmp_path / "junk.model").write_bytes(b"junk")
     with pytest.raises(EstimatorSpecError, match="junk.model: not a scarab-model"):

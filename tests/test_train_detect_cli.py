@@ -76,19 +76,22 @@ def test_train_detect_round_trip(work):
     assert leg["score"]["events"] == 0 and leg["score"]["false_alarms"] <= 2
 
 
-def test_train_oe_round_trip(work):
-    assert scarab("train", work / "free.csv", "--kind", "oe", "-o", work / "oe.model", "--json", work / "oe_t.json") == 0
+def test_train_oe_round_trip_as_the_recommended_kind(work):
+    # `recommended` is our oe (registry.ALIASES): the name trains and loads it
+    assert scarab("train", work / "free.csv", "--kind", "recommended", "-o", work / "oe.model",
+                  "--json", work / "oe_t.json") == 0
     summary = json.loads((work / "oe_t.json").read_text())
     assert summary["kind"] == "oe" and summary["leg"] == "LF" and len(summary["decision"]["cusum_h"]) == 3
-    assert scarab("detect", work / "free.csv", "--estimator", f"oe:{work / 'oe.model'}", "--json", work / "oe.json") == 0
-    assert json.loads((work / "oe.json").read_text())["legs"][0]["rows"] == len(read_log(work / "free.csv"))
+    for spec in (f"oe:{work / 'oe.model'}", f"recommended:{work / 'oe.model'}"):
+        assert scarab("detect", work / "free.csv", "--estimator", spec, "--json", work / "oe.json") == 0
+        assert json.loads((work / "oe.json").read_text())["legs"][0]["rows"] == len(read_log(work / "free.csv"))
 
 
-def test_train_dynamic_and_recommended_round_trip(work):
-    assert scarab("train", work / "free.csv", "--kind", "recommended", "-o", work / "rec.model") == 0
-    assert scarab("detect", work / "free.csv", "--estimator", f"recommended:{work / 'rec.model'}",
-                  "--sum-threshold", 0.044, "--json", work / "rec.json") == 0
-    out = json.loads((work / "rec.json").read_text())
+def test_train_dynamic_round_trip(work):
+    assert scarab("train", work / "free.csv", "--kind", "dynamic", "-o", work / "dyn.model") == 0
+    assert scarab("detect", work / "free.csv", "--estimator", f"dynamic:{work / 'dyn.model'}",
+                  "--sum-threshold", 0.044, "--json", work / "dyn.json") == 0
+    out = json.loads((work / "dyn.json").read_text())
     assert out["decision"] == "sum_abs_error>0.044" and out["legs"][0]["score"]["false_alarms"] == 0
 
 
