@@ -1,7 +1,7 @@
 """The withheld-effect suite of `scarab gap` (issue 7, "Must show"): logs made in the MuJoCo
 world with DESIGN 5.3 effects at random sites and magnitudes (seeded; ranges in
 estimator/gap/withheld.py), diagnosed blind by the fast leg plant against a vanilla reference.
-Slow: 10 diagnoses of ~30-70 s each on this machine; the logs are generated once per session."""
+Slow: 10 diagnoses of ~15-90 s each on this machine; the logs are generated once per session."""
 from __future__ import annotations
 
 import json
@@ -64,12 +64,12 @@ def test_held_out_gap_shrinks_by_70_percent_when_the_effect_is_right(single_rows
     assert rows and all(r["top1_shrink"] >= 0.7 for r in rows), _detail(rows)
 
 
-@pytest.mark.xfail(reason="docs/gap.md, Limitations: a loose tibia near zero gravity load limit-cycles, and "
-                          "from the world's exact state the plant loses the cycle's phase within a second, "
-                          "so no free-run replay reproduces it (the coxa's is reproduced)", strict=False)
 def test_held_out_gap_shrinks_by_70_percent_when_backlash_is_right(single_rows):
+    # Kept apart from the test above: a loose joint's limit cycle is chaotic, and its replay
+    # needs the coupled friction-and-tooth solve at 1 kHz and the start state fitted on each
+    # segment's history (docs/gap.md, "Backlash"); this draw is a loose tibia.
     rows = [r for r in single_rows if r["top1_correct"] and r["truth"][0].startswith("backlash")]
-    assert all(r["top1_shrink"] >= 0.7 for r in rows), _detail(rows)
+    assert rows and all(r["top1_shrink"] >= 0.7 for r in rows), _detail(rows)
 
 
 def test_vanilla_against_vanilla_says_none(suite_dir, calibration):

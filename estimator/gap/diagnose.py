@@ -25,7 +25,8 @@ from typing import Callable
 import numpy as np
 
 from estimator.gap import checks
-from estimator.gap.fit import Fitted, calibrate, grid_search, least_squares_fit, replay_many, residuals, zoom_search
+from estimator.gap.fit import (Fitted, calibrate, fine_scan, grid_search, least_squares_fit, replay_many, residuals,
+                               zoom_search)
 from estimator.gap.localize import localize
 from estimator.gap.plant import Plant, nominal_calibration
 from estimator.gap.segments import SEGMENT_LENGTH, make_segments, split, subsample
@@ -127,10 +128,10 @@ def diagnose(plant: Plant, target: JointLog, reference: JointLog | None = None, 
     grid = grid_search(plant, coarse, calibration, [], sites)
     tick(0.4)
     grid = zoom_search(plant, coarse, calibration, [], grid, sites)
-    order = np.argsort([g.fit_sse for g in grid])
+    order = np.argsort([g.fit_sse for g in grid])  # which candidates are refined: by SSE
     fitted: list[Fitted] = list(grid)
     for n, i in enumerate(order[:REFINE_TOP]):
-        g = grid[i]
+        g = fine_scan(plant, fit_segs, calibration, [], grid[i], sites[i])
         fitted[i] = least_squares_fit(plant, fit_segs, calibration, [], [sites[i]], g.effects[0][1], max_nfev=LS_NFEV)
         tick(0.5 + 0.2 * (n + 1) / REFINE_TOP)
     held_r = held_res([f.effects for f in fitted])

@@ -5,7 +5,8 @@ so one finite-difference step suits every unit. Replays of many parameter sets g
 plant's optional `simulate_many` (one numpy pass), else through `simulate` one set at a time.
 A coarse grid over the bounds comes first because several effects have cost surfaces that are
 flat far from the answer (a torque limit above every torque the log needs, a spring at zero
-stiffness); least squares then refines from the best grid point.
+stiffness); least squares then refines from the best grid point. Grids, zooms and scans pick a
+point by `segment_cost` (an L1 norm over segments), least squares minimises the SSE.
 """
 from __future__ import annotations
 
@@ -64,11 +65,24 @@ def grid_points(specs: Sequence[ParamSpec]) -> list[list[float]]:
     return [list(p) for p in itertools.product(*axes)] + [[s.start for s in specs]]
 
 
+def segment_cost(r: np.ndarray, segments: Sequence[Segment]) -> float:
+    """What the grids, zooms and scans pick by: the sum over segments of rows x RMS residual
+    (an L1 norm over segments). Why not the SSE: a loose joint's limit cycle makes a segment
+    either keep its phase or lose it, so one or two lost segments would swing the SSE and pick
+    a play that matched them by luck; for effects without cycles every segment's error moves
+    alike and the two pick the same point. Least squares still refines on the SSE."""
+    n = np.array([len(s) - 1 for s in segments])
+    ends = np.cumsum(n)
+    sq = np.add.reduceat((r * r).sum(axis=1), np.r_[0, ends[:-1]]) if len(n) else np.zeros(0)
+    return float(np.sum(n * np.sqrt(sq / np.maximum(n * r.shape[1], 1))))
+
+
 @dataclass
 class Fitted:
     effects: list[tuple[EffectSite, list[float]]]  # the whole model: base effects + the new ones
     fit_sse: float
     evaluations: int = 0
+    fit_cost: float = float("nan")  # segment_cost on the fit segments (picks a candidate's grid, zoom, scan point)
 
     @property
     def keys(self) -> list[str]:
@@ -109,7 +123,9 @@ def least_squares_fit(plant: Plant, segments, calibration, fixed: Effects,
                         x_scale=1.0, xtol=1e-4, ftol=1e-4)
     u = res.x if 2 * res.cost <= float(np.sum(fun(u0) ** 2)) else u0
     eff = effects_of(u)
-    return Fitted([(s, [float(v) for v in vals]) for s, vals in eff], float(np.sum(fun(u) ** 2)), count[0])
+    r = residuals_many(plant, segments, calibration, [eff])[0]
+    return Fitted([(s, [float(v) for v in vals]) for s, vals in eff], float(np.sum(r * r)), count[0],
+                  segment_cost(r, segments))
 
 
 def grid_search(plant: Plant, segments, calibration, fixed: Effects,
@@ -123,11 +139,11 @@ def grid_search(plant: Plant, segments, calibration, fixed: Effects,
     res = residuals_many(plant, segments, calibration, sets)
     best: dict[int, Fitted] = {}
     for i, eff, r in zip(owner, sets, res):
-        sse = float(np.sum(r * r))
-        if i not in best or sse < best[i].fit_sse:
-            best[i] = Fitted([(s, list(v)) for s, v in eff], sse, 0)
+        cost = segment_cost(r, segments)
+        if i not in best or cost < best[i].fit_cost:
+            best[i] = Fitted([(s, list(v)) for s, v in eff], float(np.sum(r * r)), 0, cost)
     counts = {i: owner.count(i) for i in best}
-    return [Fitted(best[i].effects, best[i].fit_sse, counts[i]) for i in range(len(sites))]
+    return [Fitted(best[i].effects, best[i].fit_sse, counts[i], best[i].fit_cost) for i in range(len(sites))]
 
 
 def calibrate(plant: Plant, segments, max_nfev: int = 10) -> tuple[dict[str, float], float]:
@@ -189,7 +205,31 @@ def zoom_search(plant: Plant, segments, calibration, fixed: Effects, found: Sequ
             owner.append(i)
     out = list(found)
     for i, eff, r in zip(owner, sets, residuals_many(plant, segments, calibration, sets)):
-        sse = float(np.sum(r * r))
-        if sse < out[i].fit_sse:
-            out[i] = Fitted([(s, list(v)) for s, v in eff], sse, out[i].evaluations + points)
+        cost = segment_cost(r, segments)
+        if cost < out[i].fit_cost:
+            out[i] = Fitted([(s, list(v)) for s, v in eff], float(np.sum(r * r)), out[i].evaluations + points, cost)
     return out
+
+
+SCAN_POINTS = 25  # fine scan of a one-parameter candidate before least squares (1/12 grid step apart)
+
+
+def fine_scan(plant: Plant, segments, calibration, fixed: Effects, found: Fitted, site: EffectSite,
+              points: int = SCAN_POINTS) -> Fitted:
+    """A one-parameter candidate scanned over one grid step either side of its point on all
+    `segments`, keeping the best. Why: a loose joint's limit cycle makes its cost rugged at a
+    few per cent of the play (a replay either keeps the cycle's phase or loses it), so the
+    zoom on the grid's few segments can pick a lucky dip, and least squares from there stalls
+    in it (docs/gap.md, "Backlash")."""
+    if len(site.params) != 1:
+        return found
+    s = site.params[0]
+    half = (s.hi - s.lo) / (GRID_1D - 1)
+    x = found.effects[-1][1][0]
+    sets = [list(fixed) + [(site, [float(v)])] for v in np.linspace(max(s.lo, x - half), min(s.hi, x + half), points)]
+    sets.append(list(fixed) + [(site, [float(x)])])
+    res = residuals_many(plant, segments, calibration, sets)
+    cost = [segment_cost(r, segments) for r in res]
+    i = int(np.argmin(cost))
+    return Fitted([(e, list(v)) for e, v in sets[i]], float(np.sum(res[i] ** 2)), found.evaluations + len(sets), cost[i])
+
