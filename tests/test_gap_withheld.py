@@ -5,8 +5,10 @@ Slow: 10 diagnoses of ~15-90 s each on this machine; the logs are generated once
 from __future__ import annotations
 
 import json
+import multiprocessing
 import subprocess
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -41,7 +43,9 @@ def calibration(suite_dir):
 def single_rows(suite_dir, calibration):
     """Every effect once (8 logs, the first rows of the table in docs/gap.md), diagnosed blind."""
     cases = [c for c in withheld.draw_cases(SEED, draws=1, pairs=0, offsets=0) if c.truth]
-    return [withheld.run_case(c, suite_dir, calibration) for c in cases]
+    # independent diagnoses, one per core (each is single-threaded numpy): halves the wall time
+    with ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return list(pool.map(withheld.run_case, cases, [suite_dir] * len(cases), [calibration] * len(cases)))
 
 
 def _detail(rows) -> str:

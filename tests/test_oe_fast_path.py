@@ -88,7 +88,7 @@ def test_the_shipped_default_model_loads_with_validation_and_serves_every_leg():
     assert model.meta["calibration"] == "air-swing descents" and model.meta["air_swings"] > 0
     est = registry.make_estimator("oe", ROBOT)
     assert est.name == "oe" and len({id(e) for e in est.estimators}) == 6  # one state per leg
-    assert not any(e.adapt for e in est.estimators) and not registry.OE_ADAPT  # see OE_ADAPT
+    assert all(e.adapt for e in est.estimators) and registry.OE_ADAPT  # adapting by default: see OE_ADAPT
     q = np.array([0.0, 0.3, -0.3])
     est.start_swing(4, q, q)
     assert est.update(4, q, q, False).expected.shape == (3,)
