@@ -123,11 +123,6 @@ def free_run_fit(log: JointLog, grav: GravityShape, *, length: int = WINDOW,
     return FitResult(params, p0, rmse(params), start, time.perf_counter() - t0, len(win))
 
 
-def model_velocities(pred: np.ndarray, th0: np.ndarray) -> np.ndarray:
-    """Per-tick velocities of a free run: th(k) - th(k-1)."""
-    return np.diff(np.concatenate([th0[None], pred]), axis=0)
-
-
 def split_log(log: JointLog, holdout: float = 0.2) -> tuple[JointLog, JointLog]:
     """Fit part and held-out tail of a log, split in time (a gap separates them)."""
     n = len(log.t)

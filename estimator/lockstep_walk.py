@@ -46,7 +46,6 @@ class LockstepWalk:
     wall_s: float
     contact: list = field(default_factory=list)  # (6,) ground truth, walking and stopping ticks
     tilt: list = field(default_factory=list)  # walking ticks
-    position: list = field(default_factory=list)
     goals: list = field(default_factory=list)  # (18,) every tick from the first, if recorded
 
     def observable(self) -> np.ndarray:
@@ -110,8 +109,7 @@ def walk_in_world(
         run.contact.append(world.contacts().copy())
         tilt = world.trunk_tilt()
         run.tilt.append(tilt)
-        pos = world.trunk_position().copy()
-        run.position.append(pos)
+        pos = world.trunk_position()
         run.walked = float(np.hypot(*(pos - start)[:2]))
         t_walk = (ctl.tick - start_tick) * 0.01
         if tilt > FALL_TILT:

@@ -301,9 +301,6 @@ class FreeRunEstimator:
         ad = self._adapt.get(leg)
         return 0 if ad is None else ad.stats["steps"]
 
-    def model_velocity(self, leg: int) -> np.ndarray:
-        return np.array(self._legs[leg].w)
-
     def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
         if self.adapt:
             ad = self.adaptation(leg)

@@ -13,8 +13,9 @@ Per tick each bus thread performs the reads `hal.bus_schedule.BusSchedule` plans
 legs every tick, stance legs round-robin, a health read now and then) and the HAL assembles
 the 18 joints: `age` = ticks since that joint's last good read, `ok` = False for a joint whose
 servo is lost, did not answer its latest read, or was never read. Stale values are the last
-good ones. After a timeout in a tick, a stance read that would end past the bus budget is left
-for the next tick (`BusStats.cut`) rather than making the tick overrun.
+good ones. A stance read that would end past the bus budget (after a timeout, or on a bus
+slower than planned: each bus measures its read cost) is left for the next tick (`BusStats.cut`)
+rather than making the tick overrun.
 
 Recovery, without stopping the bus:
 * alarm shutdown (overload/overheat zero the Torque Limit): detected from the status error

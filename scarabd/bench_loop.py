@@ -147,8 +147,6 @@ def _config_key(r: dict) -> str:
 def summarize(runs: list[dict]) -> dict:
     """Per configuration, the median over repeated runs of each statistic (and the worst run),
     so one run disturbed by the host does not decide the verdict, and none hides either."""
-    import statistics
-
     groups: dict[str, list[dict]] = {}
     for r in runs:
         if "jitter_us" in r:
@@ -156,9 +154,7 @@ def summarize(runs: list[dict]) -> dict:
     out = {}
     for key, rs in groups.items():
         def med(path):
-            vals = [_get(r, path) for r in rs]
-            vals = [v for v in vals if v is not None]
-            return statistics.median(vals) if vals else None
+            return _median([_get(r, path) for r in rs])
 
         def worst(path):
             vals = [v for v in (_get(r, path) for r in rs) if v is not None]
