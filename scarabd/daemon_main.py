@@ -265,6 +265,9 @@ class Daemon:
         self.loop.stop()
         self.loop.mailbox.set_waker(None)
         self.hal.close()  # torque off (again): never leave the servos powered behind us
+        # The loop's last ticks and events (seated, torque off, lifecycle) go out before "exit",
+        # which subscribers and the recorder take as the end of the stream.
+        self._publish_pending()
         self._publish(tel.TOPIC_EVENT, tel.event_message(time.monotonic_ns(), self.t0_ns, "exit",
                                                          {"torque": False, "code": self.exit_code}))
 
@@ -373,28 +376,29 @@ class Daemon:
             self.counters["telemetry_dropped"] += 1
 
     async def _publish_ticks(self) -> None:
-        seen = 0
-        mailbox = self.loop.mailbox
-        dec = self.cfg.telemetry_decimation
         while True:
             await self._wake.wait()
             self._wake.clear()
-            # Every frame since the last wake-up, not just the latest: when this side falls a
-            # few ticks behind (a loaded machine), subscribers and recordings still see each tick.
-            for frame in mailbox.drain():
-                if frame.seq == seen:
-                    continue
-                seen = frame.seq
-                self.latest = frame
-                data = msgpack.packb(tel.tick_message(frame, self.t0_ns))
-                self._send_raw(tel.TOPIC_TICK, data)
-                if frame.tick % dec == 0:
-                    self._send_raw(tel.TOPIC_STATE, data)
-                if frame.tick % STATUS_TICKS == 0:
-                    # Right after a tick, so the ~1 ms of statistics never overlaps a deadline
-                    # (the control thread would wait for the GIL).
-                    self._publish(tel.TOPIC_STATUS, self.status())
-            self._log_events()
+            self._publish_pending()
+
+    def _publish_pending(self) -> None:
+        """Every tick frame and event the loop produced since the last call, in order."""
+        dec = self.cfg.telemetry_decimation
+        # Every frame since the last wake-up, not just the latest: when this side falls a
+        # few ticks behind (a loaded machine), subscribers and recordings still see each tick.
+        for frame in self.loop.mailbox.drain():
+            if self.latest is not None and frame.seq == self.latest.seq:
+                continue
+            self.latest = frame
+            data = msgpack.packb(tel.tick_message(frame, self.t0_ns))
+            self._send_raw(tel.TOPIC_TICK, data)
+            if frame.tick % dec == 0:
+                self._send_raw(tel.TOPIC_STATE, data)
+            if frame.tick % STATUS_TICKS == 0:
+                # Right after a tick, so the ~1 ms of statistics never overlaps a deadline
+                # (the control thread would wait for the GIL).
+                self._publish(tel.TOPIC_STATUS, self.status())
+        self._log_events()
 
     def _send_raw(self, topic: str, data: bytes) -> None:
         try:
