@@ -99,21 +99,27 @@ class BusSchedule:
                      timeout, the controller and thread hand-offs. 0.75 of 10 ms at FTDI
                      timing holds the 6 joints of two swinging legs plus one stance or
                      health read, so a stance leg is never starved for a whole swing
+    limit:           fraction of the tick by which every read must be over, timeouts
+                     included (the HAL starts no read it cannot finish by then and shortens
+                     the timeout of a late one). 0.85 of 10 ms leaves 1.5 ms for the
+                     controller (p99 ~0.8 ms on the 2-core VM), the goal write and a late wake-up
     health_period_s: how often each servo's health registers are read
     reprobe_every:   ticks between re-probes of a lost servo
     """
 
     def __init__(self, legs: Mapping[int, Sequence[int]], timing: BusTiming = FTDI, *, tick_s: float = 0.01,
-                 budget: float = 0.75, health_period_s: float = 1.0, reprobe_every: int = 50):
+                 budget: float = 0.75, limit: float = 0.8, health_period_s: float = 1.0,
+                 reprobe_every: int = 50):
         self.legs = {int(leg): tuple(int(j) for j in joints) for leg, joints in legs.items()}
         self.joints = tuple(j for leg in sorted(self.legs) for j in self.legs[leg])
         if not self.joints or len(set(self.joints)) != len(self.joints):
             raise ValueError(f"a bus schedule needs distinct joints, got {dict(self.legs)}")
-        if not 0 < budget <= 1 or tick_s <= 0 or health_period_s <= 0 or reprobe_every < 1:
-            raise ValueError("budget must be in (0, 1]; tick_s, health_period_s > 0; reprobe_every >= 1")
+        if not 0 < budget <= limit <= 1 or tick_s <= 0 or health_period_s <= 0 or reprobe_every < 1:
+            raise ValueError("need 0 < budget <= limit <= 1; tick_s, health_period_s > 0; reprobe_every >= 1")
         self.timing = timing
         self.tick_s = tick_s
         self.budget_s = budget * tick_s
+        self.limit_s = limit * tick_s
         self.write_s = timing.sync_write_s(len(self.joints))
         self.reprobe_every = reprobe_every
         if self.write_s + timing.read_s(HEALTH) > self.budget_s:

@@ -149,11 +149,14 @@ class _AX12PortHandler(PortHandler):
     def __init__(self, port_name: str, margin_ms: float):
         super().__init__(port_name)
         self.margin_ms = margin_ms
+        self.cap_ms: float | None = None  # this transaction may not wait longer (the tick's clock)
 
     def setPacketTimeout(self, packet_length):  # noqa: N802 (SDK name)
         # the SDK's version adds 2 x LATENCY_TIMER(16 ms) + 2 ms: ~34 ms per missing servo
         self.packet_start_time = self.getCurrentTime()
         self.packet_timeout = self.tx_time_per_byte * packet_length + self.margin_ms
+        if self.cap_ms is not None:
+            self.packet_timeout = min(self.packet_timeout, self.cap_ms)
 
     def readPort(self, length):  # noqa: N802 (SDK name)
         # The SDK polls a non-blocking port in a tight loop; wait for bytes or the deadline.
@@ -431,10 +434,23 @@ class DynamixelBus:
     def ping(self, servo_id: int) -> Reply:
         return self._transact(self._packet(servo_id, Instruction.PING), None)
 
-    def read(self, servo_id: int, address: int, length: int) -> Reply:
+    def read(self, servo_id: int, address: int, length: int, *, timeout_ms: float | None = None) -> Reply:
+        """READ round trip. timeout_ms caps this read's packet timeout (never lengthens it): the
+        HAL gives a read started late in a tick only what is left before the tick's limit. A
+        reply later than that is flushed before the next packet (the SDK clears the port)."""
         if not 0 <= address <= 255 or not 1 <= length <= 255:
             raise ValueError(f"bad READ address {address} / length {length}")
-        return self._transact(self._packet(servo_id, Instruction.READ, (address, length)), length)
+        if timeout_ms is not None and not timeout_ms > 0:
+            raise ValueError(f"READ timeout must be > 0 ms, got {timeout_ms}")
+        tx = self._packet(servo_id, Instruction.READ, (address, length))
+        if timeout_ms is None:
+            return self._transact(tx, length)
+        self._require_open()
+        self._port.cap_ms = timeout_ms
+        try:
+            return self._transact(tx, length)
+        finally:
+            self._port.cap_ms = None
 
     def write(self, servo_id: int, address: int, data: bytes | Sequence[int], *, wait_status: bool | None = None) -> Reply:
         """WRITE; waits for the status unless the servo's Status Return Level is < 2."""

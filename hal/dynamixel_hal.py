@@ -15,7 +15,9 @@ the 18 joints: `age` = ticks since that joint's last good read, `ok` = False for
 servo is lost, did not answer its latest read, or was never read. Stale values are the last
 good ones. A stance read that would end past the bus budget (after a timeout, or on a bus
 slower than planned: each bus measures its read cost) is left for the next tick (`BusStats.cut`)
-rather than making the tick overrun.
+rather than making the tick overrun. And no read of any kind runs past the tick's limit: one
+is started only if an answer fits before it, and waits at most until it (`BusStats.limit_cut`,
+`shortened`), so a lost or mangled reply late in a tick costs one stale joint, not a deadline.
 
 Recovery, without stopping the bus:
 * alarm shutdown (overload/overheat zero the Torque Limit): detected from the status error
@@ -54,6 +56,11 @@ SHUTDOWN_MASK = int(ErrorBit.OVERHEAT | ErrorBit.OVERLOAD)  # factory Alarm Shut
 NEVER = np.iinfo(np.int32).max  # the age of a joint never read
 MAX_CUT_WAIT = 4  # ticks a stance read may be put off (the schedule's own wait is <= 3)
 READ_COST_GAIN = 0.1  # weight of the newest answered read in the bus's measured read cost
+READ_DEV_GAIN = 0.25  # ... and in its mean deviation (RFC 6298's RTTVAR gain)
+RTO_DEV_K = 4.0  # a silence that long after the request is evidence (see _read)
+READ_DEV_K = 1.0  # a read starts only if its usual cost + K deviations is left before the limit
+# (a read that then misses is cut short at the limit, never later: K trades a few such misses
+# for reads that fit; measured on the pty emulator, deviations run 0.1-0.7 ms)
 
 
 class DynamixelHALError(RuntimeError):
@@ -118,6 +125,8 @@ class BusStats:
     estimated_cycle_s: float  # the schedule's estimate of the latest tick
     cut: int = 0  # stance reads left for the next tick: they would have ended past the bus budget
     read_s: float = 0.0  # the measured cost of an answered position read on this bus
+    limit_cut: int = 0  # reads of any kind not started: too close to the tick's limit (in `cut` too)
+    shortened: int = 0  # reads given less than the packet timeout: what was left before the limit
 
 
 def ram_settings(robot: Robot) -> RamSettings:
@@ -169,11 +178,13 @@ class _Track:
     shutdown_since: float | None = None
     recoveries: int = 0
 
-    def record(self, reply: Reply, kind: ReadKind, tick: int, now: float, lost_after: int) -> tuple[Outcome, bool]:
+    def record(self, reply: Reply, kind: ReadKind, tick: int, now: float, lost_after: int,
+               short: bool = False) -> tuple[Outcome, bool]:
         """Take in the reply to a READ of `kind`; returns (outcome, came_back) where came_back
-        means the servo answers again after timing out."""
+        means the servo answers again after timing out. short: the read waited less than the
+        packet timeout (the tick's limit), so its silence says nothing about the servo."""
         if reply.comm in (Comm.TIMEOUT, Comm.FAILED):
-            self.timeouts += 1
+            self.timeouts += reply.comm is Comm.FAILED or not short
             self.answered = False
             self.lost = self.lost or self.timeouts >= lost_after
             return (Outcome.TIMEOUT if reply.comm is Comm.TIMEOUT else Outcome.FAILED), False
@@ -269,6 +280,8 @@ class _Counters:
     estimated_cycle_s: float = 0.0
     failed_ticks: int = 0  # consecutive ticks in which every transaction failed at the port
     cut: int = 0
+    limit_cut: int = 0
+    shortened: int = 0
 
 
 class _BusWorker:
@@ -289,6 +302,8 @@ class _BusWorker:
         # a slower adapter or a loaded host makes the plan's estimate too short, and the clock
         # decides with this (see cycle)
         self.read_s = {kind: schedule.timing.read_s(kind) for kind in (POSITION, HEALTH)}
+        self.read_dev = {kind: 0.25 * v for kind, v in self.read_s.items()}
+        self.timeout_s = bus.packet_timeout_ms / 1e3
 
     # ---- set-up ----------------------------------------------------------------------------
 
@@ -325,8 +340,12 @@ class _BusWorker:
 
     # ---- the tick --------------------------------------------------------------------------
 
-    def cycle(self, tick: int, swinging: frozenset[int], now: float, reapply: bool) -> None:
-        t0 = time.perf_counter()
+    def cycle(self, tick: int, swinging: frozenset[int], now: float, reapply: bool,
+              t0: float | None = None) -> None:
+        """The tick's reads. t0: perf_counter() when the tick's read phase began (the HAL's
+        read()); the schedule's budget and limit count from there."""
+        if t0 is None:
+            t0 = time.perf_counter()
         hal = self.hal
         if reapply:
             self.write_ram(hal.torque_on)
@@ -336,30 +355,47 @@ class _BusWorker:
         lost = [j for j, t in self.tracks.items() if t.lost]
         plan = self.schedule.plan(tick, swinging, lost, self.urgent)
         failed = 0
-        budget, cut = self.schedule.budget_s, []
+        budget, limit, cut = self.schedule.budget_s, self.schedule.limit_s, []
+        s = self.stats
         for k, r in enumerate(plan.reads):
             # The plan holds when every servo answers as fast as the timing model says. A
             # timeout costs the packet timeout (~3 ms) the plan did not count, and a slow bus
-            # (adapter, loaded host) costs more per read than planned: the clock decides, and
-            # a stance read that would end past the bus budget at this bus's measured read cost
-            # waits for the next tick instead of making this one overrun. Swinging joints (the
-            # first plan.must reads), a re-probe (planned within the budget) and a joint already
-            # kept waiting MAX_CUT_WAIT ticks (so a run of timeouts or a slow bus cannot starve
-            # a stance leg into stale data) are always done.
+            # (adapter, loaded host) costs more per read than planned: the clock decides.
+            # Soft: a stance read that would end past the bus budget at this bus's measured read
+            # cost waits for the next tick. Swinging joints (the first plan.must reads), a
+            # re-probe (planned within the budget) and a joint already kept waiting MAX_CUT_WAIT
+            # ticks (so a run of timeouts or a slow bus cannot starve a stance leg into stale
+            # data) are exempt. Hard, for every read: none may run past the tick's limit. A read
+            # starts only if an answer at this bus's usual cost plus READ_DEV_K deviations fits
+            # before the limit, and it waits at most until the limit: a lost or mangled reply
+            # late in the tick costs a stale joint (its age says so), never a missed deadline.
             elapsed = time.perf_counter() - t0
+            left = limit - elapsed
+            need = min(self.read_s[r.kind] + READ_DEV_K * self.read_dev[r.kind], self.timeout_s)
+            if left < need:
+                cut.append(r.joint)
+                s.limit_cut += 1
+                continue
             if k >= plan.must and not r.reprobe and self.schedule.waited(r.joint, tick) < MAX_CUT_WAIT and \
                     elapsed + self.read_s[r.kind] > budget:
                 cut.append(r.joint)
                 continue
-            outcome = self._read(self.tracks[r.joint], r.kind, tick, now, r.reprobe)
+            cap = None
+            if left < self.timeout_s:
+                cap = left
+                s.shortened += 1
+            outcome = self._read(self.tracks[r.joint], r.kind, tick, now, r.reprobe, cap)
             failed += outcome is Outcome.FAILED
             if outcome is Outcome.OK and not r.reprobe:
-                took = time.perf_counter() - t0 - elapsed
-                self.read_s[r.kind] += READ_COST_GAIN * (took - self.read_s[r.kind])
+                # bounded by the packet timeout: one read across a host stall must not make
+                # the next ones look unaffordable for long
+                took = min(time.perf_counter() - t0 - elapsed, self.timeout_s)
+                err = took - self.read_s[r.kind]
+                self.read_s[r.kind] += READ_COST_GAIN * err
+                self.read_dev[r.kind] += READ_DEV_GAIN * (abs(err) - self.read_dev[r.kind])
         if cut:
             self.schedule.cut(cut)
-            self.stats.cut += len(cut)
-        s = self.stats
+            s.cut += len(cut)
         s.ticks += 1
         s.deferred += len(plan.deferred)
         s.estimated_cycle_s = plan.estimated_s
@@ -367,9 +403,18 @@ class _BusWorker:
         s.last_read_s = time.perf_counter() - t0
         s.max_cycle_s = max(s.max_cycle_s, s.last_read_s)
 
-    def _read(self, t: _Track, kind: ReadKind, tick: int, now: float, reprobe: bool) -> Outcome:
-        reply = self.bus.read(t.servo_id, kind.address, kind.length)
-        outcome, came_back = t.record(reply, kind, tick, now, self.hal.lost_after)
+    def _read(self, t: _Track, kind: ReadKind, tick: int, now: float, reprobe: bool,
+              cap_s: float | None = None) -> Outcome:
+        reply = self.bus.read(t.servo_id, kind.address, kind.length,
+                              timeout_ms=None if cap_s is None else 1e3 * cap_s)
+        # A silence counts towards "lost" only if the read waited long enough for a servo that
+        # is there to answer: this bus's answer time plus 4 deviations (TCP's retransmission
+        # timeout, RFC 6298), or the timing's timeout if that is shorter. A read cut shorter
+        # proves nothing, and stance reads late in a tick are cut shorter than the full timeout
+        # as a rule: were those silences ignored, a servo read only there would never be lost.
+        short = cap_s is not None and cap_s < min(
+            self.schedule.timing.timeout_s, self.read_s[kind] + RTO_DEV_K * self.read_dev[kind])
+        outcome, came_back = t.record(reply, kind, tick, now, self.hal.lost_after, short=short)
         s = self.stats
         s.reads += 1
         s.reprobes += reprobe
@@ -473,7 +518,7 @@ class _BusWorker:
         return BusStats(self.name, port, s.ticks, s.reads, s.timeouts, s.corrupt, s.refused, s.failed, lost,
                         s.reprobes, s.deferred, s.shutdowns, s.recoveries, s.ram_reapplied, s.last_read_s,
                         s.last_write_s, s.last_cycle_s, s.max_cycle_s, s.over_budget, s.estimated_cycle_s, s.cut,
-                        self.read_s[POSITION])
+                        self.read_s[POSITION], s.limit_cut, s.shortened)
 
 
 # --------------------------------------------------------------------------------------------
@@ -489,13 +534,15 @@ class DynamixelHAL:
                       emulator); timing.timeout_s should match the packet timeout
     packet_timeout_ms: the driver's fixed per-packet timeout in the tick (default 3 ms, see
                       DynamixelBus); the start-up self-check uses check_timeout_ms instead
+    budget, limit:    fractions of tick_s: what the reads plan to use, and by when every read
+                      is over, timeouts included (BusSchedule)
     """
 
     kind = "dynamixel"
 
     def __init__(self, robot: Robot, ports: Mapping[str, str], *, timing: BusTiming = FTDI,
                  packet_timeout_ms: float | None = None, tick_s: float = 0.01, budget: float = 0.75,
-                 health_period_s: float = 1.0, lost_after: int = 5, reprobe_every: int = 50,
+                 limit: float = 0.8, health_period_s: float = 1.0, lost_after: int = 5, reprobe_every: int = 50,
                  recovery: RecoveryPolicy = RecoveryPolicy(), ram: RamSettings | None = None,
                  fix_return_delay: bool = False, check_timeout_ms: float = 50.0, read_timeout_s: float = 1.0,
                  clock: Callable[[], float] = time.monotonic):
@@ -523,7 +570,7 @@ class DynamixelHAL:
         self.read_timeout_s = read_timeout_s
         self.clock = clock
         self._legs_by_bus = legs_by_bus
-        self._schedule_args = dict(timing=timing, tick_s=tick_s, budget=budget, health_period_s=health_period_s,
+        self._schedule_args = dict(timing=timing, tick_s=tick_s, budget=budget, limit=limit, health_period_s=health_period_s,
                                    reprobe_every=reprobe_every)
         for legs in legs_by_bus.values():  # a timing that cannot fit a tick fails here, not at open()
             BusSchedule(legs, **self._schedule_args)
@@ -623,6 +670,7 @@ class DynamixelHAL:
         self._swinging = legs
 
     def read(self) -> JointSample:
+        t0 = time.perf_counter()  # the tick's read phase: the schedule's budget and limit count from here
         self._require_open()
         self.tick += 1
         now = self.clock()
@@ -631,7 +679,8 @@ class DynamixelHAL:
             self._reapply_pending, self._last_reapply = False, now
         self._wait(self._writes)  # last tick's goal writes ran before this tick's reads anyway
         self._writes = []
-        self._wait([w.thread.submit(w.cycle, self.tick, self._swinging, now, reapply) for w in self._workers.values()])
+        self._wait([w.thread.submit(w.cycle, self.tick, self._swinging, now, reapply, t0)
+                    for w in self._workers.values()])
         for name, w in self._workers.items():
             if w.stats.failed_ticks >= 3:
                 raise DynamixelHALError(f"servo bus {name} ({self.ports[name]}): the port fails every transaction")
@@ -644,8 +693,12 @@ class DynamixelHAL:
         ticks = np.empty(N_JOINTS)
         age = np.empty(N_JOINTS, dtype=np.int32)
         ok = np.empty(N_JOINTS, dtype=bool)
+        misses = np.empty(N_JOINTS, dtype=np.int32)
         fallback = self._goal_ticks
         for j, t in enumerate(self._tracks):
+            # silences in a row (a cut-short read does not count); a servo declared lost
+            # counts as never answering until it does
+            misses[j] = NEVER if t.lost else t.timeouts
             if t.position is None:
                 ticks[j] = CENTER_TICK if fallback is None else fallback[j]
                 age[j], ok[j] = NEVER, False
@@ -653,7 +706,7 @@ class DynamixelHAL:
                 ticks[j] = t.position
                 age[j] = self.tick - t.good_tick
                 ok[j] = t.answered and not t.lost
-        return JointSample(now, self.joint_map.to_joint(ticks), age, ok)
+        return JointSample(now, self.joint_map.to_joint(ticks), age, ok, misses)
 
     def write(self, goals: np.ndarray) -> None:
         """Goals (18,) rad, clipped to the joint limits; one SYNC_WRITE per bus, queued on the

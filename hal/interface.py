@@ -18,12 +18,17 @@ N_JOINTS = 18
 @dataclass(frozen=True)
 class JointSample:
     """One read of all joints. `age` counts ticks since each joint was last read successfully
-    (0 = fresh this tick); `ok` is False for a joint whose value is stale or lost."""
+    (0 = fresh this tick); `ok` is False for a joint whose value is stale or lost. `misses`
+    counts each joint's failed reads in a row (0 once it answers): a bus that reads a joint
+    only every few ticks leaves it not-ok between reads after one dropped reply, so ticks of
+    not-ok are no measure of a dead servo and reads are. None: the HAL does not say (every
+    joint is read every tick, and a not-ok tick is a failed read)."""
 
     t: float  # s, the HAL's clock (simulation time or monotonic time)
     position: np.ndarray  # (18,) rad
     age: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS, dtype=np.int32))
     ok: np.ndarray = field(default_factory=lambda: np.ones(N_JOINTS, dtype=bool))
+    misses: np.ndarray | None = None
 
 
 class HAL(Protocol):

@@ -20,7 +20,7 @@ class MockHAL:
         self.is_open = False
         self.dead = np.zeros(len(world.servos.goal), dtype=bool)  # servos that stopped answering
         self._last = None  # positions of the last read (a dead servo's value stays stale)
-        self._age = np.zeros(len(self.dead), dtype=np.int32)
+        self._age = np.zeros(len(self.dead), dtype=np.int32)  # = failed reads in a row: every tick reads all
 
     def open(self) -> None:
         self.is_open = True
@@ -42,7 +42,8 @@ class MockHAL:
         q[self.dead] = self._last[self.dead]
         self._last = q
         self._age[self.dead] += 1
-        return JointSample(self.world.time, q, self._age.copy(), ~self.dead)
+        age = self._age.copy()
+        return JointSample(self.world.time, q, age, ~self.dead, age)
 
     def kill(self, joint: int) -> None:
         """The servo of `joint` dies: it goes limp and never answers again."""

@@ -280,14 +280,20 @@ class Supervisor:
             return None
         return ctl.step(measured)
 
-    def joints_lost(self, ok: np.ndarray) -> None:
+    def joints_lost(self, ok: np.ndarray, misses: np.ndarray | None = None) -> None:
         """Per tick, from the HAL's sample: a servo that stops answering (or answers again) is
         announced the tick it counts as lost, and while active the safety watch decides: walk on
         five legs or stop safely (sit down, torque off), by [safety] on_servo_lost. One failed
-        read is not a loss (a dropped or corrupt reply happens): LOST_AFTER_TICKS failed ticks
-        in a row are."""
-        bad = ~np.asarray(ok, dtype=bool)
-        self._bad_ticks = np.where(bad, self._bad_ticks + 1, 0)
+        read is not a loss (a dropped or corrupt reply happens): LOST_AFTER_TICKS failed reads
+        in a row are. misses: the HAL's count of them (JointSample.misses); without it, every
+        not-ok tick counts as one. (Counting not-ok ticks on the Dynamixel bus, which reads a
+        stance joint every few ticks, turned one dropped reply into a "lost" servo and a safe
+        stop: 11 in a 3-minute soak at 1 % faults.)"""
+        if misses is not None:
+            self._bad_ticks = np.asarray(misses)
+        else:
+            bad = ~np.asarray(ok, dtype=bool)
+            self._bad_ticks = np.where(bad, self._bad_ticks + 1, 0)
         lost = frozenset(int(i) for i in np.flatnonzero(self._bad_ticks >= LOST_AFTER_TICKS))
         if lost == self.lost_joints:
             return

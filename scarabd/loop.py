@@ -239,7 +239,7 @@ class ControlLoop:
                 # The bus schedule reads the joints of swinging legs every tick (last tick's states).
                 self._set_swinging(swinging_legs(sup.ctl))
                 sample = hal.read()
-                sup.joints_lost(sample.ok)
+                sup.joints_lost(sample.ok, sample.misses)
             except Exception as exc:  # the bus failed: stop writing, let the operator decide
                 sup.fail(f"hal read: {type(exc).__name__}: {exc}")
             if sample is not None:

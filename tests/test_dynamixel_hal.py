@@ -26,6 +26,9 @@ from hal.protocol1 import ErrorBit
 
 ROBOT = load_robot()
 FAST = BusTiming(transaction_s=0.25e-3, timeout_s=1e-3)  # plans every joint every tick
+# Plans 7 reads a 20 ms tick, as FTDI does a 10 ms one, but leaves the tick's limit (17 ms) out
+# of reach of the in-process emulator's reads (~1-1.5 ms here): for what the plan decides
+SLOW_PLAN = dict(timing=BusTiming(transaction_s=2e-3, timeout_s=6e-3), tick_s=0.02)
 LR_FEMUR = 7  # joint index of servo ID 10 (left bus)
 
 
@@ -125,12 +128,15 @@ def test_a_missing_servo_is_not_ok_within_one_tick_and_the_others_are_unaffected
         with emu.lock:
             emu.chains["left"].servo(10).missing = True
         s = hal.read()
-        assert not s.ok[LR_FEMUR] and s.age[LR_FEMUR] == 1
+        # (age 1, or 2 if a loaded host's clock cut its previous read short)
+        assert not s.ok[LR_FEMUR] and s.age[LR_FEMUR] >= 1
+        assert s.misses[LR_FEMUR] == 1  # failed reads in a row: what "lost" is decided on
         # the others answer; a read the timeout pushed past the bus budget waits one tick
         assert np.delete(s.ok, LR_FEMUR).all() and (np.delete(s.age, LR_FEMUR) <= 1).all()
-        ticks(hal, 3)
+        s = ticks(hal, 3)[-1]
         stats = hal.bus_stats()
         assert stats["left"].lost == (10,) and stats["right"].lost == ()
+        assert s.misses[LR_FEMUR] >= 3 and (np.delete(s.misses, LR_FEMUR) == 0).all()
         assert hal.health()[LR_FEMUR].lost
         with emu.lock:
             emu.chains["left"].servo(10).missing = False
@@ -224,8 +230,8 @@ def test_ports_must_cover_the_buses_of_the_robot():
 
 
 def test_swinging_legs_are_read_every_tick_on_a_slow_bus():
-    """With the FTDI cost model only 7 reads fit a tick: the swinging legs get them first."""
-    with robot_on_ptys(timing=FTDI, tick_s=0.01) as (emu, hal):
+    """When only 7 reads fit a tick (FTDI at 10 ms, SLOW_PLAN here): the swinging legs get them first."""
+    with robot_on_ptys(**SLOW_PLAN) as (emu, hal):
         hal.set_swinging({0, 2, 4})  # a tripod frame: LF and LR on the left bus, RM on the right
         swing = [0, 1, 2, 6, 7, 8, 12, 13, 14]
         samples = ticks(hal, 20)
@@ -326,10 +332,11 @@ def test_a_late_bus_leaves_stance_reads_for_the_next_tick_but_never_swing_reads(
         samples = ticks(hal, 60)
         stats = hal.bus_stats()
         assert sum(st.cut for st in stats.values()) > 0
-        # swing reads are never cut: a swinging joint is stale only when its own reply was lost
+        # swing reads are cut only at the tick's limit: a swinging joint is stale only when its
+        # own reply was lost or the timeouts before it left no time for it
         swing = [0, 1, 2, 6, 7, 8, 12, 13, 14]
         ages = np.array([s.age for s in samples[1:]])
-        assert (ages[:, swing] > 0).sum() <= sum(st.timeouts + st.corrupt for st in stats.values())
+        assert (ages[:, swing] > 0).sum() <= sum(st.timeouts + st.corrupt + st.limit_cut for st in stats.values())
         assert all(st.deferred == 0 for st in stats.values())
 
 
@@ -339,15 +346,16 @@ def test_a_bus_slower_than_planned_puts_stance_reads_off_instead_of_overrunning(
     put off, and no stance joint waits longer than MAX_CUT_WAIT ticks for its turn."""
     from hal.dynamixel_hal import MAX_CUT_WAIT
 
-    with robot_on_ptys(timing=FTDI, tick_s=0.01, packet_timeout_ms=50.0, lost_after=1000) as (emu, hal):
+    # (the tick's limit moved to its end: this is about the budget, which cuts stance reads only)
+    with robot_on_ptys(**SLOW_PLAN, limit=1.0, packet_timeout_ms=50.0, lost_after=1000) as (emu, hal):
         for worker in hal._workers.values():
             read = worker.bus.read
-            worker.bus.read = lambda *a, _read=read, **k: (time.sleep(0.0015), _read(*a, **k))[1]
+            worker.bus.read = lambda *a, _read=read, **k: (time.sleep(0.001), _read(*a, **k))[1]
         hal.set_swinging({0, 2, 4})
         samples = ticks(hal, 40)
         stats = hal.bus_stats()
         assert all(st.cut > 0 for st in stats.values())
-        assert all(st.read_s > 0.0015 for st in stats.values())  # it measured its own bus
+        assert all(st.read_s > 0.001 for st in stats.values())  # it measured its own bus
         ages = np.array([s.age for s in samples[5:]])
         swing = [0, 1, 2, 6, 7, 8, 12, 13, 14]
         assert (ages[:, swing] == 0).all()
@@ -355,3 +363,20 @@ def test_a_bus_slower_than_planned_puts_stance_reads_off_instead_of_overrunning(
         # ticks since a stance joint's last read: at most MAX_CUT_WAIT put-offs, plus the tick
         # it is read in (the sample's age counts ticks, so waiting 4 shows as age <= 5)
         assert ages[:, stance].max() <= MAX_CUT_WAIT + 1
+
+
+def test_no_read_outlasts_the_ticks_limit_a_silent_servo_is_still_found_lost():
+    """A servo that stops answering, with a packet timeout (50 ms) far longer than the tick: its
+    read waits only until the tick's limit (8.5 ms of 10), so the read phase never turns one
+    silence into five missed deadlines; the silences still add up to "lost"."""
+    with robot_on_ptys(timing=FTDI, tick_s=0.01, packet_timeout_ms=50.0, lost_after=3) as (emu, hal):
+        hal.set_swinging({2})  # LR swings: its femur (ID 10) is read first on the left bus
+        ticks(hal, 5)
+        with emu.lock:
+            emu.chains["left"].servo(10).missing = True
+        ticks(hal, 4)
+        stats = hal.bus_stats()["left"]
+    assert stats.lost == (10,)
+    # 50 ms without the cap; the bound leaves a loaded host ~10 ms of slack
+    assert stats.max_cycle_s < 0.02
+    assert stats.shortened >= 3

@@ -485,3 +485,41 @@ def test_the_safety_watches_do_not_grow_the_heap_on_the_emulator():
     grown = len(gc.get_objects()) - before
     # the controller's bounded swing history may fill a little; the watches add nothing
     assert grown < 600, f"{grown} objects more after 1500 ticks"
+
+
+def test_a_servo_is_lost_after_failed_reads_in_a_row_not_after_ticks_without_a_fresh_value():
+    """On the Dynamixel bus a stance joint is read every few ticks: after one dropped reply it
+    stays not-ok until its next read. That is not a dead servo (the soak saw one "lost" servo
+    and a safe stop every ~16 s at 1 % faults when ticks were counted); failed reads in a row
+    (JointSample.misses) are."""
+    from estimator.threshold import ThresholdEstimator
+    from scarabd.lifecycle import LOST_AFTER_TICKS, Lifecycle, Supervisor
+    from scarabd.telemetry import EventQueue
+
+    events = EventQueue()
+    sup = Supervisor(lambda: Controller(ROBOT, ThresholdEstimator()), lambda on: None, events.post, int(0.5e9))
+    sup.configure()
+    q, now = sup.ctl.sit_joints(), 0
+    j = parse_joint("LM.femur")
+
+    def run(n, ok_j=True, misses_j=0):
+        nonlocal q, now
+        ok, misses = np.ones(N, dtype=bool), np.zeros(N, dtype=np.int32)
+        ok[j], misses[j] = ok_j, misses_j
+        for _ in range(n):
+            now += 10_000_000
+            sup.joints_lost(ok, misses)
+            goals = sup.step(now, q)
+            if goals is not None:
+                q = goals.copy()
+
+    def named(name):
+        return [f for _, n, f in events.drain() if n == name]
+
+    sup.apply("stand", {}, now)
+    run(300)
+    run(3 * LOST_AFTER_TICKS, ok_j=False, misses_j=1)  # one dropped reply, then a long wait for the next read
+    assert named("servo_lost") == [] and sup.state is Lifecycle.ACTIVE
+    run(1, ok_j=False, misses_j=LOST_AFTER_TICKS)  # it really stopped answering
+    lost = named("servo_lost")
+    assert [f["joints"] for f in lost] == [[j]] and sup.state is Lifecycle.STOPPING
