@@ -181,8 +181,9 @@ class _Track:
     def record(self, reply: Reply, kind: ReadKind, tick: int, now: float, lost_after: int,
                short: bool = False) -> tuple[Outcome, bool]:
         """Take in the reply to a READ of `kind`; returns (outcome, came_back) where came_back
-        means the servo answers again after timing out. short: the read waited less than the
-        packet timeout (the tick's limit), so its silence says nothing about the servo."""
+        means the servo answers again after timing out. short: the tick's limit cut the read's
+        wait below what a present servo needs (see _BusWorker._read), so its silence says nothing
+        about the servo and does not count towards lost."""
         if reply.comm in (Comm.TIMEOUT, Comm.FAILED):
             self.timeouts += reply.comm is Comm.FAILED or not short
             self.answered = False
