@@ -27,6 +27,11 @@ Bounds, so it cannot drift:
     accepted segment (held out from this fit). A segment that holds contact teaches a model that
     predicts a blocked leg; such a model loses on free motion, so it is refused. An unchanged leg
     therefore never ends up with a model that is worse than the trained one on its recent motion.
+
+Decision levels. The held-out check runs the accepted candidate on the previous accepted segment,
+which it was not fitted on; its residuals on that segment's descent are kept (`descents`), and a
+`levels_job` given by the estimator turns the newest of them into the leg's own decision levels
+(`own_levels`, oe.py "Thresholds under adaptation"), inside the same work budget.
 """
 from __future__ import annotations
 
@@ -60,6 +65,11 @@ MAX_ERROR = 0.01  # rad: per-sample error clip of the update (one wild sample ca
 WORK_PER_CALL = 1.0
 FIT_COST = 1.0
 EVAL_COST = 0.1
+# The leg's own decision levels (`SwingReplayAdaptation.own_levels`) come from the free descents
+# of its most recent accepted segments, each run by the model accepted on the next one (held out
+# from that model's fit), as few as hold LEVEL_SAMPLES: enough for the 0.99 quantile the drift is
+# (five expected exceedances).
+LEVEL_SAMPLES = 500
 
 
 @dataclass(frozen=True)
@@ -77,9 +87,10 @@ class FreeSegment:
         return len(self.goals)
 
 
-def free_run_sse(model: LegModel, seg: FreeSegment):
+def free_run_sse(model: LegModel, seg: FreeSegment, descent_out: list | None = None):
     """Generator: the squared free-run error of `model` on `seg`, summed over ticks and joints,
-    run as the live estimator runs it. Yields once per tick; the total is its return value."""
+    run as the live estimator runs it. Yields once per tick; the total is its return value.
+    descent_out: if given, receives (residual expected - measured, expected) of each descent tick."""
     th, w = list(seg.anchor_th), list(seg.anchor_w)
     sse = 0.0
     for k in range(len(seg)):
@@ -91,6 +102,8 @@ def free_run_sse(model: LegModel, seg: FreeSegment):
             w[j] = v[j]
             th[j] += v[j]
             sse += (th[j] - y[j]) ** 2
+        if descent_out is not None and seg.descent is not None and k >= seg.descent:
+            descent_out.append(((th[0] - y[0], th[1] - y[1], th[2] - y[2]), tuple(th)))
         yield
     return sse
 
@@ -106,10 +119,23 @@ def _run(gen, stats: dict, key: str):
         yield EVAL_COST
 
 
+def _run_job(gen, out: dict):
+    """Drive a generator that yields its own work units; store its return value as out["levels"]."""
+    while True:
+        try:
+            cost = next(gen)
+        except StopIteration as done:
+            out["levels"] = done.value
+            return
+        yield cost
+
+
 class SwingReplayAdaptation:
     """One leg's adaptation: accepted parameters, the covariance, the queue of free segments."""
 
-    def __init__(self, trained: LegModel, psi_rms: np.ndarray):
+    def __init__(self, trained: LegModel, psi_rms: np.ndarray, levels_job=None):
+        """levels_job(descents) -> generator yielding work units and returning the decision
+        levels for a list of descents [(residual, expected) per tick]; None: no own levels."""
         self.trained = trained
         self.accepted = trained.copy()
         rms = np.asarray(psi_rms, dtype=float)
@@ -129,6 +155,9 @@ class SwingReplayAdaptation:
         self._credit = 0.0
         self.stats = {"accepted": 0, "refused": 0, "dropped": 0, "steps": 0}
         self.last_decision: dict | None = None
+        self.levels_job = levels_job
+        self.descents: list = []  # held-out free descents of accepted models, newest last
+        self.own_levels = None  # what levels_job returned on them, once LEVEL_SAMPLES are in
 
     # --- segments in -------------------------------------------------------------------------
 
@@ -211,8 +240,9 @@ class SwingReplayAdaptation:
         yield from _run(free_run_sse(cand, seg), sse, "candidate")
         yield from _run(free_run_sse(self.trained, seg), sse, "trained")
         ok = sse["candidate"] <= sse["trained"] + TIE * len(seg)
+        held_out_descent: list = []
         if ok and self.held_out is not None:
-            yield from _run(free_run_sse(cand, self.held_out), sse, "candidate_held_out")
+            yield from _run(free_run_sse(cand, self.held_out, held_out_descent), sse, "candidate_held_out")
             yield from _run(free_run_sse(self.trained, self.held_out), sse, "trained_held_out")
             ok = sse["candidate_held_out"] <= sse["trained_held_out"] + TIE * len(self.held_out)
         self.last_decision = {"accepted": ok, **sse}
@@ -222,6 +252,23 @@ class SwingReplayAdaptation:
             self.held_out = seg
             self.stats["accepted"] += 1
             self.stats["steps"] += len(seg)
+            if self.levels_job is not None and held_out_descent:
+                yield from self._update_levels(held_out_descent)
         else:
             self.stats["refused"] += 1
+
+    def _update_levels(self, descent: list):
+        # Out of sample: the accepted model on the segment it was not fitted on. Only accepted
+        # segments enter (a refused one may hold a contact).
+        # The newest descents that hold LEVEL_SAMPLES: the fewest swings, so the levels follow
+        # the model in use (measured: a window of 16 kept the first, still unadapted, swings of
+        # rubber(f) for 16 swings, their residual above the trained levels).
+        self.descents.append(descent)
+        while len(self.descents) > 1 and sum(len(d) for d in self.descents[1:]) >= LEVEL_SAMPLES:
+            self.descents.pop(0)
+        if sum(len(d) for d in self.descents) < LEVEL_SAMPLES:
+            return
+        out: dict = {}
+        yield from _run_job(self.levels_job(self.descents), out)
+        self.own_levels = out["levels"]
 

@@ -35,12 +35,18 @@ where the model moves on, so the descent's residual grew as under a contact (pre
 measured: weight(t) 29/100, loosen(t) 28.7/100 against 0 unadapted). Also tried and measured
 worse: a Kalman observer with a per-swing load state, an EKF adapting the parameters as states.
 
-Thresholds under adaptation. drift, h and r_max stay those calibrated on the trained model: the
-acceptance rule only admits a model whose free-run error on the leg's recent free motion is no
-larger than the trained model's, so the trained model's free-motion residual levels remain an
-upper bound for it and the decision does not become more trigger-happy. (Re-estimating them from
-the adapted model's own recent residuals would need many swings per leg to reach the 0.99
-quantile and the CUSUM peak it is set from; not done.)
+Thresholds under adaptation. A leg starts on drift, h and r_max calibrated on the trained model;
+once its adaptation has accepted models, it decides on its own levels (`own_levels_job`): what
+`calibrate` gives on the free descents of its most recent accepted segments, each run by the
+model accepted next, which was not fitted on it (out of sample), as few segments as hold
+`freerun_adapt.LEVEL_SAMPLES` (the levels follow the model in use), each level capped at the
+trained one. Why: the acceptance rule only admits a model whose free-run error on the leg's
+recent free motion is no larger than the trained model's, so the trained levels bound it from
+above, but loosely: on rubber(f) the adapted femur's free |r| 0.99 quantile on rough walks is
+4.5 mrad against the trained 7.2 (measured), and a touchdown had to climb the difference, a tick
+late on 22 % of touchdowns (pooled, 4 walks). An unchanged leg, whose candidates rarely beat the
+trained model, keeps the trained levels. Measured (benchmark protocol, rough seeds 1-4, adapted):
+rubber(f) 3-tick detections 22.2 % -> 14.9 %, misses (> 3 ticks) 4/405 -> 2/402, premature 0.
 
 State. Reset from the measurement (at rest) at swing start, as the gait requires; the position is
 re-anchored on the measurement twice more, never the velocity: after the lift-off ticks (a loaded
@@ -165,6 +171,65 @@ def calibrate(residuals: list[np.ndarray], directions: list[np.ndarray],
     return Calibration(drift, h, r_max, np.asarray(checked, dtype=bool))
 
 
+def _quantile(values: list[float], q: float) -> float:
+    """np.quantile's default (linear) estimate, in floats (no numpy call on the per-tick path);
+    a high quantile needs only the largest few values, not a full sort."""
+    import heapq
+
+    n = len(values)
+    x = q * (n - 1)
+    lo = int(x)
+    top = heapq.nlargest(n - lo, values)  # top[i]: the (n - 1 - i)-th smallest
+    a_lo = top[-1]
+    a_hi = top[-2] if len(top) > 1 else a_lo
+    return a_lo + (a_hi - a_lo) * (x - lo)
+
+
+def own_levels_job(descents: list, trained: Calibration, lever: FootLever):
+    """Generator (work units of `freerun_adapt`): the decision levels `calibrate` gives on an
+    adapted leg's own free descents [(residual, expected) per tick], each no higher than the
+    trained model's. Why: those are set on the trained model's air swings; the adapted model's
+    free residual on the leg it learned is smaller (measured, rubber(f) adapted, rough walks: femur
+    |r| 0.99 quantile 4.5 mrad against the trained 7.2), and the contact must first climb the gap
+    (a tick late on ~1 in 4 touchdowns). The trained levels stay an upper bound (the acceptance
+    rule of `freerun_adapt`), so a leg never becomes less sensitive than trained. In floats, one
+    descent or one joint per step: it runs inside the estimator's per-tick budget."""
+    from estimator.freerun_adapt import EVAL_COST
+
+    lf_scale = 1.0 / ((lever.femur + lever.tibia) * LEVER_FULL)
+    sizes: list[list[float]] = [[], [], []]
+    d_segments = []
+    for desc in descents:  # FootLever.directions and directional, in floats
+        ds = []
+        for r, th in desc:
+            s12 = math.sin(th[1] + th[2])
+            lf = lf_scale * (lever.femur * math.cos(th[1]) + lever.tibia * s12)
+            lt = s12 / LEVER_FULL
+            ds.append((abs(r[0]), -r[1] * (1.0 if lf > 1.0 else (-1.0 if lf < -1.0 else lf)),
+                       -r[2] * (1.0 if lt > 1.0 else (-1.0 if lt < -1.0 else lt))))
+            for j in range(3):
+                sizes[j].append(abs(r[j]))
+        d_segments.append(ds)
+        yield EVAL_COST * len(desc) / 5
+    drift, r_max = [], []
+    for j in range(3):
+        drift.append(min(_quantile(sizes[j], DRIFT_QUANTILE), float(trained.drift[j])))
+        r_max.append(min(max(R_MAX_SAFETY * max(sizes[j]), H_MIN), float(trained.r_max[j])))
+        yield EVAL_COST * len(sizes[j]) / 100  # heapq.nlargest: ~30 us for 500 values
+    peak = [0.0, 0.0, 0.0]
+    for ds in d_segments:  # cusum_peaks
+        c = [0.0, 0.0, 0.0]
+        for row in ds:
+            for j in range(3):
+                v = c[j] + row[j] - drift[j]
+                c[j] = v if v > 0.0 else 0.0
+                if c[j] > peak[j]:
+                    peak[j] = c[j]
+        yield EVAL_COST * len(ds) / 5
+    h = [min(max(H_SAFETY * peak[j], H_MIN), float(trained.cusum_h[j])) for j in range(3)]
+    return drift, h, r_max
+
+
 class _LegState:
     """One swinging leg, in plain floats: the free run's state and the decision's CUSUM."""
 
@@ -269,10 +334,10 @@ class FreeRunEstimator:
         self._legs: dict[int, _LegState] = {}
         self._models: dict[int, LegModel] = {}
         self._adapt: dict[int, SwingReplayAdaptation] = {}
+        self._lever = lever
         cal = model.calibration
-        self._drift = cal.drift.tolist()
-        self._h = cal.cusum_h.tolist()
-        self._r_max = cal.r_max.tolist()
+        self._trained_levels = (cal.drift.tolist(), cal.cusum_h.tolist(), cal.r_max.tolist())
+        self._levels: dict[int, tuple] = {}  # per leg, once its adaptation has own levels
         self._checked = [j for j in range(3) if cal.checked[j]]
 
     def _model(self, leg: int) -> LegModel:
@@ -288,12 +353,19 @@ class FreeRunEstimator:
     def reset_adaptation(self) -> None:
         self._models.clear()
         self._adapt.clear()
+        self._levels.clear()
+
+    def levels(self, leg: int) -> tuple:
+        """(drift, h, r_max) per joint the decision of `leg` uses now."""
+        return self._levels.get(leg, self._trained_levels)
 
     def adaptation(self, leg: int) -> SwingReplayAdaptation:
         ad = self._adapt.get(leg)
         if ad is None:
-            ad = self._adapt[leg] = SwingReplayAdaptation(LegModel(self.model.params, self.model.grav),
-                                                          self.model.psi_rms)
+            trained, lever = self.model.calibration, self._lever
+            ad = self._adapt[leg] = SwingReplayAdaptation(
+                LegModel(self.model.params, self.model.grav), self.model.psi_rms,
+                levels_job=lambda descents: own_levels_job(descents, trained, lever))
         return ad
 
     def adaptation_updates(self, leg: int) -> int:
@@ -309,6 +381,8 @@ class FreeRunEstimator:
             if seg is not None:
                 ad.submit(seg)
             self._models[leg] = ad.accepted  # a swing runs on one model from start to end
+            if ad.own_levels is not None:  # and on one set of decision levels
+                self._levels[leg] = ad.own_levels
         # A swing starts from rest: the state is the measurement with zero velocity.
         self._legs[leg] = _LegState([float(v) for v in measured])
 
@@ -346,6 +420,7 @@ class FreeRunEstimator:
         st.last_measured = y
         contact = False
         if checking:
+            drift, h, r_max = self._levels.get(leg, self._trained_levels)
             cusum = st.cusum
             s12 = math.sin(th[1] + th[2])  # FootLever.directions, in floats
             lf = self._lf * (self._a_f * math.cos(th[1]) + self._a_t * s12)
@@ -354,9 +429,9 @@ class FreeRunEstimator:
                  -r[2] * (1.0 if lt > 1.0 else (-1.0 if lt < -1.0 else lt)))
             for j in self._checked:
                 dj = d[j]
-                c = cusum[j] + dj - self._drift[j]
+                c = cusum[j] + dj - drift[j]
                 cusum[j] = c if c > 0.0 else 0.0
-                if c > self._h[j] or dj > self._r_max[j]:
+                if c > h[j] or dj > r_max[j]:
                     contact = True
             if contact and st.goals is not None and st.detected is None:
                 st.detected = len(st.goals) - 1

@@ -1,0 +1,118 @@
+"""An adapted leg's decision levels come from its own free descents (estimator.oe.own_levels_job,
+SwingReplayAdaptation.own_levels): what `calibrate` gives on the held-out descents of its accepted
+models, never above the trained levels, only once enough samples are in, and a contact is then
+seen sooner without alarms on free swings.
+
+Same synthetic plant as test_oe_adaptation (a free-run model with known parameters); the trained
+model's levels are calibrated on noisier free swings than the leg then shows, the situation of a
+leg whose adapted model fits it better than the trained one fitted the air swings."""
+import numpy as np
+
+from estimator.freerun_adapt import LEVEL_SAMPLES
+from estimator.oe import FreeRunEstimator, FreeRunModel, calibrate, default_lever
+from test_oe_adaptation import ASCENT, DESCENT, GRAV, PSI_RMS, TRAINED, spring_leg, swing, run_swing
+from estimator.air_calibration import NEVER, replace_calibration
+
+NOISY = 0.002  # rad: the free swings the trained levels are calibrated on
+PLANT = spring_leg()
+
+
+def noisy_calibrated_model():
+    probe = FreeRunEstimator(replace_calibration(FreeRunModel(TRAINED, GRAV, None, psi_rms=PSI_RMS), NEVER),
+                             adapt=False)
+    lever = default_lever()
+    res, dirs = [], []
+    for seed in range(30):
+        q0, goals, meas = swing(TRAINED, 1000 + seed, noise=NOISY)
+        probe.start_swing(0, q0, goals[0])
+        r, v = [], []
+        for k in range(len(goals)):
+            e = probe.update(0, goals[k], meas[k], k >= ASCENT)
+            if k >= ASCENT:
+                r.append(e.error.copy())
+                v.append(lever.directions(e.expected))
+        res.append(np.array(r))
+        dirs.append(np.array(v))
+    return FreeRunModel(TRAINED, GRAV, calibrate(res, dirs), psi_rms=PSI_RMS)
+
+
+MODEL = noisy_calibrated_model()
+TRAINED_LEVELS = (MODEL.calibration.drift, MODEL.calibration.cusum_h, MODEL.calibration.r_max)
+
+
+TOUCHDOWN = 30  # descent tick at which the adaptation swings touch down
+
+
+def adapted_estimator(n_swings):
+    """n swings of the changed leg, each touching down late in its descent, as when walking (a
+    swing without a detection gives no descent to learn from)."""
+    est = FreeRunEstimator(MODEL, adapt=True)
+    for s in range(n_swings):
+        blocked_detection(est, s, TOUCHDOWN)
+    return est
+
+
+def blocked_detection(est, seed, block_at=10, give=0.0):
+    """Tick of the descent at which the estimator flags a foot held from `block_at` on, or None.
+    give: the part of its free motion femur and tibia still make (a soft, compliant contact)."""
+    q0, goals, meas = swing(PLANT, seed)
+    meas = meas.copy()
+    k0 = ASCENT + block_at
+    meas[k0:, 1:] = meas[k0, 1:] + give * (meas[k0:, 1:] - meas[k0, 1:])
+    est.start_swing(0, q0, goals[0])
+    for k in range(len(goals)):
+        if est.update(0, goals[k], meas[k], k >= ASCENT).contact:
+            return k - ASCENT
+    return None
+
+
+def test_levels_stay_trained_until_enough_free_descent_samples():
+    few = LEVEL_SAMPLES // TOUCHDOWN  # fewer free descent samples than that (the first has no held-out)
+    est = adapted_estimator(few)
+    assert est.adaptation(0).stats["accepted"] > 0
+    assert est.adaptation(0).own_levels is None
+    for got, trained in zip(est.levels(0), TRAINED_LEVELS):
+        assert got == trained.tolist()
+
+
+def test_own_levels_are_calibrate_on_held_out_descents_and_never_above_trained():
+    est = adapted_estimator(40)
+    ad = est.adaptation(0)
+    assert ad.own_levels is not None
+    assert sum(len(d) for d in ad.descents) >= LEVEL_SAMPLES
+    assert sum(len(d) for d in ad.descents[1:]) < LEVEL_SAMPLES  # the newest descents only
+    lever = default_lever()
+    ref = calibrate([np.array([r for r, _ in d]) for d in ad.descents],
+                    [lever.directions(np.array([th for _, th in d])) for d in ad.descents])
+    est.start_swing(0, np.array([0.0, 0.3, -0.3]), np.array([0.0, 0.3, -0.3]))  # levels apply from a swing start
+    for got, own, trained in zip(est.levels(0), (ref.drift, ref.cusum_h, ref.r_max), TRAINED_LEVELS):
+        np.testing.assert_allclose(got, np.minimum(own, trained), rtol=1e-9)
+    drift = np.array(est.levels(0)[0])
+    assert (drift[1:] < 0.8 * TRAINED_LEVELS[0][1:]).all(), (drift, TRAINED_LEVELS[0])  # the leg is quieter
+    est.reset_adaptation()
+    assert est.levels(0)[0] == TRAINED_LEVELS[0].tolist()
+
+
+def test_own_levels_see_a_contact_sooner_and_raise_no_alarm_on_free_swings():
+    est = adapted_estimator(40)
+    trained_only = FreeRunEstimator(MODEL, adapt=False)
+    trained_only._models[0] = est.adaptation(0).accepted  # same adapted model, trained levels
+    sooner = 0
+    for seed in range(300, 312):
+        # a contact that grows a few mrad a tick, as a touchdown on the robot does
+        own, trained = blocked_detection(est, seed, give=0.85), blocked_detection(trained_only, seed, give=0.85)
+        assert own is not None and trained is not None
+        assert 10 <= own <= trained, (own, trained)  # never before the block
+        sooner += own < trained
+    assert sooner >= 6, sooner
+    assert sum(run_swing(est, 0, swing(PLANT, 900 + s)) for s in range(30)) == 0
+
+
+def test_the_float_quantile_is_numpys():
+    from estimator.oe import _quantile
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 520):
+        v = rng.normal(size=n).tolist()
+        for q in (0.0, 0.5, 0.99, 1.0):
+            assert abs(_quantile(v, q) - np.quantile(v, q)) < 1e-12
