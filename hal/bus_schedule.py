@@ -101,8 +101,9 @@ class BusSchedule:
                      health read, so a stance leg is never starved for a whole swing
     limit:           fraction of the tick by which every read must be over, timeouts
                      included (the HAL starts no read it cannot finish by then and shortens
-                     the timeout of a late one). 0.85 of 10 ms leaves 1.5 ms for the
-                     controller (p99 ~0.8 ms on the 2-core VM), the goal write and a late wake-up
+                     the timeout of a late one). 0.8 of 10 ms leaves 2 ms for the
+                     controller (p99 ~0.8 ms on the 2-core VM), the goal write, the hand-off
+                     back to the control thread and a late wake-up
     health_period_s: how often each servo's health registers are read
     reprobe_every:   ticks between re-probes of a lost servo
     """
