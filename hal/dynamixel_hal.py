@@ -358,7 +358,8 @@ class _BusWorker:
         failed = 0
         budget, limit, cut = self.schedule.budget_s, self.schedule.limit_s, []
         s = self.stats
-        for k, r in enumerate(plan.reads):
+        reads_before = s.reads
+        for k, r in self._ordered(plan, tick):
             # The plan holds when every servo answers as fast as the timing model says. A
             # timeout costs the packet timeout (~3 ms) the plan did not count, and a slow bus
             # (adapter, loaded host) costs more per read than planned: the clock decides.
@@ -373,7 +374,9 @@ class _BusWorker:
             elapsed = time.perf_counter() - t0
             left = limit - elapsed
             need = min(self.read_s[r.kind] + READ_DEV_K * self.read_dev[r.kind], self.timeout_s)
-            if left < need:
+            # the tick's first read always goes out (if any time is left): a cost estimate that
+            # a host stall blew up past the limit must be measured down again, not starve the bus
+            if left < need and (s.reads > reads_before or left <= 0.0):
                 cut.append(r.joint)
                 s.limit_cut += 1
                 continue
@@ -388,9 +391,9 @@ class _BusWorker:
             outcome = self._read(self.tracks[r.joint], r.kind, tick, now, r.reprobe, cap)
             failed += outcome is Outcome.FAILED
             if outcome is Outcome.OK and not r.reprobe:
-                # bounded by the packet timeout: one read across a host stall must not make
-                # the next ones look unaffordable for long
-                took = min(time.perf_counter() - t0 - elapsed, self.timeout_s)
+                # bounded by the packet timeout and the limit: one read across a host stall must
+                # not make the next ones look unaffordable for long
+                took = min(time.perf_counter() - t0 - elapsed, self.timeout_s, limit)
                 err = took - self.read_s[r.kind]
                 self.read_s[r.kind] += READ_COST_GAIN * err
                 self.read_dev[r.kind] += READ_DEV_GAIN * (abs(err) - self.read_dev[r.kind])
@@ -403,6 +406,22 @@ class _BusWorker:
         s.failed_ticks = s.failed_ticks + 1 if plan.reads and failed == len(plan.reads) else 0
         s.last_read_s = time.perf_counter() - t0
         s.max_cycle_s = max(s.max_cycle_s, s.last_read_s)
+
+    def _ordered(self, plan, tick: int) -> list:
+        """(k, read) in the order to perform them; k < plan.must marks a swinging joint. The
+        stance joint kept waiting longest, once it has waited MAX_CUT_WAIT ticks, goes first:
+        the tick's limit cuts whatever is last, and a bus that runs late for a whole swing
+        (a slow host) would otherwise starve the stance legs into a stale-data stop (seen in
+        the soak: a stance coxa unread for 0.5 s). One per tick, so the swing reads keep the
+        rest of the tick."""
+        reads = list(enumerate(plan.reads))
+        waited = self.schedule.waited
+        overdue = [(waited(r.joint, tick), -k) for k, r in reads[plan.must:]
+                   if not r.reprobe and waited(r.joint, tick) >= MAX_CUT_WAIT]
+        if not overdue:
+            return reads
+        first = -max(overdue)[1]
+        return [reads[first]] + reads[:first] + reads[first + 1:]
 
     def _read(self, t: _Track, kind: ReadKind, tick: int, now: float, reprobe: bool,
               cap_s: float | None = None) -> Outcome:

@@ -237,9 +237,11 @@ def test_swinging_legs_are_read_every_tick_on_a_slow_bus():
         samples = ticks(hal, 20)
         ages = np.array([s.age for s in samples[1:]])
         # every swinging joint is read every tick: fresh, unless a reply was lost (on a loaded
-        # host a reply can miss even the 50 ms timeout; the driver counts each one)
+        # host a reply can miss even the 50 ms timeout; the driver counts each one) or a slow
+        # tick reached the tick's limit before it
         lost = sum(st.timeouts + st.corrupt for st in hal.bus_stats().values())
-        assert (ages[:, swing] > 0).sum() <= lost
+        limit_cut = sum(st.limit_cut for st in hal.bus_stats().values())
+        assert (ages[:, swing] > 0).sum() <= lost + limit_cut
         assert sum(int((~s.ok).sum()) for s in samples[1:]) <= lost
         assert ages[:, [3, 4, 5]].max() >= 1  # LM (stance) waits its turn on the busy left bus
         assert ages.max() <= 4
@@ -358,7 +360,8 @@ def test_a_bus_slower_than_planned_puts_stance_reads_off_instead_of_overrunning(
         assert all(st.read_s > 0.001 for st in stats.values())  # it measured its own bus
         ages = np.array([s.age for s in samples[5:]])
         swing = [0, 1, 2, 6, 7, 8, 12, 13, 14]
-        assert (ages[:, swing] == 0).all()
+        # swing reads are put off only by the tick's limit (a stance joint kept waiting goes first)
+        assert (ages[:, swing] > 0).sum() <= sum(st.limit_cut for st in stats.values())
         stance = [j for j in range(18) if j not in swing]
         # ticks since a stance joint's last read: at most MAX_CUT_WAIT put-offs, plus the tick
         # it is read in (the sample's age counts ticks, so waiting 4 shows as age <= 5)
@@ -374,9 +377,28 @@ def test_no_read_outlasts_the_ticks_limit_a_silent_servo_is_still_found_lost():
         ticks(hal, 5)
         with emu.lock:
             emu.chains["left"].servo(10).missing = True
-        ticks(hal, 4)
+        ticks(hal, 8)  # 3 counted silences; a loaded host's tick may cut one short
         stats = hal.bus_stats()["left"]
     assert stats.lost == (10,)
     # 50 ms without the cap; the bound leaves a loaded host ~10 ms of slack
     assert stats.max_cycle_s < 0.02
     assert stats.shortened >= 3
+
+
+def test_a_bus_too_slow_for_its_swing_reads_still_reads_every_stance_joint():
+    """Every read here takes 1 ms more, so the six swing reads of the left bus alone outlast the
+    tick's limit and the last ones are cut every tick. A stance joint that has waited
+    MAX_CUT_WAIT ticks goes first in the next one: LM (stance) is never starved into the
+    0.5 s stale-data stop (before, it was never read at all)."""
+    from hal.dynamixel_hal import MAX_CUT_WAIT
+
+    with robot_on_ptys(timing=FTDI, tick_s=0.01, packet_timeout_ms=50.0, lost_after=1000) as (emu, hal):
+        for worker in hal._workers.values():
+            read = worker.bus.read
+            worker.bus.read = lambda *a, _read=read, **k: (time.sleep(0.001), _read(*a, **k))[1]
+        hal.set_swinging({0, 2, 4})
+        samples = ticks(hal, 60)
+        stats = hal.bus_stats()
+    assert stats["left"].limit_cut > 0  # the limit did cut reads
+    ages = np.array([s.age for s in samples[10:]])
+    assert ages[:, [3, 4, 5]].max() <= 2 * MAX_CUT_WAIT + 3
