@@ -177,6 +177,11 @@ class _Track:
     health_at: float | None = None  # clock time of the latest health read
     shutdown_since: float | None = None
     recoveries: int = 0
+    limit_fraction: float = 1.0  # of the robot's Torque Limit: the safety watch's reduction
+
+    def torque_limit_ticks(self, ram: RamSettings) -> int:
+        """The Torque Limit register this servo should hold (when not in alarm shutdown)."""
+        return int(round(ram.torque_limit * self.limit_fraction))
 
     def record(self, reply: Reply, kind: ReadKind, tick: int, now: float, lost_after: int,
                short: bool = False) -> tuple[Outcome, bool]:
@@ -486,8 +491,8 @@ class _BusWorker:
                 continue
             ready.append(t)
         if ready:
-            limit = self.hal.ram.torque_limit.to_bytes(2, "little")
-            self.bus.sync_write(34, 2, {t.servo_id: limit for t in ready})
+            ram = self.hal.ram
+            self.bus.sync_write(34, 2, {t.servo_id: t.torque_limit_ticks(ram).to_bytes(2, "little") for t in ready})
             for t in ready:
                 t.recoveries += 1
                 t.shutdown_since = None
@@ -511,9 +516,13 @@ class _BusWorker:
         ram, ids = self.hal.ram, [t.servo_id for t in self.tracks.values()]
         shut = {t.servo_id for t in self.tracks.values() if t.shutdown_since is not None}
         for address, data in ram.blocks():
-            # a servo in alarm shutdown keeps Torque Limit 0 until its recovery is due
-            targets = [i for i in ids if not (address == 32 and i in shut)]
-            self.bus.sync_write(address, len(data), {i: data for i in targets})
+            if address == 32:  # Moving Speed + Torque Limit: each servo its own (reduced) limit;
+                # a servo in alarm shutdown keeps Torque Limit 0 until its recovery is due
+                self.bus.sync_write(address, len(data), {
+                    t.servo_id: data[:2] + t.torque_limit_ticks(ram).to_bytes(2, "little")
+                    for t in self.tracks.values() if t.servo_id not in shut})
+                continue
+            self.bus.sync_write(address, len(data), {i: data for i in ids})
         self.bus.sync_write(24, 1, {i: (int(torque_on),) for i in ids})
 
     def set_torque(self, enabled: bool, hold: bool) -> None:
@@ -758,6 +767,24 @@ class DynamixelHAL:
             raise DynamixelHALError("the Dynamixel HAL is not open")
 
     # ---- telemetry -------------------------------------------------------------------------
+
+    def limit_torque(self, joint: int, fraction: float) -> bool:
+        """Torque Limit of one servo := fraction (0..1] of the robot description's (the safety
+        watch: a hot or overloaded servo gets less before the AX-12 shuts itself down). Goes out
+        on its bus before the next tick's reads, and stays through brown-out re-sends and alarm
+        recoveries. False if the servo is lost (nothing to tell it)."""
+        self._require_open()
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"torque fraction must be in (0, 1], got {fraction}")
+        t = self._tracks[joint]
+        if t.lost:
+            return False
+        t.limit_fraction = float(fraction)
+        w = self._workers[t.bus]
+        value = t.torque_limit_ticks(self.ram).to_bytes(2, "little")
+        if t.shutdown_since is None:  # in alarm shutdown its recovery writes the new limit
+            self._writes.append(w.thread.submit(w.bus.sync_write, 34, 2, {t.servo_id: value}))
+        return True
 
     def health(self) -> tuple[ServoHealth, ...]:
         """Latest voltage/temperature/load/error bits per servo, canonical joint order. Callable

@@ -402,3 +402,31 @@ def test_a_bus_too_slow_for_its_swing_reads_still_reads_every_stance_joint():
     assert stats["left"].limit_cut > 0  # the limit did cut reads
     ages = np.array([s.age for s in samples[10:]])
     assert ages[:, [3, 4, 5]].max() <= 2 * MAX_CUT_WAIT + 3
+
+
+def test_the_safety_watch_reduces_a_servos_torque_limit_and_it_survives_a_brownout():
+    """limit_torque (the load/temperature watch's 'reduce torque') reaches the servo, and the
+    RAM re-sent after a brown-out keeps the reduced limit instead of the full one."""
+    full = ram_settings(ROBOT).torque_limit
+
+    def limit_of(emu):
+        with emu.lock:
+            return emu.chains["left"].servo(10).get("torque_limit")
+
+    with robot_on_ptys(health_period_s=0.2) as (emu, hal):
+        hal.torque(True)
+        goals = hal.read().position
+        assert hal.limit_torque(LR_FEMUR, 0.6)
+        ticks(hal, 2, goals)
+        assert limit_of(emu) == round(0.6 * full)
+        with emu.lock:
+            for chain in emu.chains.values():
+                chain.brownout()
+        until(hal, lambda s: sum(st.ram_reapplied for st in hal.bus_stats().values()) >= 1, goals=goals)
+        ticks(hal, 2, goals)
+        assert limit_of(emu) == round(0.6 * full)
+        assert hal.limit_torque(LR_FEMUR, 1.0)
+        ticks(hal, 2, goals)
+        assert limit_of(emu) == full
+        with pytest.raises(ValueError, match="fraction"):
+            hal.limit_torque(LR_FEMUR, 0.0)
