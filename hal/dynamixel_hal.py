@@ -766,8 +766,6 @@ class DynamixelHAL:
         if not self.is_open:
             raise DynamixelHALError("the Dynamixel HAL is not open")
 
-    # ---- telemetry -------------------------------------------------------------------------
-
     def limit_torque(self, joint: int, fraction: float) -> bool:
         """Torque Limit of one servo := fraction (0..1] of the robot description's (the safety
         watch: a hot or overloaded servo gets less before the AX-12 shuts itself down). Goes out
@@ -785,6 +783,8 @@ class DynamixelHAL:
         if t.shutdown_since is None:  # in alarm shutdown its recovery writes the new limit
             self._writes.append(w.thread.submit(w.bus.sync_write, 34, 2, {t.servo_id: value}))
         return True
+
+    # ---- telemetry -------------------------------------------------------------------------
 
     def health(self) -> tuple[ServoHealth, ...]:
         """Latest voltage/temperature/load/error bits per servo, canonical joint order. Callable
