@@ -62,14 +62,15 @@ def run_swing(est, leg, sw):
     return False
 
 
-def calibrated_model():
-    """The trained model with its decision calibrated on free swings of the unchanged leg."""
+def calibrated_model(noise=NOISE):
+    """The trained model with its decision calibrated on free swings of the unchanged leg
+    (measurement noise `noise`, rad)."""
     probe = FreeRunEstimator(replace_calibration(FreeRunModel(TRAINED, GRAV, None, psi_rms=PSI_RMS), NEVER),
                              adapt=False)
     lever = default_lever()
     res, dirs = [], []
     for seed in range(30):
-        q0, goals, meas = swing(TRAINED, 1000 + seed)
+        q0, goals, meas = swing(TRAINED, 1000 + seed, noise=noise)
         probe.start_swing(0, q0, goals[0])
         r, v = [], []
         for k in range(len(goals)):

@@ -7,36 +7,22 @@ Same synthetic plant as test_oe_adaptation (a free-run model with known paramete
 model's levels are calibrated on noisier free swings than the leg then shows, the situation of a
 leg whose adapted model fits it better than the trained one fitted the air swings."""
 import numpy as np
+from test_oe_adaptation import (
+    ASCENT,
+    calibrated_model,
+    run_swing,
+    spring_leg,
+    swing,
+)
 
 from estimator.freerun_adapt import LEVEL_SAMPLES
-from estimator.oe import FreeRunEstimator, FreeRunModel, calibrate, default_lever
-from test_oe_adaptation import ASCENT, DESCENT, GRAV, PSI_RMS, TRAINED, spring_leg, swing, run_swing
-from estimator.air_calibration import NEVER, replace_calibration
+from estimator.oe import FreeRunEstimator, calibrate, default_lever
 
 NOISY = 0.002  # rad: the free swings the trained levels are calibrated on
 PLANT = spring_leg()
 
 
-def noisy_calibrated_model():
-    probe = FreeRunEstimator(replace_calibration(FreeRunModel(TRAINED, GRAV, None, psi_rms=PSI_RMS), NEVER),
-                             adapt=False)
-    lever = default_lever()
-    res, dirs = [], []
-    for seed in range(30):
-        q0, goals, meas = swing(TRAINED, 1000 + seed, noise=NOISY)
-        probe.start_swing(0, q0, goals[0])
-        r, v = [], []
-        for k in range(len(goals)):
-            e = probe.update(0, goals[k], meas[k], k >= ASCENT)
-            if k >= ASCENT:
-                r.append(e.error.copy())
-                v.append(lever.directions(e.expected))
-        res.append(np.array(r))
-        dirs.append(np.array(v))
-    return FreeRunModel(TRAINED, GRAV, calibrate(res, dirs), psi_rms=PSI_RMS)
-
-
-MODEL = noisy_calibrated_model()
+MODEL = calibrated_model(noise=NOISY)
 TRAINED_LEVELS = (MODEL.calibration.drift, MODEL.calibration.cusum_h, MODEL.calibration.r_max)
 
 
