@@ -58,6 +58,13 @@ def ticks(hal, n, goals=None, period=0.01):
     return samples
 
 
+def slow_every_read(hal, extra_s):
+    """Every servo read on every bus takes extra_s longer (a slow adapter or host)."""
+    for worker in hal._workers.values():
+        read = worker.bus.read
+        worker.bus.read = lambda *a, _read=read, **k: (time.sleep(extra_s), _read(*a, **k))[1]
+
+
 def until(hal, predicate, timeout=20.0, goals=None):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -350,9 +357,7 @@ def test_a_bus_slower_than_planned_puts_stance_reads_off_instead_of_overrunning(
 
     # (the tick's limit moved to its end: this is about the budget, which cuts stance reads only)
     with robot_on_ptys(**SLOW_PLAN, limit=1.0, packet_timeout_ms=50.0, lost_after=1000) as (emu, hal):
-        for worker in hal._workers.values():
-            read = worker.bus.read
-            worker.bus.read = lambda *a, _read=read, **k: (time.sleep(0.001), _read(*a, **k))[1]
+        slow_every_read(hal, 0.001)
         hal.set_swinging({0, 2, 4})
         samples = ticks(hal, 40)
         stats = hal.bus_stats()
@@ -393,9 +398,7 @@ def test_a_bus_too_slow_for_its_swing_reads_still_reads_every_stance_joint():
     from hal.dynamixel_hal import MAX_CUT_WAIT
 
     with robot_on_ptys(timing=FTDI, tick_s=0.01, packet_timeout_ms=50.0, lost_after=1000) as (emu, hal):
-        for worker in hal._workers.values():
-            read = worker.bus.read
-            worker.bus.read = lambda *a, _read=read, **k: (time.sleep(0.001), _read(*a, **k))[1]
+        slow_every_read(hal, 0.001)
         hal.set_swinging({0, 2, 4})
         samples = ticks(hal, 60)
         stats = hal.bus_stats()
