@@ -119,17 +119,6 @@ def _run(gen, stats: dict, key: str):
         yield EVAL_COST
 
 
-def _run_job(gen, out: dict):
-    """Drive a generator that yields its own work units; store its return value as out["levels"]."""
-    while True:
-        try:
-            cost = next(gen)
-        except StopIteration as done:
-            out["levels"] = done.value
-            return
-        yield cost
-
-
 class SwingReplayAdaptation:
     """One leg's adaptation: accepted parameters, the covariance, the queue of free segments."""
 
@@ -268,7 +257,5 @@ class SwingReplayAdaptation:
             self.descents.pop(0)
         if sum(len(d) for d in self.descents) < LEVEL_SAMPLES:
             return
-        out: dict = {}
-        yield from _run_job(self.levels_job(self.descents), out)
-        self.own_levels = out["levels"]
+        self.own_levels = yield from self.levels_job(self.descents)  # it yields its own work units
 

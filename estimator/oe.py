@@ -56,6 +56,7 @@ itself does.
 """
 from __future__ import annotations
 
+import heapq
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,7 +65,7 @@ import numpy as np
 
 from estimator import model_store
 from estimator.freerun import N_FEATURES, GravityShape, LegModel
-from estimator.freerun_adapt import MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
+from estimator.freerun_adapt import EVAL_COST, MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
 from gait.contact import Estimate
 from gait.robot import JOINT_NAMES
 from hal.ax12 import RAD_PER_TICK
@@ -171,11 +172,24 @@ def calibrate(residuals: list[np.ndarray], directions: list[np.ndarray],
     return Calibration(drift, h, r_max, np.asarray(checked, dtype=bool))
 
 
+def lever_scale(lever: FootLever) -> float:
+    """The femur lever's normalisation in `lever_signed`: full from LEVER_FULL on."""
+    return 1.0 / ((lever.femur + lever.tibia) * LEVER_FULL)
+
+
+def lever_signed(r, th, lf_scale: float, a_f: float, a_t: float) -> tuple:
+    """`directional(r, FootLever.directions(th))` for one tick, in floats (the per-tick path and
+    the own-levels job): |r| on the coxa, -r x the clipped foot lever on femur and tibia."""
+    s12 = math.sin(th[1] + th[2])
+    lf = lf_scale * (a_f * math.cos(th[1]) + a_t * s12)
+    lt = s12 / LEVER_FULL
+    return (abs(r[0]), -r[1] * (1.0 if lf > 1.0 else (-1.0 if lf < -1.0 else lf)),
+            -r[2] * (1.0 if lt > 1.0 else (-1.0 if lt < -1.0 else lt)))
+
+
 def _quantile(values: list[float], q: float) -> float:
     """np.quantile's default (linear) estimate, in floats (no numpy call on the per-tick path);
     a high quantile needs only the largest few values, not a full sort."""
-    import heapq
-
     n = len(values)
     x = q * (n - 1)
     lo = int(x)
@@ -194,19 +208,13 @@ def own_levels_job(descents: list, trained: Calibration, lever: FootLever):
     (a tick late on ~1 in 4 touchdowns). The trained levels stay an upper bound (the acceptance
     rule of `freerun_adapt`), so a leg never becomes less sensitive than trained. In floats, one
     descent or one joint per step: it runs inside the estimator's per-tick budget."""
-    from estimator.freerun_adapt import EVAL_COST
-
-    lf_scale = 1.0 / ((lever.femur + lever.tibia) * LEVER_FULL)
+    lf_scale = lever_scale(lever)
     sizes: list[list[float]] = [[], [], []]
     d_segments = []
-    for desc in descents:  # FootLever.directions and directional, in floats
+    for desc in descents:
         ds = []
         for r, th in desc:
-            s12 = math.sin(th[1] + th[2])
-            lf = lf_scale * (lever.femur * math.cos(th[1]) + lever.tibia * s12)
-            lt = s12 / LEVER_FULL
-            ds.append((abs(r[0]), -r[1] * (1.0 if lf > 1.0 else (-1.0 if lf < -1.0 else lf)),
-                       -r[2] * (1.0 if lt > 1.0 else (-1.0 if lt < -1.0 else lt))))
+            ds.append(lever_signed(r, th, lf_scale, lever.femur, lever.tibia))
             for j in range(3):
                 sizes[j].append(abs(r[j]))
         d_segments.append(ds)
@@ -328,7 +336,7 @@ class FreeRunEstimator:
         self.model = model
         lever = lever or default_lever()
         self._a_f, self._a_t = lever.femur, lever.tibia
-        self._lf = 1.0 / ((lever.femur + lever.tibia) * LEVER_FULL)
+        self._lf = lever_scale(lever)
         self.name = name
         self.adapt = adapt
         self._legs: dict[int, _LegState] = {}
@@ -422,11 +430,7 @@ class FreeRunEstimator:
         if checking:
             drift, h, r_max = self._levels.get(leg, self._trained_levels)
             cusum = st.cusum
-            s12 = math.sin(th[1] + th[2])  # FootLever.directions, in floats
-            lf = self._lf * (self._a_f * math.cos(th[1]) + self._a_t * s12)
-            lt = s12 / LEVER_FULL
-            d = (abs(r[0]), -r[1] * (1.0 if lf > 1.0 else (-1.0 if lf < -1.0 else lf)),
-                 -r[2] * (1.0 if lt > 1.0 else (-1.0 if lt < -1.0 else lt)))
+            d = lever_signed(r, th, self._lf, self._a_f, self._a_t)
             for j in self._checked:
                 dj = d[j]
                 c = cusum[j] + dj - drift[j]
