@@ -445,7 +445,6 @@ class DynamixelBus:
         tx = self._packet(servo_id, Instruction.READ, (address, length))
         if timeout_ms is None:
             return self._transact(tx, length)
-        self._require_open()
         self._port.cap_ms = timeout_ms
         try:
             return self._transact(tx, length)

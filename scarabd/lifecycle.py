@@ -33,7 +33,7 @@ class Lifecycle(str, Enum):
     ERROR = "error"
 
 
-LOST_AFTER_TICKS = 5  # as the Dynamixel HAL marks a servo lost: at a 2 % bad-reply rate, 3e-9 per tick
+LOST_AFTER_READS = 5  # as the Dynamixel HAL marks a servo lost: at a 2 % bad-reply rate, 3e-9 per tick
 _ON_GROUND = (LegState.STANCE, LegState.HOLD)
 _LIFT_WATCHED = (RobotState.STANDING, RobotState.WALKING, RobotState.HOLDING)
 
@@ -61,7 +61,7 @@ class Supervisor:
         self.deadman_stops = 0
         self.last_walk_rx_ns: int | None = None
         self.lost_joints: frozenset[int] = frozenset()
-        self._bad_ticks = np.zeros(18, dtype=np.int32)
+        self._failed_reads = np.zeros(18, dtype=np.int32)
         # Set by the daemon when started with --fault-injection: args -> result (control thread).
         self.inject: Callable[[dict], dict] | None = None
         # Safety watches (scarabd.safety); limit_torque(joint, fraction) -> applied, from the HAL.
@@ -284,17 +284,17 @@ class Supervisor:
         """Per tick, from the HAL's sample: a servo that stops answering (or answers again) is
         announced the tick it counts as lost, and while active the safety watch decides: walk on
         five legs or stop safely (sit down, torque off), by [safety] on_servo_lost. One failed
-        read is not a loss (a dropped or corrupt reply happens): LOST_AFTER_TICKS failed reads
+        read is not a loss (a dropped or corrupt reply happens): LOST_AFTER_READS failed reads
         in a row are. misses: the HAL's count of them (JointSample.misses); without it, every
         not-ok tick counts as one. (Counting not-ok ticks on the Dynamixel bus, which reads a
         stance joint every few ticks, turned one dropped reply into a "lost" servo and a safe
         stop: 11 in a 3-minute soak at 1 % faults.)"""
         if misses is not None:
-            self._bad_ticks = np.asarray(misses)
+            self._failed_reads = np.asarray(misses)
         else:
             bad = ~np.asarray(ok, dtype=bool)
-            self._bad_ticks = np.where(bad, self._bad_ticks + 1, 0)
-        lost = frozenset(int(i) for i in np.flatnonzero(self._bad_ticks >= LOST_AFTER_TICKS))
+            self._failed_reads = np.where(bad, self._failed_reads + 1, 0)
+        lost = frozenset(int(i) for i in np.flatnonzero(self._failed_reads >= LOST_AFTER_READS))
         if lost == self.lost_joints:
             return
         new, back = lost - self.lost_joints, self.lost_joints - lost

@@ -404,7 +404,7 @@ def test_daemon_the_model_raising_falls_back_and_the_robot_keeps_walking(start_d
 
 def test_after_a_safety_stop_the_robot_stands_only_once_the_servo_answers_and_the_watch_rearms():
     from estimator.threshold import ThresholdEstimator
-    from scarabd.lifecycle import LOST_AFTER_TICKS, Lifecycle, Supervisor
+    from scarabd.lifecycle import LOST_AFTER_READS, Lifecycle, Supervisor
     from scarabd.telemetry import EventQueue
 
     events = EventQueue()
@@ -424,7 +424,7 @@ def test_after_a_safety_stop_the_robot_stands_only_once_the_servo_answers_and_th
     def lose_a_servo():
         ok = np.ones(N, dtype=bool)
         ok[parse_joint("LR.coxa")] = False
-        run(LOST_AFTER_TICKS, ok)
+        run(LOST_AFTER_READS, ok)
         return ok
 
     def safety_actions():
@@ -493,7 +493,7 @@ def test_a_servo_is_lost_after_failed_reads_in_a_row_not_after_ticks_without_a_f
     and a safe stop every ~16 s at 1 % faults when ticks were counted); failed reads in a row
     (JointSample.misses) are."""
     from estimator.threshold import ThresholdEstimator
-    from scarabd.lifecycle import LOST_AFTER_TICKS, Lifecycle, Supervisor
+    from scarabd.lifecycle import LOST_AFTER_READS, Lifecycle, Supervisor
     from scarabd.telemetry import EventQueue
 
     events = EventQueue()
@@ -518,8 +518,8 @@ def test_a_servo_is_lost_after_failed_reads_in_a_row_not_after_ticks_without_a_f
 
     sup.apply("stand", {}, now)
     run(300)
-    run(3 * LOST_AFTER_TICKS, ok_j=False, misses_j=1)  # one dropped reply, then a long wait for the next read
+    run(3 * LOST_AFTER_READS, ok_j=False, misses_j=1)  # one dropped reply, then a long wait for the next read
     assert named("servo_lost") == [] and sup.state is Lifecycle.ACTIVE
-    run(1, ok_j=False, misses_j=LOST_AFTER_TICKS)  # it really stopped answering
+    run(1, ok_j=False, misses_j=LOST_AFTER_READS)  # it really stopped answering
     lost = named("servo_lost")
     assert [f["joints"] for f in lost] == [[j]] and sup.state is Lifecycle.STOPPING
