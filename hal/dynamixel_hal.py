@@ -378,7 +378,7 @@ class _BusWorker:
             # late in the tick costs a stale joint (its age says so), never a missed deadline.
             elapsed = time.perf_counter() - t0
             left = limit - elapsed
-            need = min(self.read_s[r.kind] + READ_DEV_K * self.read_dev[r.kind], self.timeout_s)
+            need = min(self._answer_s(r.kind, READ_DEV_K), self.timeout_s)
             # the tick's first read always goes out (if any time is left): a cost estimate that
             # a host stall blew up past the limit must be measured down again, not starve the bus
             if left < need and (s.reads > reads_before or left <= 0.0):
@@ -420,13 +420,17 @@ class _BusWorker:
         the soak: a stance coxa unread for 0.5 s). One per tick, so the swing reads keep the
         rest of the tick."""
         reads = list(enumerate(plan.reads))
-        waited = self.schedule.waited
-        overdue = [(waited(r.joint, tick), -k) for k, r in reads[plan.must:]
-                   if not r.reprobe and waited(r.joint, tick) >= MAX_CUT_WAIT]
+        waits = [(self.schedule.waited(r.joint, tick), -k) for k, r in reads[plan.must:] if not r.reprobe]
+        overdue = [w for w in waits if w[0] >= MAX_CUT_WAIT]
         if not overdue:
             return reads
         first = -max(overdue)[1]
         return [reads[first]] + reads[:first] + reads[first + 1:]
+
+    def _answer_s(self, kind: ReadKind, k_dev: float) -> float:
+        """How long an answer to a read of `kind` takes on this bus: measured cost + k_dev
+        measured deviations."""
+        return self.read_s[kind] + k_dev * self.read_dev[kind]
 
     def _read(self, t: _Track, kind: ReadKind, tick: int, now: float, reprobe: bool,
               cap_s: float | None = None) -> Outcome:
@@ -437,8 +441,7 @@ class _BusWorker:
         # timeout, RFC 6298), or the timing's timeout if that is shorter. A read cut shorter
         # proves nothing, and stance reads late in a tick are cut shorter than the full timeout
         # as a rule: were those silences ignored, a servo read only there would never be lost.
-        short = cap_s is not None and cap_s < min(
-            self.schedule.timing.timeout_s, self.read_s[kind] + RTO_DEV_K * self.read_dev[kind])
+        short = cap_s is not None and cap_s < min(self.schedule.timing.timeout_s, self._answer_s(kind, RTO_DEV_K))
         outcome, came_back = t.record(reply, kind, tick, now, self.hal.lost_after, short=short)
         s = self.stats
         s.reads += 1
