@@ -321,6 +321,7 @@ class ControlLoop:
                 bool(self.rt and self.rt.fifo))
         age = sample.age.tolist() if sample is not None else None
         ok = sample.ok.tolist() if sample is not None else None
+        lost = sup.lost_joints if sample is not None else None  # a frozenset: never mutated, safe to hand over
         self.mailbox.put(TickFrame(self.tick, now, self.tick, sup.state.value, sup.torque_on,
                                    ctl.snapshot(), measured, hal_time, pose, sup.command_state(now),
-                                   loop, age, ok, sup.safety_state()))
+                                   loop, age, ok, sup.safety_state(), lost))

@@ -35,15 +35,19 @@ class TickFrame:
     """What one tick hands to the asyncio side: plain data, owned by the reader once posted."""
 
     __slots__ = ("seq", "t_ns", "tick", "lifecycle", "torque", "snapshot", "measured", "hal_time",
-                 "pose", "command", "loop", "age", "ok", "safety")
+                 "pose", "command", "loop", "age", "ok", "safety", "lost")
 
     def __init__(self, seq, t_ns, tick, lifecycle, torque, snapshot, measured, hal_time, pose, command, loop,
-                 age=None, ok=None, safety=None):
+                 age=None, ok=None, safety=None, lost=None):
         self.seq, self.t_ns, self.tick, self.lifecycle, self.torque = seq, t_ns, tick, lifecycle, torque
         self.snapshot, self.measured, self.hal_time = snapshot, measured, hal_time
         self.pose, self.command, self.loop = pose, command, loop
-        # per joint: ticks since the sample was read (0 = fresh) and False for a lost servo
+        # per joint: ticks since the sample was read (0 = fresh) and False if its latest read
+        # got no good reply (stale now; one dropped reply does that)
         self.age, self.ok = age, ok
+        # joints the supervisor counts as lost (Supervisor.lost_joints: LOST_AFTER_READS failed
+        # reads in a row), the ones servo_lost announced; None without a HAL sample
+        self.lost = lost
         self.safety = safety  # scarabd.safety.SafetyWatch.snapshot(): what the safety layers did
 
 
@@ -164,7 +168,7 @@ def tick_message(f: TickFrame, t0_ns: int) -> dict:
         "command": f.command,
         "legs": {name: _leg(legs[name], f.measured, goal, k, f.age, f.ok) for k, name in enumerate(LEG_NAMES)},
         "stale": None if f.age is None else sum(1 for a in f.age if a > 0),
-        "lost": None if f.ok is None else sum(1 for o in f.ok if not o),
+        "lost": None if f.lost is None else len(f.lost),
         "contact": [legs[name]["contact"] for name in LEG_NAMES],
         "pose": pose_dict(f.pose),
         # {"name", "active": {leg: name}, "fallback": {leg: reason | None}, "shadow": None |

@@ -263,6 +263,27 @@ def test_lockstep_a_dead_servo_on_five_legs_keeps_the_robot_up_and_walking():
 
 
 @needs_world
+def test_lockstep_the_ticks_lost_count_is_the_servos_servo_lost_announced():
+    """A tick's `lost` counts the servos the supervisor counts as lost, the ones a servo_lost
+    event names: zero while a servo answers (a slow bus's unanswered read is stale, not lost),
+    one from the tick the event is posted on."""
+    from scarabd.telemetry import tick_message
+
+    r = Lockstep()
+    r.stand_and_walk(1)
+    r.loop.mailbox.drain()
+    r.inject("servo_dead", "RM.tibia")
+    counts, announced_at = [], None
+    for _ in range(20):
+        r.ticks(1, walk=0.05)
+        counts += [tick_message(f, 0)["lost"] for f in r.loop.mailbox.drain()]
+        if announced_at is None and any(name == "servo_lost" for name, _ in r.seen):
+            announced_at = len(counts) - 1
+    assert announced_at is not None and announced_at > 0
+    assert set(counts[:announced_at]) == {0} and set(counts[announced_at:]) == {1}, counts
+
+
+@needs_world
 @pytest.mark.slow  # ~19 s: 40 s of walking, no false "lifted" from bumps under swinging legs
 def test_lockstep_no_safety_action_on_a_long_walk_over_rough_terrain():
     r = Lockstep(terrain="rough")
