@@ -62,6 +62,7 @@ class Supervisor:
         self.last_walk_rx_ns: int | None = None
         self.lost_joints: frozenset[int] = frozenset()
         self._failed_reads = np.zeros(18, dtype=np.int32)
+        self._not_lost = np.ones(18, dtype=bool)  # the stale-data watch's joints: all but the lost
         # Set by the daemon when started with --fault-injection: args -> result (control thread).
         self.inject: Callable[[dict], dict] | None = None
         # Safety watches (scarabd.safety); limit_torque(joint, fraction) -> applied, from the HAL.
@@ -299,6 +300,8 @@ class Supervisor:
             return
         new, back = lost - self.lost_joints, self.lost_joints - lost
         self.lost_joints = lost
+        self._not_lost[:] = True
+        self._not_lost[list(lost)] = False
         if new:
             self._emit("servo_lost", joints=sorted(new), lost=sorted(lost))
             if self.state is Lifecycle.ACTIVE:
@@ -320,7 +323,11 @@ class Supervisor:
         if self.state is not Lifecycle.ACTIVE:
             return
         safety, ctl = self.safety, self.ctl
-        actions = safety.on_ages(sample.age, sample.ok)
+        # A lost servo is its own layer (joints_lost); every other joint's age counts, whatever
+        # its latest read did: on the Dynamixel bus a read the tick's limit cut short leaves the
+        # joint not-ok without counting towards lost, and a joint left that way must still stop
+        # the robot once its value is stale_s old (excluding not-ok joints let it run on for ever).
+        actions = safety.on_ages(sample.age, self._not_lost)
         if actions:
             self._act(actions)
             return

@@ -201,16 +201,17 @@ class SafetyWatch:
     def reset_stance(self) -> None:
         self._lift_ticks = 0
 
-    def on_ages(self, age: np.ndarray, ok: np.ndarray) -> tuple:
-        """Stale bus data: a joint counted as answering, not on the disabled leg, not read for
-        `stale_s`."""
-        if self.stopped or np.max(age, where=ok, initial=0) < self._stale_after:
+    def on_ages(self, age: np.ndarray, counted: np.ndarray) -> tuple:
+        """Stale bus data: a joint that `counted` marks (the supervisor passes every joint but the
+        lost ones, which have their own layer), not on the disabled leg, without a fresh value
+        for `stale_s`."""
+        if self.stopped or np.max(age, where=counted, initial=0) < self._stale_after:
             return NO_ACTIONS
         worst, j = 0, -1
         skip = self.disabled_leg
         for i in range(18):
             a = age[i]
-            if a > worst and ok[i] and (skip is None or i // 3 != skip):
+            if a > worst and counted[i] and (skip is None or i // 3 != skip):
                 worst, j = a, i
         if worst < self._stale_after:
             return NO_ACTIONS

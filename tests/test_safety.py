@@ -109,14 +109,14 @@ def test_lifted_needs_lifted_s_of_unloaded_legs_and_landed_needs_landed_s_of_wei
 
 def test_stale_bus_data_stops_but_lost_servos_and_the_disabled_leg_do_not_count():
     w = SafetyWatch(SafetyConfig(stale_s=0.5, on_servo_lost="five_legs"), period_s=0.01)
-    age, ok = np.zeros(N, dtype=np.int32), np.ones(N, dtype=bool)
-    age[parse_joint("RM.tibia")], ok[parse_joint("RM.tibia")] = 500, False  # lost: its own layer
-    assert w.on_ages(age, ok) == ()
+    age, counted = np.zeros(N, dtype=np.int32), np.ones(N, dtype=bool)
+    age[parse_joint("RM.tibia")], counted[parse_joint("RM.tibia")] = 500, False  # lost: its own layer
+    assert w.on_ages(age, counted) == ()
     w.servos_failed([parse_joint("LF.coxa")], "servo lost")
     age[parse_joint("LF.femur")] = 500  # the disabled leg
-    assert w.on_ages(age, ok) == ()
+    assert w.on_ages(age, counted) == ()
     age[parse_joint("RR.coxa")] = 50
-    (a,) = w.on_ages(age, ok)
+    (a,) = w.on_ages(age, counted)
     assert a.kind == "safe_stop" and a.fields["reason"] == "stale bus data" and a.fields["joint"] == "RR.coxa"
 
 
@@ -544,3 +544,42 @@ def test_a_servo_is_lost_after_failed_reads_in_a_row_not_after_ticks_without_a_f
     run(1, ok_j=False, misses_j=LOST_AFTER_READS)  # it really stopped answering
     lost = named("servo_lost")
     assert [f["joints"] for f in lost] == [[j]] and sup.state is Lifecycle.STOPPING
+
+
+def test_a_joint_whose_reads_fail_without_counting_as_lost_still_stops_on_stale_data():
+    """A read the Dynamixel HAL's tick limit cuts short leaves the joint not-ok with no miss
+    counted (its silence proves nothing). Such a joint is neither lost nor fresh: once its value
+    is stale_s old the robot stops, as for any other stale joint."""
+    from estimator.threshold import ThresholdEstimator
+    from scarabd.lifecycle import Lifecycle, Supervisor
+    from scarabd.telemetry import EventQueue
+
+    events = EventQueue()
+    sup = Supervisor(lambda: Controller(ROBOT, ThresholdEstimator()), lambda on: None, events.post, int(0.5e9))
+    sup.configure_safety(SafetyConfig(stale_s=0.5))
+    sup.configure()
+    sup.watch_lifted = False  # these ideal servos carry no weight
+    q, now = sup.ctl.sit_joints(), 0
+    j = parse_joint("RF.coxa")
+
+    class Sample:
+        def __init__(self, age_j, ok_j):
+            self.position = q
+            self.age, self.ok = np.zeros(N, dtype=np.int32), np.ones(N, dtype=bool)
+            self.misses = np.zeros(N, dtype=np.int32)
+            self.age[j], self.ok[j] = age_j, ok_j
+
+    sup.apply("stand", {}, now)
+    for k in range(400):
+        now += 10_000_000
+        s = Sample(max(0, k - 300), k < 300)  # from tick 300 on: every read of RF.coxa cut short
+        sup.joints_lost(s.ok, s.misses)
+        sup.watch(s)
+        goals = sup.step(now, q)
+        if goals is not None:
+            q = goals.copy()
+        if sup.state is not Lifecycle.ACTIVE:
+            break
+    safety = [f for _, name, f in events.drain() if name == "safety"]
+    assert [(f["action"], f.get("reason"), f.get("joint")) for f in safety] == [("safe_stop", "stale bus data", "RF.coxa")]
+    assert 349 <= k <= 351  # after stale_s = 50 ticks without a fresh value
