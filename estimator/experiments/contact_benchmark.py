@@ -91,7 +91,10 @@ class Plan:
 
 PLANS = {
     "full": Plan("full", "full", tuple(t[0] for t in ds.TRIALS), (("flat", (0,)), ("steps", (0,)), ("rough", (1, 2))),
-                 tuple(d.name for d in ds.TABLE3[1:]), (1,), 1.0, 0.6, 7, 6000, 60, 60),
+                 # two rough seeds per modification, as the rough scenario: ~200 touchdowns, so the
+                 # 99 % recall verdict does not hang on a single touchdown of one 1 m walk (one seed:
+                 # rubber(f) adapted 98.0 % from 2 touchdowns at 4 ticks of 102, in session 5)
+                 tuple(d.name for d in ds.TABLE3[1:]), (1, 2), 1.0, 0.6, 7, 6000, 60, 60),
     "quick": Plan("quick", "tiny", ("T1", "T4"), (("rough", (1,)),), ("weight(t)",), (1,), 0.4, 0.3, 7, 1500, 16, 15),
 }
 
