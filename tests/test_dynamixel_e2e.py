@@ -146,16 +146,20 @@ def test_a_servo_lost_mid_walk_is_reported_and_the_robot_stops_safely(robot_on_t
     ep, daemon = robot_on_the_bus
     tel = Telemetry(ep["tel"])
     events, ticks = [], []
+    walk = None
     try:
         assert _ctl(ep, "stand").returncode == 0
-        walk = subprocess.Popen([f"{BIN}/scarabctl", "-c", ep["cmd"], "-t", ep["tel"], "walk",
-                                 "--vx", "0.02", "--duration", "40"], stdout=subprocess.DEVNULL)
-        for topic, m in tel.messages(45):
+        for topic, m in tel.messages(60):
             (events if topic == "event" else ticks).append(m) if topic in ("event", "tick") else None
+            # walk once standing (a slow host may still be standing up when the servo goes)
+            if walk is None and topic == "tick" and m["robot"]["state"] == "standing":
+                walk = subprocess.Popen([f"{BIN}/scarabctl", "-c", ep["cmd"], "-t", ep["tel"], "walk",
+                                         "--vx", "0.02", "--duration", "40"], stdout=subprocess.DEVNULL)
             if topic == "tick" and m["lifecycle"] == "inactive" and any(e["event"] == "servo_lost" for e in events):
                 break
-        walk.kill()
     finally:
+        if walk is not None:
+            walk.kill()
         tel.close()
     lost = [e for e in events if e["event"] == "servo_lost"]
     assert lost and lost[0]["joints"] == [15]  # servo 7 = RR coxa, joint index 5 * 3
