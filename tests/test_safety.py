@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import time
+from types import SimpleNamespace
 
 import msgpack
 import numpy as np
@@ -423,24 +424,48 @@ def test_daemon_the_model_raising_falls_back_and_the_robot_keeps_walking(start_d
 # --- the supervisor carries the actions out ---------------------------------------------------------------
 
 
-def test_after_a_safety_stop_the_robot_stands_only_once_the_servo_answers_and_the_watch_rearms():
-    from estimator.threshold import ThresholdEstimator
-    from scarabd.lifecycle import LOST_AFTER_READS, Lifecycle, Supervisor
-    from scarabd.telemetry import EventQueue
+class HandTicked:
+    """A Supervisor on ideal servos (measured = last goals), ticked by hand with what a HAL
+    sample would say: the lifecycle's decisions from ok / misses / age alone."""
 
-    events = EventQueue()
-    sup = Supervisor(lambda: Controller(ROBOT, ThresholdEstimator()), lambda on: None, events.post, int(0.5e9))
-    sup.configure()
-    q, now = sup.ctl.sit_joints(), 0
+    def __init__(self, **safety):
+        from estimator.threshold import ThresholdEstimator
+        from scarabd.lifecycle import Supervisor
+        from scarabd.telemetry import EventQueue
+
+        self.events = EventQueue()
+        self.sup = Supervisor(lambda: Controller(ROBOT, ThresholdEstimator()), lambda on: None, self.events.post,
+                              int(0.5e9))
+        if safety:
+            self.sup.configure_safety(SafetyConfig(**safety))
+        self.sup.configure()
+        self.sup.watch_lifted = False  # these ideal servos carry no weight
+        self.q, self.now = self.sup.ctl.sit_joints(), 0
+
+    def tick(self, ok=None, misses=None, age=None):
+        """One tick; the stale-data and lifted watches run only when an `age` is given."""
+        self.now += 10_000_000
+        ok = np.ones(N, dtype=bool) if ok is None else ok
+        self.sup.joints_lost(ok, misses)
+        if age is not None:
+            self.sup.watch(SimpleNamespace(position=self.q, age=age, ok=ok, misses=misses))
+        goals = self.sup.step(self.now, self.q)
+        if goals is not None:
+            self.q = goals.copy()
+
+    def named(self, name):
+        return [f for _, n, f in self.events.drain() if n == name]
+
+
+def test_after_a_safety_stop_the_robot_stands_only_once_the_servo_answers_and_the_watch_rearms():
+    from scarabd.lifecycle import LOST_AFTER_READS, Lifecycle
+
+    r = HandTicked()
+    sup = r.sup
 
     def run(n, ok=None):
-        nonlocal q, now
         for _ in range(n):
-            now += 10_000_000
-            sup.joints_lost(np.ones(N, dtype=bool) if ok is None else ok)
-            goals = sup.step(now, q)
-            if goals is not None:
-                q = goals.copy()
+            r.tick(ok)
 
     def lose_a_servo():
         ok = np.ones(N, dtype=bool)
@@ -449,18 +474,18 @@ def test_after_a_safety_stop_the_robot_stands_only_once_the_servo_answers_and_th
         return ok
 
     def safety_actions():
-        return [f["action"] for _, name, f in events.drain() if name == "safety"]
+        return [f["action"] for f in r.named("safety")]
 
-    sup.apply("stand", {}, now)
+    sup.apply("stand", {}, r.now)
     run(300)
     ok = lose_a_servo()
     assert safety_actions() == ["safe_stop"] and sup.state is Lifecycle.STOPPING
     run(400, ok)
     assert sup.state is Lifecycle.INACTIVE
     with pytest.raises(CommandRejected, match="LR.coxa lost"):
-        sup.apply("stand", {}, now)
+        sup.apply("stand", {}, r.now)
     run(1)  # it answers again
-    sup.apply("stand", {}, now)
+    sup.apply("stand", {}, r.now)
     run(300)
     lose_a_servo()
     assert safety_actions() == ["safe_stop"]  # decided again, not swallowed by the first stop
@@ -513,73 +538,41 @@ def test_a_servo_is_lost_after_failed_reads_in_a_row_not_after_ticks_without_a_f
     stays not-ok until its next read. That is not a dead servo (the soak saw one "lost" servo
     and a safe stop every ~16 s at 1 % faults when ticks were counted); failed reads in a row
     (JointSample.misses) are."""
-    from estimator.threshold import ThresholdEstimator
-    from scarabd.lifecycle import LOST_AFTER_READS, Lifecycle, Supervisor
-    from scarabd.telemetry import EventQueue
+    from scarabd.lifecycle import LOST_AFTER_READS, Lifecycle
 
-    events = EventQueue()
-    sup = Supervisor(lambda: Controller(ROBOT, ThresholdEstimator()), lambda on: None, events.post, int(0.5e9))
-    sup.configure()
-    q, now = sup.ctl.sit_joints(), 0
+    r = HandTicked()
     j = parse_joint("LM.femur")
 
     def run(n, ok_j=True, misses_j=0):
-        nonlocal q, now
         ok, misses = np.ones(N, dtype=bool), np.zeros(N, dtype=np.int32)
         ok[j], misses[j] = ok_j, misses_j
         for _ in range(n):
-            now += 10_000_000
-            sup.joints_lost(ok, misses)
-            goals = sup.step(now, q)
-            if goals is not None:
-                q = goals.copy()
+            r.tick(ok, misses)
 
-    def named(name):
-        return [f for _, n, f in events.drain() if n == name]
-
-    sup.apply("stand", {}, now)
+    r.sup.apply("stand", {}, r.now)
     run(300)
     run(3 * LOST_AFTER_READS, ok_j=False, misses_j=1)  # one dropped reply, then a long wait for the next read
-    assert named("servo_lost") == [] and sup.state is Lifecycle.ACTIVE
+    assert r.named("servo_lost") == [] and r.sup.state is Lifecycle.ACTIVE
     run(1, ok_j=False, misses_j=LOST_AFTER_READS)  # it really stopped answering
-    lost = named("servo_lost")
-    assert [f["joints"] for f in lost] == [[j]] and sup.state is Lifecycle.STOPPING
+    lost = r.named("servo_lost")
+    assert [f["joints"] for f in lost] == [[j]] and r.sup.state is Lifecycle.STOPPING
 
 
 def test_a_joint_whose_reads_fail_without_counting_as_lost_still_stops_on_stale_data():
     """A read the Dynamixel HAL's tick limit cuts short leaves the joint not-ok with no miss
     counted (its silence proves nothing). Such a joint is neither lost nor fresh: once its value
     is stale_s old the robot stops, as for any other stale joint."""
-    from estimator.threshold import ThresholdEstimator
-    from scarabd.lifecycle import Lifecycle, Supervisor
-    from scarabd.telemetry import EventQueue
+    from scarabd.lifecycle import Lifecycle
 
-    events = EventQueue()
-    sup = Supervisor(lambda: Controller(ROBOT, ThresholdEstimator()), lambda on: None, events.post, int(0.5e9))
-    sup.configure_safety(SafetyConfig(stale_s=0.5))
-    sup.configure()
-    sup.watch_lifted = False  # these ideal servos carry no weight
-    q, now = sup.ctl.sit_joints(), 0
+    r = HandTicked(stale_s=0.5)
     j = parse_joint("RF.coxa")
-
-    class Sample:
-        def __init__(self, age_j, ok_j):
-            self.position = q
-            self.age, self.ok = np.zeros(N, dtype=np.int32), np.ones(N, dtype=bool)
-            self.misses = np.zeros(N, dtype=np.int32)
-            self.age[j], self.ok[j] = age_j, ok_j
-
-    sup.apply("stand", {}, now)
+    r.sup.apply("stand", {}, r.now)
     for k in range(400):
-        now += 10_000_000
-        s = Sample(max(0, k - 300), k < 300)  # from tick 300 on: every read of RF.coxa cut short
-        sup.joints_lost(s.ok, s.misses)
-        sup.watch(s)
-        goals = sup.step(now, q)
-        if goals is not None:
-            q = goals.copy()
-        if sup.state is not Lifecycle.ACTIVE:
+        age, ok = np.zeros(N, dtype=np.int32), np.ones(N, dtype=bool)
+        age[j], ok[j] = max(0, k - 300), k < 300  # from tick 300 on: every read of RF.coxa cut short
+        r.tick(ok, np.zeros(N, dtype=np.int32), age)
+        if r.sup.state is not Lifecycle.ACTIVE:
             break
-    safety = [f for _, name, f in events.drain() if name == "safety"]
+    safety = r.named("safety")
     assert [(f["action"], f.get("reason"), f.get("joint")) for f in safety] == [("safe_stop", "stale bus data", "RF.coxa")]
     assert 349 <= k <= 351  # after stale_s = 50 ticks without a fresh value
