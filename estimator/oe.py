@@ -16,7 +16,8 @@ two swings per leg (measured: the first 12 swings of the warm-up late, none afte
 A one-sided CUSUM accumulates what exceeds the free-motion level:
     S_j(k) = max(0, S_j(k-1) + d_j(k) - drift_j)
 Contact when S_j > h_j on a checked joint, or when d_j exceeds the largest free-motion level
-r_max_j (a blow that needs no accumulation). drift_j, h_j and r_max_j all come from the
+r_max_j (a blow that needs no accumulation); on an adapted leg also when the push test below
+fires. drift_j, h_j and r_max_j all come from the
 model's free-run residuals on free motion of the same kind as the decision is made on (the
 descents of swings in the air, `calibrate`), never from a hand-set constant: drift_j is a high
 quantile of |r_j| (the residual's size in free motion, either way), h_j the largest CUSUM the
@@ -48,6 +49,18 @@ late on 22 % of touchdowns (pooled, 4 walks). An unchanged leg, whose candidates
 trained model, keeps the trained levels. Measured (benchmark protocol, rough seeds 1-4, adapted):
 rubber(f) 3-tick detections 22.2 % -> 14.9 %, misses (> 3 ticks) 4/405 -> 2/402, premature 0.
 
+Push test (legs on their own levels). The per-joint rule asks each joint alone whether it turned
+the way a vertical push turns it. A bump's edge pushes the foot up and inward; the tibia then
+turns inward, against its vertical lever, and only the femur counts (measured: the rubber(f)
+adapted touchdowns 4 ticks late in the contact benchmark were these, front legs, the tibia
+residual 9-27 mrad the other way). So a leg on its own levels also tests the upward push that
+both joints imply together (`upward_push`, e_z J^-T (measured - expected), the two servos taken
+as equally stiff), with a one-sided CUSUM whose drift, h and r_max `own_levels_job` sets on the
+same free descents by the same rule. Only there: J^-T mixes both joints' residuals, so a model
+that does not fit the leg reads its unmodelled torque as a force. Measured (first detections
+recomputed on logged walks, push levels from vanilla free descents): rubber(t) unadapted raised
+100 false alarms in 102 swings; on adapted legs with their own push levels, none new.
+
 State. Reset from the measurement (at rest) at swing start, as the gait requires; the position is
 re-anchored on the measurement twice more, never the velocity: after the lift-off ticks (a loaded
 leg springs back as its foot unloads, which no free-motion model knows) and at the first tick of
@@ -77,6 +90,7 @@ H_MIN = 2 * RAD_PER_TICK
 R_MAX_SAFETY = 1.3
 LIFT_OFF_TICKS = 25  # swing ticks before the first re-anchor: the foot is still unloading
 LEVER_FULL = 0.3  # normalised foot lever from which on a residual counts in full (FootLever)
+COS_TIBIA_MIN = 0.2  # |cos theta_t| below this: femur and tibia nearly in line, the push unobservable
 
 
 @dataclass(frozen=True)
@@ -128,6 +142,22 @@ def directional(r: np.ndarray, directions: np.ndarray) -> np.ndarray:
     d = -r * directions
     d[..., 0] = np.abs(r[..., 0])
     return d
+
+
+def upward_push(r, th, a_f: float, a_t: float) -> float:
+    """The upward push of the ground on the foot that the residual (expected - measured) of
+    femur and tibia implies, for one tick in floats: F_z = e_z . J^-T (measured - expected), J the
+    sagittal foot Jacobian d(rho, z)/d(theta_f, theta_t) (DESIGN 4), both servos taken as equally
+    stiff (the same AX-12 position loop), times a_f: in rad, the femur deflection the same push
+    gives on a horizontal femur over a vertical tibia. Where `lever_signed` asks each joint
+    alone whether it turned the way a vertical push turns it, this weighs both together, so a
+    push up and inward (a bump's edge: tibia turned inward, against its vertical lever) counts
+    for what it is. 0 where femur and tibia are nearly in line (|cos theta_t| < COS_TIBIA_MIN)."""
+    ct = math.cos(th[2])
+    if ct < COS_TIBIA_MIN:
+        return 0.0
+    cft = math.cos(th[1] + th[2])
+    return (-r[1] * cft - r[2] * (a_f * math.sin(th[1]) / a_t - cft)) / ct
 
 
 _DEFAULT_LEVER: FootLever | None = None
@@ -202,46 +232,53 @@ def _quantile(values: list[float], q: float) -> float:
 def own_levels_job(descents: list, trained: Calibration, lever: FootLever):
     """Generator (work units of `freerun_adapt`): the decision levels `calibrate` gives on an
     adapted leg's own free descents [(residual, expected) per tick], each no higher than the
-    trained model's. Why: those are set on the trained model's air swings; the adapted model's
+    trained model's, and the same three levels of the `upward_push` test (which has no trained
+    levels: module doc). Returns (drift, h, r_max, (push drift, push h, push r_max)).
+    Why: the trained levels are set on the trained model's air swings; the adapted model's
     free residual on the leg it learned is smaller (measured, rubber(f) adapted, rough walks: femur
     |r| 0.99 quantile 4.5 mrad against the trained 7.2), and the contact must first climb the gap
     (a tick late on ~1 in 4 touchdowns). The trained levels stay an upper bound (the acceptance
     rule of `freerun_adapt`), so a leg never becomes less sensitive than trained. In floats, one
     descent or one joint per step: it runs inside the estimator's per-tick budget."""
     lf_scale = lever_scale(lever)
-    sizes: list[list[float]] = [[], [], []]
+    a_f, a_t = lever.femur, lever.tibia
+    sizes: list[list[float]] = [[], [], [], []]  # |r| of coxa, femur, tibia; |push|
     d_segments = []
     for desc in descents:
         ds = []
         for r, th in desc:
-            ds.append(lever_signed(r, th, lf_scale, lever.femur, lever.tibia))
+            p = upward_push(r, th, a_f, a_t)
+            ds.append(lever_signed(r, th, lf_scale, a_f, a_t) + (p,))
             for j in range(3):
                 sizes[j].append(abs(r[j]))
+            sizes[3].append(abs(p))
         d_segments.append(ds)
-        yield EVAL_COST * len(desc) / 5
+        yield EVAL_COST * len(desc) / 4
     drift, r_max = [], []
-    for j in range(3):
-        drift.append(min(_quantile(sizes[j], DRIFT_QUANTILE), float(trained.drift[j])))
-        r_max.append(min(max(R_MAX_SAFETY * max(sizes[j]), H_MIN), float(trained.r_max[j])))
+    for j in range(4):
+        drift.append(_quantile(sizes[j], DRIFT_QUANTILE))
+        r_max.append(max(R_MAX_SAFETY * max(sizes[j]), H_MIN))
         yield EVAL_COST * len(sizes[j]) / 100  # heapq.nlargest: ~30 us for 500 values
-    peak = [0.0, 0.0, 0.0]
+    peak = [0.0, 0.0, 0.0, 0.0]
     for ds in d_segments:  # cusum_peaks
-        c = [0.0, 0.0, 0.0]
+        c = [0.0, 0.0, 0.0, 0.0]
         for row in ds:
-            for j in range(3):
+            for j in range(4):
                 v = c[j] + row[j] - drift[j]
                 c[j] = v if v > 0.0 else 0.0
                 if c[j] > peak[j]:
                     peak[j] = c[j]
-        yield EVAL_COST * len(ds) / 5
-    h = [min(max(H_SAFETY * peak[j], H_MIN), float(trained.cusum_h[j])) for j in range(3)]
-    return drift, h, r_max
+        yield EVAL_COST * len(ds) / 4
+    h = [max(H_SAFETY * peak[j], H_MIN) for j in range(4)]
+    trained_levels = (trained.drift, trained.cusum_h, trained.r_max)
+    joints = [[min(lv[j], float(t[j])) for j in range(3)] for lv, t in zip((drift, h, r_max), trained_levels)]
+    return joints[0], joints[1], joints[2], (drift[3], h[3], r_max[3])
 
 
 class _LegState:
     """One swinging leg, in plain floats: the free run's state and the decision's CUSUM."""
 
-    __slots__ = ("th", "w", "last_measured", "cusum", "ticks", "checking",
+    __slots__ = ("th", "w", "last_measured", "cusum", "push_cusum", "ticks", "checking",
                  "goals", "meas", "anchor", "descent", "detected")
 
     def __init__(self, measured: list[float]):
@@ -249,6 +286,7 @@ class _LegState:
         self.w = [0.0, 0.0, 0.0]
         self.last_measured = list(measured)
         self.cusum = [0.0, 0.0, 0.0]
+        self.push_cusum = 0.0
         self.ticks = 0
         self.checking = False
         # the swing's record for adaptation (from the lift-off re-anchor on)
@@ -346,6 +384,7 @@ class FreeRunEstimator:
         cal = model.calibration
         self._trained_levels = (cal.drift.tolist(), cal.cusum_h.tolist(), cal.r_max.tolist())
         self._levels: dict[int, tuple] = {}  # per leg, once its adaptation has own levels
+        self._push: dict[int, tuple] = {}  # per leg, with them: (drift, h, r_max) of the push test
         self._checked = [j for j in range(3) if cal.checked[j]]
 
     def _model(self, leg: int) -> LegModel:
@@ -362,10 +401,15 @@ class FreeRunEstimator:
         self._models.clear()
         self._adapt.clear()
         self._levels.clear()
+        self._push.clear()
 
     def levels(self, leg: int) -> tuple:
         """(drift, h, r_max) per joint the decision of `leg` uses now."""
         return self._levels.get(leg, self._trained_levels)
+
+    def push_levels(self, leg: int) -> tuple | None:
+        """(drift, h, r_max) of the `upward_push` test of `leg`, or None: not tested (module doc)."""
+        return self._push.get(leg)
 
     def adaptation(self, leg: int) -> SwingReplayAdaptation:
         ad = self._adapt.get(leg)
@@ -390,7 +434,8 @@ class FreeRunEstimator:
                 ad.submit(seg)
             self._models[leg] = ad.accepted  # a swing runs on one model from start to end
             if ad.own_levels is not None:  # and on one set of decision levels
-                self._levels[leg] = ad.own_levels
+                drift, h, r_max, push = ad.own_levels
+                self._levels[leg], self._push[leg] = (drift, h, r_max), push
         # A swing starts from rest: the state is the measurement with zero velocity.
         self._legs[leg] = _LegState([float(v) for v in measured])
 
@@ -436,6 +481,13 @@ class FreeRunEstimator:
                 c = cusum[j] + dj - drift[j]
                 cusum[j] = c if c > 0.0 else 0.0
                 if c > h[j] or dj > r_max[j]:
+                    contact = True
+            push = self._push.get(leg)
+            if push is not None:
+                p = upward_push(r, th, self._a_f, self._a_t)
+                c = st.push_cusum + p - push[0]
+                st.push_cusum = c if c > 0.0 else 0.0
+                if c > push[1] or p > push[2]:
                     contact = True
             if contact and st.goals is not None and st.detected is None:
                 st.detected = len(st.goals) - 1

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from estimator.freerun import GravityShape
-from estimator.oe import Calibration, FootLever, FreeRunEstimator, FreeRunModel, directional
+from estimator.oe import Calibration, FootLever, FreeRunEstimator, FreeRunModel, directional, upward_push
 from gait.robot import load_robot
 
 ROBOT = load_robot()
@@ -68,3 +68,40 @@ def test_the_per_tick_decision_counts_what_the_calibration_counts():
         e = est.update(0, q + rng.normal(0, 0.05, 3), meas, checking=True)
         expected = np.maximum(directional(e.error, LEVER.directions(e.expected)), 0.0)
         assert np.allclose(est._legs[0].cusum, expected, atol=1e-12)
+
+
+def foot_sagittal(q):
+    """(rho, z) of the foot in the leg frame (DESIGN 4), from the robot's link lengths."""
+    a_c, a_f, a_t = ROBOT.coxa.length, ROBOT.femur.length, ROBOT.tibia.length
+    return np.array([a_c + a_f * np.cos(q[1]) + a_t * np.sin(q[1] + q[2]),
+                     a_f * np.sin(q[1]) - a_t * np.cos(q[1] + q[2])])
+
+
+def test_the_upward_push_is_the_vertical_foot_force_that_the_deflections_imply():
+    """Equally stiff joints deflect by J^T F under a foot force F = (F_rho, F_z): upward_push gives
+    a_f F_z back, whatever the horizontal part (a bump's face pushing the foot inward or out)."""
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        q = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 1.2), rng.uniform(-1.3, 0.6)])
+        jac = np.column_stack([(foot_sagittal(q + dq) - foot_sagittal(q - dq)) / 2e-6
+                               for dq in (np.array([0, 1e-6, 0]), np.array([0, 0, 1e-6]))])
+        force = rng.uniform([-1.0, 0.0], [1.0, 1.0]) * 0.05  # rad of deflection per m of lever
+        deflection = jac.T @ force  # measured - expected on femur, tibia
+        r = np.array([rng.normal(0, 0.01), -deflection[0], -deflection[1]])  # the coxa plays no part
+        got = upward_push(r.tolist(), q.tolist(), LEVER.femur, LEVER.tibia)
+        assert got == pytest.approx(LEVER.femur * force[1], abs=1e-7)
+    # femur and tibia in line: no vertical force can be told from a push along the leg
+    assert upward_push([0.0, -0.01, -0.01], [0.0, 0.3, 1.45], LEVER.femur, LEVER.tibia) == 0.0
+
+
+def test_an_inward_push_turns_the_tibia_against_its_vertical_lever_but_counts_as_a_push_up():
+    """A bump's edge: the ground pushes the foot up and inward. The tibia turns inward, the way a
+    vertical push would not turn it, so the per-joint rule ignores it; the push weighs both joints."""
+    q = np.array([0.0, 0.5, -0.3])  # foot outboard of the knee: a vertical push turns the tibia up
+    jac = np.column_stack([(foot_sagittal(q + dq) - foot_sagittal(q - dq)) / 2e-6
+                           for dq in (np.array([0, 1e-6, 0]), np.array([0, 0, 1e-6]))])
+    deflection = jac.T @ np.array([-0.08, 0.04])  # twice as much inward as up
+    r = np.array([0.0, -deflection[0], -deflection[1]])
+    d = directional(r, LEVER.directions(q))
+    assert d[2] < 0  # the tibia's residual is against its vertical lever
+    assert upward_push(r.tolist(), q.tolist(), LEVER.femur, LEVER.tibia) == pytest.approx(0.04 * LEVER.femur)

@@ -16,7 +16,7 @@ from test_oe_adaptation import (
 )
 
 from estimator.freerun_adapt import LEVEL_SAMPLES
-from estimator.oe import FreeRunEstimator, calibrate, default_lever
+from estimator.oe import H_MIN, FreeRunEstimator, calibrate, cusum_peaks, default_lever, upward_push
 
 NOISY = 0.002  # rad: the free swings the trained levels are calibrated on
 PLANT = spring_leg()
@@ -59,11 +59,14 @@ def test_levels_stay_trained_until_enough_free_descent_samples():
     assert est.adaptation(0).own_levels is None
     for got, trained in zip(est.levels(0), TRAINED_LEVELS):
         assert got == trained.tolist()
+    assert est.push_levels(0) is None  # the push test waits for the leg's own levels
 
 
 def test_own_levels_are_calibrate_on_held_out_descents_and_never_above_trained():
     est = adapted_estimator(40)
     ad = est.adaptation(0)
+    while ad.busy:  # the last swing's update and levels done: own_levels are those of `descents`
+        ad.work()
     assert ad.own_levels is not None
     assert sum(len(d) for d in ad.descents) >= LEVEL_SAMPLES
     assert sum(len(d) for d in ad.descents[1:]) < LEVEL_SAMPLES  # the newest descents only
@@ -75,8 +78,15 @@ def test_own_levels_are_calibrate_on_held_out_descents_and_never_above_trained()
         np.testing.assert_allclose(got, np.minimum(own, trained), rtol=1e-9)
     drift = np.array(est.levels(0)[0])
     assert (drift[1:] < 0.8 * TRAINED_LEVELS[0][1:]).all(), (drift, TRAINED_LEVELS[0])  # the leg is quieter
+    # the push test's levels: calibrate's rule on the upward push of the same descents
+    push = [np.array([[upward_push(r, th, lever.femur, lever.tibia)] for r, th in d]) for d in ad.descents]
+    size = np.abs(np.concatenate(push))
+    drift_p = np.quantile(size, 0.99)
+    h_p = max(1.5 * cusum_peaks(push, np.array([drift_p]))[0], H_MIN)
+    np.testing.assert_allclose(est.push_levels(0), (drift_p, h_p, max(1.3 * size.max(), H_MIN)), rtol=1e-9)
     est.reset_adaptation()
     assert est.levels(0)[0] == TRAINED_LEVELS[0].tolist()
+    assert est.push_levels(0) is None
 
 
 def test_own_levels_see_a_contact_sooner_and_raise_no_alarm_on_free_swings():
@@ -102,3 +112,52 @@ def test_the_float_quantile_is_numpys():
         v = rng.normal(size=n).tolist()
         for q in (0.0, 0.5, 0.99, 1.0):
             assert abs(_quantile(v, q) - np.quantile(v, q)) < 1e-12
+
+
+def frozen_copy(est, push: bool):
+    """A non-adapting estimator on `est`'s adapted model and own levels, with or without its
+    push test."""
+    out = FreeRunEstimator(MODEL, adapt=False)
+    out._models[0] = est.adaptation(0).accepted
+    out._levels[0] = est.levels(0)
+    if push:
+        out._push[0] = est.push_levels(0)
+    return out
+
+
+def pushed_detection(est, seed, force, push_at=10):
+    """Descent tick of the detection when, from descent tick `push_at` on, the ground pushes the
+    foot with a force growing by `force` = (F_rho, F_z) a tick; the joints deflect by J^T F."""
+    from test_oe_foot_lever import foot_sagittal
+
+    q0, goals, meas = swing(PLANT, seed)
+    meas = meas.copy()
+    k0 = ASCENT + push_at
+    for k in range(k0, len(goals)):
+        jac = np.column_stack([(foot_sagittal(meas[k] + dq) - foot_sagittal(meas[k] - dq)) / 2e-6
+                               for dq in (np.array([0, 1e-6, 0]), np.array([0, 0, 1e-6]))])
+        meas[k, 1:] += (k - k0 + 1) * jac.T @ np.asarray(force)
+    est.start_swing(0, q0, goals[0])
+    for k in range(len(goals)):
+        if est.update(0, goals[k], meas[k], k >= ASCENT).contact:
+            return k - ASCENT
+    return None
+
+
+def test_a_push_up_and_inward_is_seen_by_the_push_test_where_the_joints_alone_miss_it():
+    """A bump's edge pushes the foot inward as much as up: the tibia turns against its vertical
+    lever and the per-joint rule sees nothing for many ticks; the push test sees it within a few.
+    A straight push up is seen as soon either way, and free swings raise no alarm."""
+    est = adapted_estimator(40)
+    assert est.push_levels(0) is not None
+    with_push, joints_only = frozen_copy(est, push=True), frozen_copy(est, push=False)
+    missed = 0
+    for seed in range(300, 312):
+        k = pushed_detection(with_push, seed, (-0.04, 0.02))
+        assert k is not None and 10 <= k <= 16, k
+        k_joints = pushed_detection(joints_only, seed, (-0.04, 0.02))
+        missed += k_joints is None or k_joints > 25
+        up = pushed_detection(with_push, seed, (0.0, 0.02))
+        assert up == pushed_detection(joints_only, seed, (0.0, 0.02)) and up <= 16, up
+    assert missed >= 8, missed
+    assert sum(run_swing(with_push, 0, swing(PLANT, 900 + s)) for s in range(30)) == 0
