@@ -16,8 +16,8 @@ two swings per leg (measured: the first 12 swings of the warm-up late, none afte
 A one-sided CUSUM accumulates what exceeds the free-motion level:
     S_j(k) = max(0, S_j(k-1) + d_j(k) - drift_j)
 Contact when S_j > h_j on a checked joint, or when d_j exceeds the largest free-motion level
-r_max_j (a blow that needs no accumulation); on an adapted leg also when the push test below
-fires. drift_j, h_j and r_max_j all come from the
+r_max_j (a blow that needs no accumulation); on a leg deciding on its own levels, also when
+the push test below fires. drift_j, h_j and r_max_j all come from the
 model's free-run residuals on free motion of the same kind as the decision is made on (the
 descents of swings in the air, `calibrate`), never from a hand-set constant: drift_j is a high
 quantile of |r_j| (the residual's size in free motion, either way), h_j the largest CUSUM the
@@ -386,6 +386,7 @@ class FreeRunEstimator:
         self._levels: dict[int, tuple] = {}  # per leg, once its adaptation has own levels
         self._push: dict[int, tuple] = {}  # per leg, with them: (drift, h, r_max) of the push test
         self._checked = [j for j in range(3) if cal.checked[j]]
+        self._push_checked = bool(cal.checked[1] and cal.checked[2])  # the push reads both
 
     def _model(self, leg: int) -> LegModel:
         m = self._models.get(leg)
@@ -435,7 +436,9 @@ class FreeRunEstimator:
             self._models[leg] = ad.accepted  # a swing runs on one model from start to end
             if ad.own_levels is not None:  # and on one set of decision levels
                 drift, h, r_max, push = ad.own_levels
-                self._levels[leg], self._push[leg] = (drift, h, r_max), push
+                self._levels[leg] = (drift, h, r_max)
+                if self._push_checked:
+                    self._push[leg] = push
         # A swing starts from rest: the state is the measurement with zero velocity.
         self._legs[leg] = _LegState([float(v) for v in measured])
 

@@ -161,3 +161,18 @@ def test_a_push_up_and_inward_is_seen_by_the_push_test_where_the_joints_alone_mi
         assert up == pushed_detection(joints_only, seed, (0.0, 0.02)) and up <= 16, up
     assert missed >= 8, missed
     assert sum(run_swing(with_push, 0, swing(PLANT, 900 + s)) for s in range(30)) == 0
+
+
+def test_no_push_test_where_the_tibia_is_not_a_checked_joint():
+    """The push reads femur and tibia together; a model that checks only the femur never runs it."""
+    from dataclasses import replace
+
+    from estimator.oe import FreeRunModel
+
+    cal = replace(MODEL.calibration, checked=np.array([False, True, False]))
+    femur_only = FreeRunModel(MODEL.params, MODEL.grav, cal, psi_rms=MODEL.psi_rms)
+    est = FreeRunEstimator(femur_only, adapt=True)
+    for s in range(40):
+        blocked_detection(est, s, TOUCHDOWN)
+    assert est.adaptation(0).own_levels is not None
+    assert est.push_levels(0) is None
