@@ -77,14 +77,20 @@ def foot_sagittal(q):
                      a_f * np.sin(q[1]) - a_t * np.cos(q[1] + q[2])])
 
 
+def foot_jacobian(q) -> np.ndarray:
+    """d(rho, z) / d(theta_f, theta_t) at q, by central differences of `foot_sagittal`."""
+    q = np.asarray(q, dtype=float)
+    return np.column_stack([(foot_sagittal(q + dq) - foot_sagittal(q - dq)) / 2e-6
+                            for dq in (np.array([0, 1e-6, 0]), np.array([0, 0, 1e-6]))])
+
+
 def test_the_upward_push_is_the_vertical_foot_force_that_the_deflections_imply():
     """Equally stiff joints deflect by J^T F under a foot force F = (F_rho, F_z): upward_push gives
     a_f F_z back, whatever the horizontal part (a bump's face pushing the foot inward or out)."""
     rng = np.random.default_rng(4)
     for _ in range(50):
         q = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 1.2), rng.uniform(-1.3, 0.6)])
-        jac = np.column_stack([(foot_sagittal(q + dq) - foot_sagittal(q - dq)) / 2e-6
-                               for dq in (np.array([0, 1e-6, 0]), np.array([0, 0, 1e-6]))])
+        jac = foot_jacobian(q)
         force = rng.uniform([-1.0, 0.0], [1.0, 1.0]) * 0.05  # rad of deflection per m of lever
         deflection = jac.T @ force  # measured - expected on femur, tibia
         r = np.array([rng.normal(0, 0.01), -deflection[0], -deflection[1]])  # the coxa plays no part
@@ -98,9 +104,7 @@ def test_an_inward_push_turns_the_tibia_against_its_vertical_lever_but_counts_as
     """A bump's edge: the ground pushes the foot up and inward. The tibia turns inward, the way a
     vertical push would not turn it, so the per-joint rule ignores it; the push weighs both joints."""
     q = np.array([0.0, 0.5, -0.3])  # foot outboard of the knee: a vertical push turns the tibia up
-    jac = np.column_stack([(foot_sagittal(q + dq) - foot_sagittal(q - dq)) / 2e-6
-                           for dq in (np.array([0, 1e-6, 0]), np.array([0, 0, 1e-6]))])
-    deflection = jac.T @ np.array([-0.08, 0.04])  # twice as much inward as up
+    deflection = foot_jacobian(q).T @ np.array([-0.08, 0.04])  # twice as much inward as up
     r = np.array([0.0, -deflection[0], -deflection[1]])
     d = directional(r, LEVER.directions(q))
     assert d[2] < 0  # the tibia's residual is against its vertical lever

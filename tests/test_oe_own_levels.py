@@ -38,6 +38,15 @@ def adapted_estimator(n_swings):
     return est
 
 
+def descent_detection(est, q0, goals, meas):
+    """Tick of the descent at which the estimator first flags a contact on this swing, or None."""
+    est.start_swing(0, q0, goals[0])
+    for k in range(len(goals)):
+        if est.update(0, goals[k], meas[k], k >= ASCENT).contact:
+            return k - ASCENT
+    return None
+
+
 def blocked_detection(est, seed, block_at=10, give=0.0):
     """Tick of the descent at which the estimator flags a foot held from `block_at` on, or None.
     give: the part of its free motion femur and tibia still make (a soft, compliant contact)."""
@@ -45,11 +54,7 @@ def blocked_detection(est, seed, block_at=10, give=0.0):
     meas = meas.copy()
     k0 = ASCENT + block_at
     meas[k0:, 1:] = meas[k0, 1:] + give * (meas[k0:, 1:] - meas[k0, 1:])
-    est.start_swing(0, q0, goals[0])
-    for k in range(len(goals)):
-        if est.update(0, goals[k], meas[k], k >= ASCENT).contact:
-            return k - ASCENT
-    return None
+    return descent_detection(est, q0, goals, meas)
 
 
 def test_levels_stay_trained_until_enough_free_descent_samples():
@@ -128,20 +133,14 @@ def frozen_copy(est, push: bool):
 def pushed_detection(est, seed, force, push_at=10):
     """Descent tick of the detection when, from descent tick `push_at` on, the ground pushes the
     foot with a force growing by `force` = (F_rho, F_z) a tick; the joints deflect by J^T F."""
-    from test_oe_foot_lever import foot_sagittal
+    from test_oe_foot_lever import foot_jacobian
 
     q0, goals, meas = swing(PLANT, seed)
     meas = meas.copy()
     k0 = ASCENT + push_at
     for k in range(k0, len(goals)):
-        jac = np.column_stack([(foot_sagittal(meas[k] + dq) - foot_sagittal(meas[k] - dq)) / 2e-6
-                               for dq in (np.array([0, 1e-6, 0]), np.array([0, 0, 1e-6]))])
-        meas[k, 1:] += (k - k0 + 1) * jac.T @ np.asarray(force)
-    est.start_swing(0, q0, goals[0])
-    for k in range(len(goals)):
-        if est.update(0, goals[k], meas[k], k >= ASCENT).contact:
-            return k - ASCENT
-    return None
+        meas[k, 1:] += (k - k0 + 1) * foot_jacobian(meas[k]).T @ np.asarray(force)
+    return descent_detection(est, q0, goals, meas)
 
 
 def test_a_push_up_and_inward_is_seen_by_the_push_test_where_the_joints_alone_miss_it():
