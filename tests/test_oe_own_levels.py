@@ -1,7 +1,8 @@
 """An adapted leg's decision levels come from its own free descents (estimator.oe.own_levels_job,
 SwingReplayAdaptation.own_levels): what `calibrate` gives on the held-out descents of its accepted
 models, never above the trained levels, only once enough samples are in, and a contact is then
-seen sooner without alarms on free swings.
+seen sooner without alarms on free swings. With them comes the push test (oe.upward_push), which
+sees a push up and inward that the joints alone miss.
 
 Same synthetic plant as test_oe_adaptation (a free-run model with known parameters); the trained
 model's levels are calibrated on noisier free swings than the leg then shows, the situation of a
