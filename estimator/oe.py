@@ -154,7 +154,7 @@ def upward_push(r, th, a_f: float, a_t: float) -> float:
     push up and inward (a bump's edge: tibia turned inward, against its vertical lever) counts
     for what it is. 0 where femur and tibia are nearly in line (|cos theta_t| < COS_TIBIA_MIN)."""
     ct = math.cos(th[2])
-    if ct < COS_TIBIA_MIN:
+    if abs(ct) < COS_TIBIA_MIN:
         return 0.0
     cft = math.cos(th[1] + th[2])
     return (-r[1] * cft - r[2] * (a_f * math.sin(th[1]) / a_t - cft)) / ct
