@@ -483,7 +483,8 @@ class Daemon:
             "shutting_down": self._stop.is_set(),
             "robot": robot,
             "estimator": tel.estimator_status(f.snapshot) if f is not None else None,
-            "command": f.command if f is not None else None,
+            # live, as the state above: a status just after `walk` shows the walk it answered
+            "command": sup.command_state(now) if f is not None else None,
             "pose": tel.pose_dict(f.pose) if f is not None else None,
             "realtime": loop.rt.as_dict() if loop.rt else None,
             "loop": {
