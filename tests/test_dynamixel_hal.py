@@ -350,19 +350,21 @@ def test_a_late_bus_leaves_stance_reads_for_the_next_tick_but_never_swing_reads(
 
 
 def test_a_bus_slower_than_planned_puts_stance_reads_off_instead_of_overrunning():
-    """Every read here takes 1.5 ms more than the FTDI model plans: the bus measures that, and
-    stance reads that would end past the budget wait for the next tick. Swing reads are never
-    put off, and no stance joint waits longer than MAX_CUT_WAIT ticks for its turn."""
+    """Every read here takes 2 ms longer than it would (a slow adapter): the bus measures that,
+    and stance reads that would end past the budget wait for the next tick. Swing reads are never
+    put off, and no stance joint waits longer than MAX_CUT_WAIT ticks for its turn. At 2 ms the
+    9 reads of a bus take >= 18 ms, past the 15 ms budget (75 % of the 20 ms tick) on any host;
+    at 1 ms a fast host's pty fitted them (1.75 ms a read, 14 ms a tick) and nothing was cut."""
     from hal.dynamixel_hal import MAX_CUT_WAIT
 
     # (the tick's limit moved to its end: this is about the budget, which cuts stance reads only)
     with robot_on_ptys(**SLOW_PLAN, limit=1.0, packet_timeout_ms=50.0, lost_after=1000) as (emu, hal):
-        slow_every_read(hal, 0.001)
+        slow_every_read(hal, 0.002)
         hal.set_swinging({0, 2, 4})
         samples = ticks(hal, 40)
         stats = hal.bus_stats()
         assert all(st.cut > 0 for st in stats.values())
-        assert all(st.read_s > 0.001 for st in stats.values())  # it measured its own bus
+        assert all(st.read_s > 0.002 for st in stats.values())  # it measured its own bus
         ages = np.array([s.age for s in samples[5:]])
         swing = [0, 1, 2, 6, 7, 8, 12, 13, 14]
         # swing reads are put off only by the tick's limit (a stance joint kept waiting goes first)
