@@ -27,6 +27,11 @@ Bounds, so it cannot drift:
     accepted segment (held out from this fit). A segment that holds contact teaches a model that
     predicts a blocked leg; such a model loses on free motion, so it is refused. An unchanged leg
     therefore never ends up with a model that is worse than the trained one on its recent motion.
+    The error is weighed as the fit weighs it (a descent sample DESCENT_WEIGHT times): the
+    unweighted error, ~2/3 ascent, let a candidate in that beat the trained model on the ascent
+    and lost to it on the descent (measured, contact benchmark rubber(t) adapted, leg RR: femur
+    descent error up to 11.7 mrad against the trained model's 5.6, and 6 premature stops in one
+    1 m walk; weighed: none).
 
 Decision levels. The held-out check runs the accepted candidate on the previous accepted segment,
 which it was not fitted on; its residuals on that segment's descent are kept (`descents`), and a
@@ -92,21 +97,25 @@ class FreeSegment:
         return len(self.goals)
 
 
-def free_run_sse(model: LegModel, seg: FreeSegment, descent_out: list | None = None):
+def free_run_sse(model: LegModel, seg: FreeSegment, descent_out: list | None = None,
+                 descent_weight: float = 1.0):
     """Generator: the squared free-run error of `model` on `seg`, summed over ticks and joints,
-    run as the live estimator runs it. Yields once per tick; the total is its return value.
+    a descent tick counting descent_weight times, run as the live estimator runs it. Yields once
+    per tick; the total is its return value.
     descent_out: if given, receives (residual expected - measured, expected) of each descent tick."""
     th, w = list(seg.anchor_th), list(seg.anchor_w)
     sse = 0.0
+    weight = 1.0
     for k in range(len(seg)):
         if k == seg.descent:
             th = list(seg.meas[k - 1])
+            weight = descent_weight
         v = model.velocities(model.regressors(th, w, seg.goals[k]))
         y = seg.meas[k]
         for j in range(3):
             w[j] = v[j]
             th[j] += v[j]
-            sse += (th[j] - y[j]) ** 2
+            sse += weight * (th[j] - y[j]) ** 2
         if descent_out is not None and seg.descent is not None and k >= seg.descent:
             descent_out.append(((th[0] - y[0], th[1] - y[1], th[2] - y[2]), tuple(th)))
         yield
@@ -231,14 +240,16 @@ class SwingReplayAdaptation:
         # once per segment: within a segment forgetting can inflate P by 1/0.998^T (~1.2x)
         self._bound_covariance(rpe.p)
         sse: dict = {}
-        yield from _run(free_run_sse(cand, seg), sse, "candidate")
-        yield from _run(free_run_sse(self.trained, seg), sse, "trained")
-        ok = sse["candidate"] <= sse["trained"] + TIE * len(seg)
+        # judged on the error the fit minimises: the descent, where the decision runs, weighs
+        # DESCENT_WEIGHT (see the module doc's acceptance)
+        yield from _run(free_run_sse(cand, seg, None, DESCENT_WEIGHT), sse, "candidate")
+        yield from _run(free_run_sse(self.trained, seg, None, DESCENT_WEIGHT), sse, "trained")
+        ok = sse["candidate"] <= sse["trained"] + TIE * DESCENT_WEIGHT * len(seg)
         held_out_descent: list = []
         if ok and self.held_out is not None:
-            yield from _run(free_run_sse(cand, self.held_out, held_out_descent), sse, "candidate_held_out")
-            yield from _run(free_run_sse(self.trained, self.held_out), sse, "trained_held_out")
-            ok = sse["candidate_held_out"] <= sse["trained_held_out"] + TIE * len(self.held_out)
+            yield from _run(free_run_sse(cand, self.held_out, held_out_descent, DESCENT_WEIGHT), sse, "candidate_held_out")
+            yield from _run(free_run_sse(self.trained, self.held_out, None, DESCENT_WEIGHT), sse, "trained_held_out")
+            ok = sse["candidate_held_out"] <= sse["trained_held_out"] + TIE * DESCENT_WEIGHT * len(self.held_out)
         self.last_decision = {"accepted": ok, **sse}
         if ok:
             self.accepted = cand
