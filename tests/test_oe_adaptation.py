@@ -8,7 +8,7 @@ import numpy as np
 
 from estimator.air_calibration import NEVER, replace_calibration
 from estimator.freerun import GravityShape, LegModel, step
-from estimator.freerun_adapt import FreeSegment, SwingReplayAdaptation, free_run_sse
+from estimator.freerun_adapt import DESCENT_WEIGHT, FreeSegment, SwingReplayAdaptation, free_run_sse
 from estimator.oe import FreeRunEstimator, FreeRunModel, calibrate, default_lever
 from gait.robot import load_robot
 
@@ -86,8 +86,8 @@ def calibrated_model(noise=NOISE):
 MODEL = calibrated_model()
 
 
-def total_sse(model, seg):
-    gen = free_run_sse(model, seg)
+def total_sse(model, seg, descent_out=None, descent_weight=1.0):
+    gen = free_run_sse(model, seg, descent_out, descent_weight)
     while True:
         try:
             next(gen)
@@ -150,6 +150,26 @@ def test_a_segment_that_holds_contact_is_refused():
     ad.finish()
     assert ad.last_decision["accepted"] is False, ad.last_decision
     assert ad.stats["refused"] == 1 and ad.accepted.rows == before
+
+
+def test_acceptance_weighs_the_descent_as_the_fit_does():
+    # The decision runs on the descent: a candidate that wins on the ascent (~2/3 of a segment)
+    # and loses on the descent must not get in (freerun_adapt's acceptance, measured case there)
+    seg = segment_of(swing(spring_leg(), 3))
+    trained = LegModel(TRAINED, GRAV)
+    descent = []
+    plain = total_sse(trained, seg, descent)
+    assert len(descent) == DESCENT
+    on_descent = sum(sum(x * x for x in r) for r, _ in descent)
+    assert 0 < on_descent < plain
+    weighed = total_sse(trained, seg, descent_weight=DESCENT_WEIGHT)
+    assert np.isclose(weighed, plain + (DESCENT_WEIGHT - 1) * on_descent, rtol=1e-12)
+    ad = SwingReplayAdaptation(LegModel(TRAINED, GRAV), PSI_RMS)
+    ad.submit(seg)
+    ad.finish()
+    assert np.isclose(ad.last_decision["trained"], weighed, rtol=1e-12)
+    assert ad.last_decision["accepted"]  # the spring leg's segment teaches a better model
+    assert np.isclose(ad.last_decision["candidate"], total_sse(ad.accepted, seg, descent_weight=DESCENT_WEIGHT), rtol=1e-12)
 
 
 def test_parameters_stay_in_the_projection_region():
