@@ -27,11 +27,11 @@ ALIASES = {
     "ols": "linear",
     # The estimator the project recommends: our output-error estimator with online adaptation.
     # Contact benchmark (docs/contact-benchmark.md), rough terrain, tripod, triangular swings,
-    # trained on the vanilla leg only: it meets recall >= 99 %, <= 1 premature stop per 100
-    # swings and a median latency <= 2 ticks on 6 of the 7 Table 3 modifications and has 98-100 %
-    # recall on rubber(f), where the seed's analytic model (the recommendation before) stops
+    # trained on the vanilla leg only, adapting online: it meets recall >= 99 %, <= 1 premature
+    # stop per 100 swings and a median latency <= 2 ticks on all 7 Table 3 modifications (100 %,
+    # 0, 1-2 ticks in the run of 2026-12-18), where the seed's analytic model (the recommendation before) stops
     # early 32-89 times per 100 swings on the three rubber-band legs; on flat, steps and rough
-    # ground both detect >= 97 % and oe has the lower latency. The analytic model stays better on the block trials T1-T6 (single swings
+    # ground both detect >= 95 % (oe >= 99 %) and oe has the lower latency. The analytic model stays better on the block trials T1-T6 (single swings
     # checked from the first row, outside the gait's descent-only check): `dynamic` by name.
     "recommended": "oe",
 }
@@ -40,14 +40,12 @@ NEEDS_MODEL = ("linear", "poly", "relu")
 # dataset (LF, on the block); see estimator/models/README.md.
 DEFAULT_OE_MODEL = Path(__file__).with_name("models") / "oe-vanilla.model"
 # Online adaptation of oe (estimator.freerun_adapt: free segments of finished swings, projected,
-# accepted only if no worse than the trained model) is on. Measured in the contact benchmark
-# (docs/contact-benchmark.md, foot-lever decision): adapted meets all three criteria on 6 of 7
-# modifications (7 of 7 in a run before the closed-form swing sampler; rubber(f) recall 98.0 %,
-# and 98-100 % in four walks of its protocol), unadapted on 5 (rubber(f), rubber(f,t): recall
-# 0 %, every touchdown late, the band's offset must first be made up); equal on halved(t),
-# weight(t), weight(f), loosen(t); rubber(t) 1 premature stop in 102 swings (the walk's first)
-# against 0 unadapted, within the bar. With adaptation on, 5 m rough tripod walks (seeds 1 and 2, shipped model) do not fall,
-# 256/256 touchdowns, 0 premature, median latency 2. FreeRunEstimator(model, adapt=False) for
+# accepted only if no worse than the trained model on the descent-weighted error) is on.
+# Measured in the contact benchmark (docs/contact-benchmark.md, 2026-12-18, MuJoCo 3.17):
+# adapted meets all three criteria on 7 of 7 modifications (recall 100 %, 0 premature, median
+# 1-2 ticks), unadapted on 5 (rubber(f), rubber(f,t): recall 0 %, every touchdown late, the
+# band's offset must first be made up). With adaptation on, 5 m rough tripod walks (seeds 1 and
+# 2, shipped model) do not fall: 256/256 touchdowns each, 0 premature, median latency 1. FreeRunEstimator(model, adapt=False) for
 # the unadapted model.
 OE_ADAPT = True
 NO_MODEL = ("threshold",)
