@@ -153,8 +153,9 @@ def test_a_segment_that_holds_contact_is_refused():
 
 
 def test_acceptance_weighs_the_descent_as_the_fit_does():
-    # The decision runs on the descent: a candidate that wins on the ascent (~2/3 of a segment)
-    # and loses on the descent must not get in (freerun_adapt's acceptance, measured case there)
+    # The decision runs on the descent, so candidate and trained model are compared on the error
+    # the fit minimises, the descent weighing DESCENT_WEIGHT: on the plain error (~2/3 ascent) a
+    # candidate that lost on the descent got in (freerun_adapt's acceptance, the measured case)
     seg = segment_of(swing(spring_leg(), 3))
     trained = LegModel(TRAINED, GRAV)
     descent = []
