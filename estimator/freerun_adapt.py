@@ -27,6 +27,12 @@ Bounds, so it cannot drift:
     accepted segment (held out from this fit). A segment that holds contact teaches a model that
     predicts a blocked leg; such a model loses on free motion, so it is refused. An unchanged leg
     therefore never ends up with a model that is worse than the trained one on its recent motion.
+    A candidate must also not lose far to the accepted model on that held-out segment (more
+    than HELD_OUT_SLACK times the accepted model's error there): where the trained model is far
+    off (a rubber band on the femur), a candidate that learned a late detection's contact still
+    beats it, but loses to the accepted model by 90-200x (measured; clean candidates 0.5-1.07x).
+    A leg that itself changed makes every new candidate lose on the old segment: after
+    MAX_GUARDED in a row the next one is let in, so the adaptation follows the leg.
     The error is weighed as the fit weighs it (a descent sample DESCENT_WEIGHT times): the
     unweighted error, ~2/3 ascent, let a candidate in that beat the trained model on the ascent
     and lost to it on the descent (measured, contact benchmark rubber(t) adapted, leg RR: femur
@@ -62,6 +68,10 @@ FORGETTING = 0.998
 DESCENT_WEIGHT = 60.0
 TIE = 1e-12  # rad^2 per sample: squared errors this close are equal (float rounding, far below
 # the 1-tick resolution, 2.6e-5 rad^2); a noise-free segment of the trained model ties with it
+# The held-out guard (module doc): measured ratio candidate / accepted on the held-out segment,
+# contact benchmark replays: clean candidates 0.46-1.07, a candidate that learned a contact 92-204.
+HELD_OUT_SLACK = 1.5
+MAX_GUARDED = 3  # consecutive guarded refusals before the next candidate is let in
 PRIOR_SAMPLES = 300.0  # the trained parameters count as this many samples (a few swings)
 MAX_ERROR = 0.01  # rad: per-sample error clip of the update (one wild sample cannot throw the
 # candidate far; measured: a 0.05 clip with a 100-sample prior did worse on rubber(f))
@@ -153,10 +163,12 @@ class SwingReplayAdaptation:
         self.p_prior_trace = probe.p.trace(axis1=1, axis2=2).copy()
         self.p_prior = probe.p.copy()
         self.held_out: FreeSegment | None = None
+        self.held_out_sse: float | None = None  # the accepted model's error on it (its fit's)
+        self._guarded = 0  # consecutive refusals by the held-out guard
         self.pending: FreeSegment | None = None
         self._job = None
         self._credit = 0.0
-        self.stats = {"accepted": 0, "refused": 0, "dropped": 0, "steps": 0}
+        self.stats = {"accepted": 0, "refused": 0, "guarded": 0, "dropped": 0, "steps": 0}
         self.last_decision: dict | None = None
         self.levels_job = levels_job
         self.descents: list = []  # held-out free descents of accepted models, newest last
@@ -250,11 +262,17 @@ class SwingReplayAdaptation:
             yield from _run(free_run_sse(cand, self.held_out, held_out_descent, DESCENT_WEIGHT), sse, "candidate_held_out")
             yield from _run(free_run_sse(self.trained, self.held_out, None, DESCENT_WEIGHT), sse, "trained_held_out")
             ok = sse["candidate_held_out"] <= sse["trained_held_out"] + TIE * DESCENT_WEIGHT * len(self.held_out)
+            if ok and sse["candidate_held_out"] > HELD_OUT_SLACK * self.held_out_sse:
+                self._guarded += 1
+                self.stats["guarded"] += 1
+                ok = self._guarded > MAX_GUARDED
         self.last_decision = {"accepted": ok, **sse}
         if ok:
+            self._guarded = 0
             self.accepted = cand
             self.p = rpe.p
             self.held_out = seg
+            self.held_out_sse = sse["candidate"]
             self.stats["accepted"] += 1
             self.stats["steps"] += len(seg)
             if self.levels_job is not None and held_out_descent:

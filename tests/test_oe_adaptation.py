@@ -8,7 +8,8 @@ import numpy as np
 
 from estimator.air_calibration import NEVER, replace_calibration
 from estimator.freerun import GravityShape, LegModel, step
-from estimator.freerun_adapt import DESCENT_WEIGHT, FreeSegment, SwingReplayAdaptation, free_run_sse
+from estimator.freerun_adapt import (DESCENT_WEIGHT, MAX_GUARDED, FreeSegment, SwingReplayAdaptation,
+                                     free_run_sse)
 from estimator.oe import FreeRunEstimator, FreeRunModel, calibrate, default_lever
 from gait.robot import load_robot
 
@@ -150,6 +151,54 @@ def test_a_segment_that_holds_contact_is_refused():
     ad.finish()
     assert ad.last_decision["accepted"] is False, ad.last_decision
     assert ad.stats["refused"] == 1 and ad.accepted.rows == before
+
+
+def held_swing(plant, seed, from_tick=5):
+    """A swing of `plant` whose foot is held from descent tick `from_tick` on (a missed or late
+    contact the segment still holds)."""
+    q0, goals, meas = swing(plant, seed, noise=0.0)
+    meas = meas.copy()
+    meas[ASCENT + from_tick:, 1:] = meas[ASCENT + from_tick, 1:]
+    return q0, goals, meas
+
+
+def adapted_to(plant, swings=12):
+    ad = SwingReplayAdaptation(LegModel(TRAINED, GRAV), PSI_RMS)
+    for s in range(swings):
+        ad.submit(segment_of(swing(plant, 100 + s)))
+        ad.finish()
+    return ad
+
+
+def test_a_contact_the_trained_model_cannot_rule_out_is_refused_against_the_accepted_one():
+    # A strong band: the trained model is so far off that a candidate which learned a held foot
+    # still beats it; the accepted model, adapted to the band, shows the contact for what it is
+    plant = spring_leg(k=0.003, rest=1.0)
+    ad = adapted_to(plant)
+    assert ad.stats["accepted"] >= 10
+    before = [list(r) for r in ad.accepted.rows]
+    ad.submit(segment_of(held_swing(plant, 7)))
+    ad.finish()
+    d = ad.last_decision
+    assert d["candidate_held_out"] <= d["trained_held_out"], d  # the trained model alone lets it in
+    assert d["accepted"] is False and ad.stats["guarded"] == 1, d
+    assert ad.accepted.rows == before
+
+
+def test_a_leg_that_changes_again_is_followed_after_a_few_guarded_refusals():
+    ad = adapted_to(spring_leg(k=0.003, rest=1.0))
+    changed = spring_leg(k=0.003, rest=3.0)  # the band moved: every old segment is now wrong
+    sse_before = total_sse(ad.accepted, segment_of(swing(changed, 900)), descent_weight=DESCENT_WEIGHT)
+    accepted = ad.stats["accepted"]
+    n = MAX_GUARDED + 6
+    for s in range(n):
+        ad.submit(segment_of(swing(changed, 300 + s)))
+        ad.finish()
+    assert ad.stats["guarded"] >= 1  # the change did look like a contact at first
+    assert ad.stats["accepted"] - accepted >= n - (MAX_GUARDED + 1), ad.stats
+    sse_after = total_sse(ad.accepted, segment_of(swing(changed, 900)), descent_weight=DESCENT_WEIGHT)
+    # measured 7.97 -> 4.64 (without the guard 3.34: the projection region bounds both)
+    assert sse_after < 0.8 * sse_before, (sse_before, sse_after)
 
 
 def test_acceptance_weighs_the_descent_as_the_fit_does():
