@@ -40,7 +40,8 @@ NEEDS_MODEL = ("linear", "poly", "relu")
 # dataset (LF, on the block); see estimator/models/README.md.
 DEFAULT_OE_MODEL = Path(__file__).with_name("models") / "oe-vanilla.model"
 # Online adaptation of oe (estimator.freerun_adapt: free segments of finished swings, projected,
-# accepted only if no worse than the trained model on the descent-weighted error) is on.
+# accepted only if no worse than the trained model on the descent-weighted error, nor far worse
+# than the accepted one on the held-out segment) is on.
 # Measured in the contact benchmark (docs/contact-benchmark.md, 2026-12-18, MuJoCo 3.17):
 # adapted meets all three criteria on 7 of 7 modifications (recall 100 %, 0 premature, median
 # 1-2 ticks), unadapted on 5 (rubber(f), rubber(f,t): recall 0 %, every touchdown late, the
