@@ -132,8 +132,11 @@ def free_run_sse(model: LegModel, seg: FreeSegment, descent_out: list | None = N
     return sse
 
 
-def _run(gen, stats: dict, key: str):
-    """Drive a generator to its end, yielding EVAL_COST per step; store its return value."""
+def _judge(model: LegModel, seg: FreeSegment, stats: dict, key: str, descent_out: list | None = None):
+    """Generator (work units): stats[key] = the error acceptance judges `model` on, over `seg`:
+    the free-run error the fit minimises, a descent sample weighing DESCENT_WEIGHT (the decision
+    runs on the descent; module doc, acceptance)."""
+    gen = free_run_sse(model, seg, descent_out, DESCENT_WEIGHT)
     while True:
         try:
             next(gen)
@@ -252,16 +255,15 @@ class SwingReplayAdaptation:
         # once per segment: within a segment forgetting can inflate P by 1/0.998^T (~1.2x)
         self._bound_covariance(rpe.p)
         sse: dict = {}
-        # judged on the error the fit minimises: the descent, where the decision runs, weighs
-        # DESCENT_WEIGHT (see the module doc's acceptance)
-        yield from _run(free_run_sse(cand, seg, None, DESCENT_WEIGHT), sse, "candidate")
-        yield from _run(free_run_sse(self.trained, seg, None, DESCENT_WEIGHT), sse, "trained")
-        ok = sse["candidate"] <= sse["trained"] + TIE * DESCENT_WEIGHT * len(seg)
+        tie = TIE * DESCENT_WEIGHT  # per sample, on the weighed error
+        yield from _judge(cand, seg, sse, "candidate")
+        yield from _judge(self.trained, seg, sse, "trained")
+        ok = sse["candidate"] <= sse["trained"] + tie * len(seg)
         held_out_descent: list = []
         if ok and self.held_out is not None:
-            yield from _run(free_run_sse(cand, self.held_out, held_out_descent, DESCENT_WEIGHT), sse, "candidate_held_out")
-            yield from _run(free_run_sse(self.trained, self.held_out, None, DESCENT_WEIGHT), sse, "trained_held_out")
-            ok = sse["candidate_held_out"] <= sse["trained_held_out"] + TIE * DESCENT_WEIGHT * len(self.held_out)
+            yield from _judge(cand, self.held_out, sse, "candidate_held_out", held_out_descent)
+            yield from _judge(self.trained, self.held_out, sse, "trained_held_out")
+            ok = sse["candidate_held_out"] <= sse["trained_held_out"] + tie * len(self.held_out)
             if ok and sse["candidate_held_out"] > HELD_OUT_SLACK * self.held_out_sse:
                 self._guarded += 1
                 self.stats["guarded"] += 1

@@ -111,6 +111,15 @@ def segment_of(sw, descent_free=DESCENT):
                        tuple(meas[LIFT_OFF_TICKS - 1].tolist()), tuple(w.tolist()), ASCENT - LIFT_OFF_TICKS)
 
 
+def held_swing(plant, seed, from_tick=5):
+    """A swing of `plant` whose foot is held from descent tick `from_tick` on (a missed or late
+    contact the segment still holds)."""
+    q0, goals, meas = swing(plant, seed, noise=0.0)
+    meas = meas.copy()
+    meas[ASCENT + from_tick:, 1:] = meas[ASCENT + from_tick, 1:]
+    return q0, goals, meas
+
+
 def test_a_leg_with_a_spring_stops_early_less_often_once_adapted():
     plant = spring_leg()
     test_swings = [swing(plant, 500 + s) for s in range(20)]
@@ -143,23 +152,11 @@ def test_a_segment_that_holds_contact_is_refused():
     ad.submit(segment_of(swing(TRAINED, 1, noise=0.0)))
     ad.finish()
     assert ad.stats["accepted"] == 1  # a clean segment: no worse than trained (it is the plant)
-    q0, goals, meas = swing(TRAINED, 2, noise=0.0)
-    meas = meas.copy()
-    meas[ASCENT + 5:, 1:] = meas[ASCENT + 5, 1:]  # the foot is held from tick 5 of the descent on
     before = [list(r) for r in ad.accepted.rows]
-    ad.submit(segment_of((q0, goals, meas)))  # a missed contact, as if the segment were free
+    ad.submit(segment_of(held_swing(TRAINED, 2)))  # a missed contact, as if the segment were free
     ad.finish()
     assert ad.last_decision["accepted"] is False, ad.last_decision
     assert ad.stats["refused"] == 1 and ad.accepted.rows == before
-
-
-def held_swing(plant, seed, from_tick=5):
-    """A swing of `plant` whose foot is held from descent tick `from_tick` on (a missed or late
-    contact the segment still holds)."""
-    q0, goals, meas = swing(plant, seed, noise=0.0)
-    meas = meas.copy()
-    meas[ASCENT + from_tick:, 1:] = meas[ASCENT + from_tick, 1:]
-    return q0, goals, meas
 
 
 def adapted_to(plant, swings=12):
