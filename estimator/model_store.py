@@ -23,6 +23,7 @@ import io
 import json
 import os
 import platform
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,12 +69,9 @@ class StoredModel:
 
 def library_versions() -> dict[str, str]:
     versions = {"python": platform.python_version(), "numpy": np.__version__}
-    try:
-        import sklearn
-
+    sklearn = sys.modules.get("sklearn")  # training loaded it; prediction (the robot) needs none
+    if sklearn is not None:
         versions["scikit-learn"] = sklearn.__version__
-    except ImportError:  # prediction needs no sklearn; training records it when it is there
-        pass
     return versions
 
 

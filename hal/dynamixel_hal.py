@@ -44,7 +44,7 @@ from gait.robot import JOINT_NAMES, LEG_NAMES, Robot
 from hal.ax12 import CENTER_TICK, JointMap, ticks_to_load
 from hal.bus_schedule import FTDI, HEALTH, POSITION, BusSchedule, BusTiming, ReadKind
 from hal.dynamixel import Comm, DriverError, DynamixelBus, RamSettings, Reply, SelfCheckReport
-from hal.interface import N_JOINTS, JointSample
+from hal.interface import HAL, N_JOINTS, HealthSource, JointSample, ServoHealth
 from hal.protocol1 import ErrorBit, decode_error
 
 __all__ = [
@@ -81,24 +81,6 @@ class RecoveryPolicy:
     resume_below_c: float = 65.0  # overheat: and not before the servo is this cool
     max_attempts: int = 5  # automatic recoveries per servo; then it stays off (health shows it)
     reapply_interval_s: float = 0.5  # at most one RAM re-send per this interval (brown-out)
-
-
-@dataclass(frozen=True)
-class ServoHealth:
-    """What the HAL last heard from one servo (telemetry)."""
-
-    joint: str  # "LF.coxa"
-    bus: str
-    id: int
-    voltage: float | None  # V
-    temperature: int | None  # C
-    load: float | None  # signed fraction of the maximum drive output (+ = counter-clockwise)
-    error: int  # error byte of the latest status
-    errors: tuple[str, ...]
-    shutdown: bool  # alarm shutdown in effect (Torque Limit 0), awaiting recovery
-    lost: bool
-    age: int | None  # ticks since the last health read
-    recoveries: int  # automatic shutdown recoveries so far
 
 
 @dataclass(frozen=True)
@@ -557,7 +539,7 @@ class _BusWorker:
 # The HAL
 
 
-class DynamixelHAL:
+class DynamixelHAL(HAL):
     """The HAL protocol (hal.interface) over the robot's Dynamixel buses; see the module doc.
 
     robot:            the robot description (legs -> buses, servo IDs, signs, offsets, limits)
@@ -571,6 +553,7 @@ class DynamixelHAL:
     """
 
     kind = "dynamixel"
+    health_source = HealthSource.POLLED
 
     def __init__(self, robot: Robot, ports: Mapping[str, str], *, timing: BusTiming = FTDI,
                  packet_timeout_ms: float | None = None, tick_s: float = 0.01, budget: float = 0.75,

@@ -41,7 +41,7 @@ from estimator.guarded import GuardedEstimator, GuardPolicy
 from scarabd.estimator_slots import EstimatorSlots, file_spec, parse_legs
 from scarabd.logging_setup import configure_logging, get_logger
 from scarabd.loop import ControlLoop
-from scarabd.realtime_hal import HalError, open_hal
+from scarabd.hal_backends import HalError, open_hal
 from scarabd import security
 from scarabd import watchdog as wd
 from scarabd.sdnotify import Notifier, watchdog_interval_s
@@ -142,7 +142,7 @@ class Daemon:
         self.sup = Supervisor(make_controller, self.hal.torque, self.events.post,
                               int(cfg.deadman_timeout * 1e9))
         self.sup.configure_safety(cfg.safety_config())  # scarabd.safety: the [safety] watches
-        self.sup.configure(held=bool(getattr(self.hal, "held_at_open", False)))
+        self.sup.configure(held=self.hal.held_at_open)
         if cfg.fault_injection:
             self.sup.inject = lambda args: apply_fault(FaultContext(self.hal, self.sup, self.loop), args)
         self.loop = ControlLoop(

@@ -24,7 +24,7 @@ MAX_STALL_S = 5.0
 
 @dataclass
 class FaultContext:
-    hal: Any  # the daemon's HAL (MockHAL-backed, dynamixel, ...)
+    hal: Any  # the daemon's HAL (WorldLockstepHAL-backed, dynamixel, ...)
     supervisor: Any  # scarabd.lifecycle.Supervisor (its .ctl is the controller)
     loop: Any  # scarabd.loop.ControlLoop
 

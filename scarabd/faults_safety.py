@@ -6,13 +6,11 @@
     inject lift --value 0.1                              the trunk is picked up 0.1 m and held
                                                          there (value 0: let go, it drops back)
 
-They act on the world behind `--hal emulator` (scarabd.realtime_hal.RealtimeWorldHAL); on other
+They act on the world behind `--hal emulator` (hal.emulator.realtime_hal.WorldRealtimeHAL); on other
 HALs they are refused with a clear error. Registered with scarabd.fault_injection via
 FAULT_MODULES; they run on the control thread at a tick boundary.
 """
 from __future__ import annotations
-
-import numpy as np
 
 from scarabd.fault_injection import FaultContext, fault
 from scarabd.safety import AX12_SHUTDOWN_C, parse_joint
@@ -20,12 +18,10 @@ from scarabd.safety import AX12_SHUTDOWN_C, parse_joint
 MAX_LIFT_M = 0.5
 
 
-def _mock(ctx: FaultContext, name: str):
-    mock = getattr(ctx.hal, "mock", None)
-    if mock is None or not hasattr(mock, "world"):
-        raise ValueError(f"{name}: needs the emulator world (scarabd --hal emulator), "
-                         f"not --hal {getattr(ctx.hal, 'kind', '?')}")
-    return mock
+def _world_hal(ctx: FaultContext, name: str):
+    if ctx.hal.kind != "emulator":
+        raise ValueError(f"{name}: needs the emulator world (scarabd --hal emulator), not --hal {ctx.hal.kind}")
+    return ctx.hal
 
 
 def _joint(args: dict, name: str) -> int:
@@ -37,42 +33,30 @@ def _joint(args: dict, name: str) -> int:
 
 @fault("servo_overheat", "set the temperature of servo --target LEG.JOINT to --value C (20-80)")
 def _servo_overheat(ctx: FaultContext, args: dict) -> dict:
-    mock = _mock(ctx, "servo_overheat")
+    hal = _world_hal(ctx, "servo_overheat")
     j = _joint(args, "servo_overheat")
     celsius = float(args["value"])
     if not 20.0 <= celsius <= 80.0:
         raise ValueError(f"servo_overheat: --value is a temperature in C, expected 20-80, got {celsius:g}")
-    mock.world.servos.temperature[j] = celsius
+    hal.world.servos.temperature[j] = celsius
     return {"joint": args["target"], "temperature_c": celsius, "ax12_shutdown_c": AX12_SHUTDOWN_C}
 
 
 @fault("servo_dead", "servo --target LEG.JOINT goes limp and never answers again")
 def _servo_dead(ctx: FaultContext, args: dict) -> dict:
-    mock = _mock(ctx, "servo_dead")
+    hal = _world_hal(ctx, "servo_dead")
     j = _joint(args, "servo_dead")
-    mock.kill(j)
+    hal.kill(j)
     return {"joint": args["target"]}
 
 
 @fault("lift", "pick the robot up by --value m (0-0.5) and hold it in the air; 0 lets it go")
 def _lift(ctx: FaultContext, args: dict) -> dict:
-    import mujoco  # here: registering the faults must not need the physics engine
-
-    world = _mock(ctx, "lift").world
+    world = _world_hal(ctx, "lift").world
     height = float(args["value"])
     if not 0.0 <= height <= MAX_LIFT_M:
         raise ValueError(f"lift: --value is the lift in m, expected 0-{MAX_LIFT_M:g}, got {height:g}")
-    m, d = world.model, world.data
-    trunk = world._trunk
+    force = world.lift(height)
     if height == 0.0:
-        d.xfrc_applied[trunk, :] = 0.0
         return {"lifted_m": 0.0}
-    # Up by `height`, at rest, and an upward force carrying the whole robot's weight at the
-    # trunk: it floats there, legs hanging, until let go.
-    d.qpos[2] += height
-    d.qvel[:6] = 0.0
-    mujoco.mj_forward(m, d)
-    weight = float(np.sum(m.body_mass)) * -float(m.opt.gravity[2])
-    d.xfrc_applied[trunk, :] = 0.0
-    d.xfrc_applied[trunk, 2] = weight
-    return {"lifted_m": height, "force_n": round(weight, 3)}
+    return {"lifted_m": height, "force_n": round(force, 3)}

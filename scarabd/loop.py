@@ -20,6 +20,7 @@ from concurrent.futures import Future
 import numpy as np
 
 from gait.controller import CommandRejected, LegState, RobotState
+from hal.interface import HAL, HealthSource
 from scarabd.clock import PERIOD_NS, DeadlineSleeper, RealtimeStatus, make_realtime, next_deadline, share_fifo
 from scarabd.lifecycle import Lifecycle, Supervisor
 from scarabd.telemetry import POSE_ODOMETRY, EventQueue, Mailbox, TickFrame, distribution
@@ -104,7 +105,7 @@ def swinging_legs(ctl) -> set[int]:
 class ControlLoop:
     def __init__(
         self,
-        hal,
+        hal: HAL,
         supervisor: Supervisor,
         events: EventQueue,
         *,
@@ -139,17 +140,13 @@ class ControlLoop:
         self.finished = threading.Event()  # a requested shutdown completed (seated, torque off)
         self._running = True
         self._thread = threading.Thread(target=self._run, name="scarabd-control", daemon=True)
-        self._pose = getattr(hal, "pose", lambda: None)
-        self._set_swinging = getattr(hal, "set_swinging", lambda legs: None)
-        self._advance = getattr(hal, "advance", lambda: None)
-        self._health_into = getattr(hal, "health_into", None)
-        self._health = None if self._health_into is not None else getattr(hal, "health", None)
+        self._health_in_tick = hal.health_source is HealthSource.IN_TICK
         self._health_ready = threading.Event()  # the poller filled the supervisor's health arrays
         self._health_thread = None
-        if self._health is not None:
+        if hal.health_source is HealthSource.POLLED:
             self._health_thread = threading.Thread(target=self._poll_health, name="scarabd-health", daemon=True)
-        supervisor.limit_torque = getattr(hal, "limit_torque", None)
-        supervisor.watch_lifted = getattr(hal, "feels_load", True)
+        supervisor.limit_torque = hal.limit_torque
+        supervisor.watch_lifted = hal.feels_load
 
     # --- used from other threads --------------------------------------------------------------
     def submit(self, cmd: str, args: dict, rx_ns: int) -> Future:
@@ -172,7 +169,7 @@ class ControlLoop:
             time.sleep(HEALTH_RECORDS_S)
             try:
                 # Values may be a tick apart from the loop's view: fine for temperatures.
-                health_arrays(self._health(), sup.health_temperature, sup.health_load, sup.health_shutdown)
+                health_arrays(self.hal.health(), sup.health_temperature, sup.health_load, sup.health_shutdown)
             except Exception:
                 continue  # the HAL is closing or failed: the loop reports that itself
             self._health_ready.set()
@@ -190,10 +187,10 @@ class ControlLoop:
         fifo, prio, cpu, slack, mlock = self._rt_request
         self.rt = make_realtime(fifo, prio, cpu, slack, mlock)
         extra = {}
-        bus_threads = getattr(self.hal, "bus_thread_ids", None)
-        if self.rt.fifo and bus_threads is not None:
+        bus_threads = self.hal.bus_thread_ids()
+        if self.rt.fifo and bus_threads:
             # the tick waits on the bus threads' serial I/O: they run at the loop's priority
-            extra["bus_threads_fifo"], err = share_fifo(bus_threads().values(), self.rt.priority)
+            extra["bus_threads_fifo"], err = share_fifo(bus_threads.values(), self.rt.priority)
             if err:
                 extra["bus_threads_error"] = err
         self.events.post("realtime", **self.rt.as_dict(), **extra)
@@ -237,7 +234,7 @@ class ControlLoop:
         if sup.state is not Lifecycle.ERROR:
             try:
                 # The bus schedule reads the joints of swinging legs every tick (last tick's states).
-                self._set_swinging(swinging_legs(sup.ctl))
+                hal.set_swinging(swinging_legs(sup.ctl))
                 sample = hal.read()
                 sup.joints_lost(sample.ok, sample.misses)
             except Exception as exc:  # the bus failed: stop writing, let the operator decide
@@ -245,8 +242,8 @@ class ControlLoop:
             if sample is not None:
                 try:
                     sup.watch(sample)
-                    if self._health_into is not None and self.tick % HEALTH_EVERY == 0:
-                        self._health_into(sup.health_temperature, sup.health_load, sup.health_shutdown)
+                    if self._health_in_tick and self.tick % HEALTH_EVERY == 0:
+                        hal.health_into(sup.health_temperature, sup.health_load, sup.health_shutdown)
                         sup.check_health(HEALTH_EVERY * self.period_ns / 1e9)
                     elif self._health_ready.is_set():
                         self._health_ready.clear()
@@ -276,7 +273,7 @@ class ControlLoop:
                 sup.fail(f"hal write: {type(exc).__name__}: {exc}")
         t3 = clock()
         try:
-            self._advance()
+            hal.advance()
         except Exception as exc:
             sup.fail(f"hal advance: {type(exc).__name__}: {exc}")
         t4 = clock()
@@ -307,7 +304,7 @@ class ControlLoop:
         ctl = sup.ctl
         pose = None
         try:
-            pose = self._pose()
+            pose = self.hal.pose()
         except Exception:
             pose = None
         if pose is None:

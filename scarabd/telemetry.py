@@ -19,12 +19,12 @@ from collections import deque
 from typing import Any, Callable
 
 from gait.robot import LEG_NAMES
+from hal.interface import POSE_GROUND_TRUTH  # noqa: F401 (re-exported: the HAL labels the pose it knows)
 
 SCHEMA = "scarab-telemetry/1"
 TOPIC_TICK, TOPIC_STATE, TOPIC_STATUS, TOPIC_EVENT = "tick", "state", "status", "event"
 TOPICS = (TOPIC_TICK, TOPIC_STATE, TOPIC_STATUS, TOPIC_EVENT)
 PHASES = ("read", "control", "write", "world")
-POSE_GROUND_TRUTH = "simulator_ground_truth"  # the emulator world's trunk pose (no IMU on SCARAB)
 POSE_ODOMETRY = "commanded_odometry"  # the commanded velocity integrated while walking
 
 

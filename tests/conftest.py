@@ -182,7 +182,7 @@ def subscribe():
 
 def scarab(*argv) -> int:
     """`scarab ARGV` in-process (no interpreter start-up); returns the exit status."""
-    from scarabd import toolbox
+    from lab.cli import toolbox
 
     return toolbox.main([str(a) for a in argv])
 
@@ -199,3 +199,11 @@ def standing_controller(**kw):
     while c.state is not RobotState.STANDING:
         q = c.step(q).copy()
     return c, q
+
+
+def one_error_line(capsys) -> str:
+    """The one stderr line a user mistake gets (no traceback)."""
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "Traceback" not in err[0]
+    return err[0]

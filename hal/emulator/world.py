@@ -371,6 +371,21 @@ class World:
         self._refresh_state()
         servos.settle(n * self.timestep, q, qd)
 
+    def lift(self, height: float) -> float:
+        """Drill: pick the trunk up by `height` m, at rest, and hold it there with an upward
+        force carrying the whole robot's weight (legs hanging) until `lift(0)` lets it go.
+        Returns the holding force, N (0 when let go)."""
+        m, d = self.model, self.data
+        d.xfrc_applied[self._trunk, :] = 0.0
+        if height == 0.0:
+            return 0.0
+        d.qpos[2] += height
+        d.qvel[:6] = 0.0
+        mujoco.mj_forward(m, d)
+        weight = float(np.sum(m.body_mass)) * -float(m.opt.gravity[2])
+        d.xfrc_applied[self._trunk, 2] = weight
+        return weight
+
     def _refresh_state(self) -> None:
         if self._gather is not None:
             self._gather()

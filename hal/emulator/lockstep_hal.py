@@ -1,0 +1,97 @@
+"""WorldLockstepHAL: the physics world stepped in-process, one control tick per write.
+
+read() returns what the servos report now; write() sends the goals and advances the world by
+one tick, so the controller and the world run in lockstep, as fast as the CPU allows.
+health() reports what a health read of the real servos would (temperature, load, alarm bits)
+from the servo model; limit_torque() and kill() are the safety layers' levers and faults.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from hal.emulator.world import World
+from hal.interface import HAL, HealthSource, JointSample, ServoHealth
+
+
+class WorldLockstepHAL(HAL):
+    kind = "world"
+    health_source = HealthSource.IN_TICK
+
+    def __init__(self, world: World, dt: float = 0.01):
+        self.world = world
+        self.dt = dt
+        self.is_open = False
+        self.dead = np.zeros(len(world.servos.goal), dtype=bool)  # servos that stopped answering
+        self._last = None  # positions of the last read (a dead servo's value stays stale)
+        self._age = np.zeros(len(self.dead), dtype=np.int32)  # = failed reads in a row: every tick reads all
+
+    def open(self) -> None:
+        self.is_open = True
+
+    def close(self) -> None:
+        self.world.set_torque(False)
+        self.is_open = False
+
+    def torque(self, enabled: bool) -> None:
+        self.world.set_torque(enabled)
+        if self.dead.any():
+            self.world.servos.torque_enable[self.dead] = 0
+
+    def read(self) -> JointSample:
+        q = self.world.measured()
+        if not self.dead.any():
+            self._last = q
+            return JointSample(self.world.time, q)
+        q[self.dead] = self._last[self.dead]
+        self._last = q
+        self._age[self.dead] += 1
+        age = self._age.copy()
+        return JointSample(self.world.time, q, age, ~self.dead, age)
+
+    def kill(self, joint: int) -> None:
+        """The servo of `joint` dies: it goes limp and never answers again."""
+        if self._last is None:
+            self._last = self.world.measured()
+        self.dead[joint] = True
+        self.world.servos.torque_enable[joint] = 0
+
+    def limit_torque(self, joint: int, fraction: float) -> bool:
+        """Torque Limit of one servo := fraction of the robot description's; False if it is dead."""
+        if self.dead[joint]:
+            return False
+        s = self.world.servos
+        s.torque_limit[joint] = int(round(s.servo.torque_limit * fraction))
+        return True
+
+    def health_into(self, temperature: np.ndarray, load: np.ndarray, shutdown: np.ndarray) -> None:
+        """The temperature watch's view, cheap enough for the control tick: (18,) arrays filled
+        in place (C, signed fraction of the maximum output, alarm shutdown); NaN for a dead servo."""
+        s = self.world.servos
+        np.copyto(temperature, s.temperature)
+        np.copyto(load, s.present_load)
+        np.not_equal(s.error & s.alarm_shutdown, 0, out=shutdown)
+        if self.dead.any():
+            temperature[self.dead] = np.nan
+            load[self.dead] = np.nan
+            shutdown[self.dead] = False
+
+    def health(self):
+        """Per servo, canonical order, from the servo model."""
+        from gait.robot import JOINT_NAMES, LEG_NAMES
+        from hal.protocol1 import decode_error
+
+        s = self.world.servos
+        out = []
+        for j in range(len(self.dead)):
+            name = f"{LEG_NAMES[j // 3]}.{JOINT_NAMES[j % 3]}"
+            err = int(s.error[j])
+            dead = bool(self.dead[j])
+            out.append(ServoHealth(name, "world", j + 1, None if dead else float(s.voltage[j]),
+                                   None if dead else int(round(s.temperature[j])),
+                                   None if dead else float(s.present_load[j]), err, decode_error(err),
+                                   bool(err & int(s.alarm_shutdown[j])), dead, 0, 0))
+        return tuple(out)
+
+    def write(self, goals: np.ndarray) -> None:
+        self.world.set_goals(goals)
+        self.world.step(self.dt)

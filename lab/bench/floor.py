@@ -1,0 +1,49 @@
+"""The host's own timing floor for `scarab bench loop`: a bare deadline sleeper.
+
+One thread in a fresh interpreter that does nothing but sleep to absolute 10 ms deadlines
+(the daemon's `DeadlineSleeper`, SCHED_FIFO at the loop's priority when asked), measured the
+same way as the daemon's control thread. Run right before each daemon run of the bench, under
+the same load, it says how much of the daemon's jitter the host (hypervisor, kernel, the other
+vCPU) causes by itself: the daemon cannot do better than this, and the difference is ours.
+
+    python -m lab.bench.floor SECONDS {fifo|other}   -> one JSON object on stdout
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+
+from scarabd.clock import PERIOD_NS, DeadlineSleeper, make_realtime
+from scarabd.telemetry import distribution
+
+
+def measure(seconds: float, fifo: bool, priority: int = 45) -> dict:
+    rt = make_realtime(fifo, priority)
+    n = max(2, int(seconds * 1e9 / PERIOD_NS))
+    wakes = np.zeros(n, dtype=np.int64)
+    sleeper = DeadlineSleeper()
+    deadline = time.monotonic_ns() + PERIOD_NS
+    for i in range(n):
+        sleeper.sleep_until(deadline + i * PERIOD_NS)
+        wakes[i] = time.monotonic_ns()
+    late = wakes - (deadline + np.arange(n) * PERIOD_NS)
+    return {"seconds": seconds, "fifo": rt.fifo, "reason": rt.reason,
+            "jitter_us": distribution(np.abs(np.diff(wakes) - PERIOD_NS)), "late_us": distribution(late)}
+
+
+def run_floor(seconds: float, fifo: bool) -> dict:
+    """`measure` in a child interpreter (nothing else in its process, as a floor must be)."""
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-m", "lab.bench.floor", str(seconds), "fifo" if fifo else "other"],
+                         capture_output=True, text=True, timeout=seconds + 60)
+    if out.returncode != 0:
+        return {"error": out.stderr.strip().splitlines()[-1] if out.stderr.strip() else f"exit {out.returncode}"}
+    return json.loads(out.stdout)
+
+
+if __name__ == "__main__":
+    print(json.dumps(measure(float(sys.argv[1]), sys.argv[2] == "fifo")))

@@ -1,0 +1,189 @@
+"""`scarab`: the offline toolbox, one subcommand per job (DESIGN section 5.2)."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from scarabd.cliutil import Progress, UserError, check_output_path, write_json_atomic
+
+
+def _cmd_walk(args) -> int:
+    from lab.lockstep_walk import WalkConfig, run_walk
+    from hal.emulator.effects import parse_effect
+
+    check_output_path(args.json)
+    if args.distance <= 0 or args.distance > 50:
+        raise UserError(f"--distance must be in (0, 50] m, got {args.distance}")
+    try:
+        effects = tuple(parse_effect(s) for s in args.effect)
+    except ValueError as exc:
+        raise UserError(f"--effect: {exc}") from None
+    from estimator.registry import EstimatorSpecError, make_estimator
+    from gait.robot import load_robot
+    from estimator.model_store import ModelFormatError
+
+    robot = load_robot()
+    try:
+        estimator = make_estimator(args.estimator, robot)
+    except (EstimatorSpecError, ModelFormatError, OSError) as exc:
+        raise UserError(f"--estimator: {exc}") from None
+    cfg = WalkConfig(
+        terrain=args.terrain, gait=args.gait, mode=args.mode, swing=args.swing,
+        distance=args.distance, seed=args.seed, speed=args.speed, effects=effects,
+    )
+    progress = Progress(f"walk {args.terrain}/{args.gait}/{args.mode}")
+    result = run_walk(cfg, robot=robot, estimator=estimator, progress=progress)
+    progress.done()
+    td = result["touchdowns"]
+    recall = "n/a" if td["recall"] is None else f"{100 * td['recall']:.1f} %"
+    print(
+        f"{result['gait']} {result['mode']} on {result['terrain']}: walked {result['distance_m']:.2f} m "
+        f"in {result['walk_time_s']:.1f} s ({100 * result['mean_speed_m_s']:.1f} cm/s), "
+        f"{'FELL: ' + result['fall'] if result['fell'] else 'no fall'}\n"
+        f"  touchdowns {td['touchdowns']}, detected within {td['detected_within']} ticks {recall}, "
+        f"late {td['late']}, missed {td['missed']}, premature {td['premature']}\n"
+        f"  trunk tilt mean {result['tilt_rad']['mean']:.3f} rad, max {result['tilt_rad']['max']:.3f} rad; "
+        f"real-time factor {result['real_time_factor']:.1f}x"
+    )
+    if args.json:
+        write_json_atomic(args.json, result)
+    return 0 if result["reached"] else 1
+
+
+def _cmd_bench(args) -> int:
+    if args.what == "world":
+        from hal.emulator.bench import bench_world
+        from hal.emulator.terrain import parse_terrain
+
+        check_output_path(args.json)
+        if not 1.0 <= args.seconds <= 600.0:
+            raise UserError(f"--seconds must be in [1, 600], got {args.seconds}")
+        per_terrain = {}
+        for name in ("flat", "rough"):
+            per_terrain[name] = bench_world(seconds=args.seconds, terrain=parse_terrain(name, 0))
+            r = per_terrain[name]
+            print(f"world on {name}: real-time factor {r['real_time_factor']:.1f}x "
+                  f"(median of {len(r['runs'])} runs of {args.seconds:g} s)")
+        result = {
+            "schema": "scarab-bench-world/1",
+            "real_time_factor": min(r["real_time_factor"] for r in per_terrain.values()),
+            "terrains": per_terrain,
+            "machine": per_terrain["flat"].get("machine"),
+        }
+    elif args.what == "loop":
+        from lab.bench.loop import format_row, run_all
+
+        check_output_path(args.json)
+        if not 5.0 <= args.seconds <= 3600.0:
+            raise UserError(f"--seconds must be in [5, 3600], got {args.seconds}")
+        if not 1 <= args.repeat <= 20:
+            raise UserError(f"--repeat must be in [1, 20], got {args.repeat}")
+        if args.floor_seconds is not None and not 0.0 <= args.floor_seconds <= 600.0:
+            raise UserError(f"--floor-seconds must be in [0, 600], got {args.floor_seconds}")
+        result = run_all(args.seconds, progress=lambda line: print(line, file=sys.stderr), repeat=args.repeat,
+                         floor_seconds=args.floor_seconds)
+        for run in result["runs"]:
+            print(format_row(run))
+        for key, s in result["summary"].items():
+            m = s["median"]
+            floor = m["host_floor_jitter_us"]["p99"]
+            print(f"{key}: median of {s['runs']}: jitter p99 {m['jitter_us']['p99']:.0f} us "
+                  f"(host floor {'-' if floor is None else f'{floor:.0f}'} us), "
+                  f"overruns {m['overruns']:g}, controller cpu p99 {m['control_cpu_us']['p99']:.0f} "
+                  f"max {m['control_cpu_us']['max']:.0f} us")
+    elif args.what == "bus":
+        from lab.bench.bus import bench_bus, format_summary
+
+        check_output_path(args.json)
+        result = bench_bus()
+        print(format_summary(result))
+    elif args.what == "soak":
+        from hal.emulator.faults import FaultSpecError, parse_faults
+        from lab.bench.soak import SoakError, format_summary, run_soak
+
+        check_output_path(args.json)
+        if not 0.1 <= args.minutes <= 1440:
+            raise UserError(f"--minutes must be in [0.1, 1440], got {args.minutes:g}")
+        try:
+            parse_faults(args.faults)
+        except FaultSpecError as exc:
+            raise UserError(f"--faults: {exc}") from None
+        try:
+            result = run_soak(args.minutes, args.faults, progress=Progress("soak"))
+        except SoakError as exc:
+            raise UserError(str(exc)) from None
+        print(format_summary(result))
+    else:  # argparse restricts the choices
+        raise UserError(f"unknown benchmark {args.what!r}")
+    if args.json:
+        write_json_atomic(args.json, result)
+    return 0
+
+
+# Modules that add their own subcommands: each has `register(subparsers)`, and its handlers
+# raise UserError for bad input. Imported lazily so `scarab walk` does not load sklearn.
+SUBCOMMAND_MODULES = ("lab.cli.emulate", "lab.cli.estimators", "lab.cli.log", "lab.cli.gap")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    import importlib
+
+    from gait.patterns import GAIT_NAMES
+
+    p = argparse.ArgumentParser(prog="scarab", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    for name in SUBCOMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+
+    w = sub.add_parser("walk", help="walk the simulated robot and score the run")
+    w.add_argument("--terrain", choices=["flat", "steps", "rough"], default="flat")
+    w.add_argument("--gait", choices=list(GAIT_NAMES), default="tripod")
+    w.add_argument("--mode", choices=["adaptive", "regular"], default="adaptive")
+    w.add_argument("--swing", choices=["triangle", "rectangle", "half-ellipse"], default="triangle")
+    w.add_argument("--distance", type=float, default=1.0, help="m along +x")
+    w.add_argument("--speed", type=float, default=None, help="m/s (default: the gait's fastest)")
+    w.add_argument("--seed", type=int, default=0, help="terrain seed")
+    w.add_argument("--estimator", default="recommended", help="KIND or KIND:MODEL_FILE (default: recommended)")
+    w.add_argument("--effect", action="append", default=[], help="leg modification, e.g. payload:tibia:+0.031")
+    w.add_argument("--json", metavar="PATH", help="write the scarab-walk/1 result")
+    w.set_defaults(func=_cmd_walk)
+
+    b = sub.add_parser("bench", help="benchmarks that write JSON")
+    b.add_argument("what", choices=["world", "loop", "bus", "soak"])
+    b.add_argument("--seconds", type=float, default=20.0,
+                   help="world: simulated seconds per run; loop: seconds per configuration (60 for the targets)")
+    b.add_argument("--repeat", type=int, default=1, help="loop: runs per configuration (medians reported)")
+    b.add_argument("--floor-seconds", type=float, default=None,
+                   help="loop: seconds of a bare deadline sleeper (the host's own jitter) before each run "
+                        "(default: a third of a run, at most 20 s; 0 = none)")
+    b.add_argument("--minutes", type=float, default=10.0, help="soak: minutes of walking (default 10)")
+    b.add_argument("--faults", default="drop=0.01,corrupt=0.01",
+                   help="soak: bus faults of scarab emulate (default drop=0.01,corrupt=0.01)")
+    b.add_argument("--json", metavar="PATH")
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+# The lab extra (pip install '.[sim]'): a robot install has none of these.
+LAB_EXTRA = ("mujoco", "matplotlib", "sklearn", "scipy")
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except UserError as exc:
+        print(f"scarab {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in LAB_EXTRA:
+            raise
+        print(f"scarab: needs the lab extra, which this install lacks (no module {exc.name!r}): "
+              "pip install 'scarabd[sim]', or '.[sim]' from a checkout", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,402 @@
+"""A single-joint bench plant for `scarab gap`: a position servo swinging a mass on an arm.
+
+Described by a small TOML file (`lab/gap/plants/xl330-pendulum.toml` is the XL-330 of the
+Rhoban BAM pendulum bench); `load_bench_plant(path)` returns a `Plant` (lab/gap/plant.py).
+
+Physics (the servo model of BAM, Duclusaud et al., arXiv:2410.08650, written here from its
+equations), per integration step h = period / substeps, all segments at once:
+
+    duty   = clip(gain * kp * error_gain * (goal(t - delay) - y), -max_duty, max_duty)
+    tau_m  = clip(kt/R * vin * duty - kt^2/R * dq, -torque_limit, torque_limit)  # back-EMF line
+    tau_e  = -(m l + payload m*r) g sin(y - offset) - k_spring (y - offset - rest)
+    budget = coulomb + stribeck * exp(-(dq/v_s)^2) + mu_load * |tau_e - tau_m| + viscous * |dq|
+    net    = tau_m + tau_e;  tau_stop = I/h * dq + net   (the torque that would stop the arm)
+    net   -= sign(tau_stop) * min(|tau_stop|, budget)    (friction never reverses the motion)
+    dq    += net / I * h;  q += dq * h,   I = m l^2 + arm_mass l^2 / 3 + payload m r^2 + armature
+
+y, the measured (output-side) angle, is q shifted by half the backlash against the flank the
+motor pushes on: y = q - backlash/2 * tanh(tau_m / 0.01 N.m). The P-gain register `kp` comes from
+each segment's log header (`kp=` or `kp_by_time=`, written by lab/gap/bam.py), so logs at
+different gains share one plant; the TOML's kp is the fallback.
+
+Nominal model = Coulomb + viscous friction (BAM's M1); its parameters (kt, R, armature,
+coulomb, viscous) are the calibration. Effects at site `arm` (`delay` at `all`): the DESIGN 5.3
+vocabulary plus BAM's extended friction, `stribeck_friction` (extra static friction that fades
+with speed) and `load_friction` (friction proportional to the torque through the gearbox).
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from lab.gap.bam import parse_kp_by_time
+from lab.gap.checks import GapInputError
+from lab.gap.plant import Effects, EffectSite, ParamSpec, Segment
+
+G = 9.81
+BACKLASH_TORQUE_SCALE = 0.01  # N.m over which the gear changes flank (smooths the sign)
+MAX_SPEED = 100.0  # rad/s, a numerical guard only
+MAX_SEEN_LOGS = 8
+_CALIBRATION_UNITS = {"kt": "N.m/A", "R": "ohm", "armature": "kg.m^2", "coulomb": "N.m", "viscous": "N.m.s/rad"}
+_CALIBRATION_NAMES = tuple(_CALIBRATION_UNITS)
+
+
+class BenchPlantError(ValueError):
+    """A bench plant description that cannot be used; str() names the file and the key."""
+
+
+def _effect_sites(joint: str) -> tuple[EffectSite, ...]:
+    P = ParamSpec
+    return (
+        EffectSite("payload", joint, (P("mass", -0.3, 0.5, 0.0, "kg"), P("position", 0.0, 0.2, 0.1, "m"))),
+        EffectSite("spring", joint, (P("stiffness", 0.0, 2.0, 0.0, "N.m/rad"), P("rest", -1.6, 1.6, 0.0, "rad"))),
+        EffectSite("backlash", joint, (P("play", 0.0, 0.1, 0.0, "rad"),)),
+        EffectSite("coulomb_friction", joint, (P("torque", 0.0, 0.3, 0.0, "N.m"),)),
+        EffectSite("viscous_friction", joint, (P("damping", 0.0, 0.5, 0.0, "N.m.s/rad"),)),
+        EffectSite("gain", joint, (P("factor", 0.3, 3.0, 1.0, ""),)),
+        EffectSite("torque_limit", joint, (P("torque", 0.05, 2.0, 2.0, "N.m"),)),
+        EffectSite("delay", "all", (P("delay", 0.0, 0.05, 0.0, "s"),)),
+        EffectSite("offset", joint, (P("offset", -0.1, 0.1, 0.0, "rad"),)),
+        EffectSite("stribeck_friction", joint, (P("torque", 0.0, 0.3, 0.0, "N.m"), P("velocity", 0.01, 1.0, 0.2, "rad/s"))),
+        EffectSite("load_friction", joint, (P("coefficient", 0.0, 0.5, 0.0, ""),)),
+    )
+
+
+@dataclass(frozen=True)
+class BenchPlant:
+    """A servo on a pendulum bench; implements lab.gap.plant.Plant."""
+
+    name: str
+    joint: str
+    period: float
+    substeps: int
+    kp: float
+    error_gain: float
+    max_duty: float
+    vin: float
+    mass: float
+    length: float
+    arm_mass: float
+    calibration: tuple[ParamSpec, ...]
+    resolution: float = 2 * math.pi / 4096  # rad per encoder count (read by the diagnosis)
+    # Logs seen by check_log: (their set array, their header). Segments carry no header when
+    # the framework cuts them without copying the log's meta into Segment.info, so the P-gain
+    # of a segment is found through the log array its `set` is a view of.
+    _seen_logs: list = field(default_factory=list, compare=False, repr=False)
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        return (self.joint,)
+
+    def calibration_params(self) -> tuple[ParamSpec, ...]:
+        return self.calibration
+
+    def effect_sites(self) -> tuple[EffectSite, ...]:
+        return _effect_sites(self.joint)
+
+    def describe(self) -> str:
+        return (f"bench plant {self.name}: servo (kp register from each log, else {self.kp:g}; "
+                f"{self.vin:g} V) swinging {self.mass:g} kg at {self.length:g} m, "
+                f"{self.substeps} steps per {self.period:g} s sample")
+
+    def check_log(self, log) -> list[str]:
+        if log.joints != self.joints:
+            raise GapInputError(f"the log's joints {','.join(log.joints)} are not this bench plant's ({self.joint})")
+        if "kp_by_time" in log.meta:
+            try:
+                parse_kp_by_time(log.meta["kp_by_time"])
+            except ValueError as exc:
+                raise GapInputError(f"header: {exc}") from None
+        elif log.meta.get("kp", "").lower() == "mixed":
+            raise GapInputError("header: kp=mixed without kp_by_time=; which segment has which P-gain is unknown")
+        elif "kp" in log.meta:
+            try:
+                if not float(log.meta["kp"]) > 0:
+                    raise ValueError
+            except ValueError:
+                raise GapInputError(f"header: kp={log.meta['kp']!r} is not a positive number") from None
+        self._seen_logs.append((log.set, dict(log.meta)))
+        del self._seen_logs[:-MAX_SEEN_LOGS]
+        warnings = []
+        if "kp_by_time" not in log.meta and "kp" not in log.meta:
+            warnings.append(f"the log header has no kp=; every segment is replayed at the plant's kp={self.kp:g}")
+        for key, ours in (("mass", self.mass), ("length", self.length)):
+            try:
+                theirs = float(log.meta[key])
+            except (KeyError, ValueError):
+                continue
+            if not math.isclose(theirs, ours, rel_tol=0.02):
+                warnings.append(f"the log's {key}={theirs:g} differs from the plant's {ours:g}")
+        return warnings
+
+    # --- replay --------------------------------------------------------------------------
+
+    def segment_kp(self, segment: Segment) -> float:
+        """The P-gain register in force during `segment` (from the log header it came from)."""
+        info = segment.info or {}
+        if "kp_by_time" not in info and "kp" not in info:
+            for array, meta in reversed(self._seen_logs):
+                if np.shares_memory(array, segment.set):
+                    info = meta
+                    break
+        if "kp_by_time" in info:
+            try:
+                marks = parse_kp_by_time(str(info["kp_by_time"]))
+            except ValueError as exc:
+                raise GapInputError(f"segment at t={segment.t0:g}: {exc}") from None
+            kp = marks[0][1]
+            for t, value in marks:
+                if t <= segment.t0 + 1e-9:
+                    kp = value
+            return kp
+        if "kp" in info and str(info["kp"]) != "mixed":
+            try:
+                return float(info["kp"])
+            except ValueError:
+                raise GapInputError(f"segment at t={segment.t0:g}: kp={info['kp']!r} is not a number") from None
+        return self.kp
+
+    def simulate(self, segments: Sequence[Segment], calibration: Mapping[str, float],
+                 effects: Effects) -> list[np.ndarray]:
+        return self.simulate_variants(segments, [(calibration, effects)])[0]
+
+    def simulate_many(self, segments: Sequence[Segment], calibration: Mapping[str, float],
+                      effect_sets: Sequence[Effects]) -> list[list[np.ndarray]]:
+        """`simulate` for several effect sets in one vectorised pass (the framework's fit)."""
+        return self.simulate_variants(segments, [(calibration, e) for e in effect_sets])
+
+    def simulate_variants(self, segments: Sequence[Segment],
+                          variants: Sequence[tuple[Mapping[str, float], Effects]]) -> list[list[np.ndarray]]:
+        """`simulate` for several (calibration, effects) variants in one vectorised pass (a
+        joint fit's finite-difference Jacobian needs one replay per parameter)."""
+        if not segments or not variants:
+            return [[] for _ in variants]
+        lens = np.array([len(s) for s in segments])
+        if (lens < 1).any():
+            raise ValueError("a segment has no samples")
+        n = int(lens.max())
+        s_count = len(segments)
+        goal = np.empty((s_count, n))
+        for i, s in enumerate(segments):
+            if s.set.shape != (len(s), 1) or s.meas.shape != (len(s), 1):
+                raise ValueError(f"segment {i}: set/meas must be (n, 1) for the single joint {self.joint}")
+            goal[i, : len(s)] = s.set[:, 0]
+            goal[i, len(s):] = s.set[-1, 0]  # padding, cut from the output
+        q0 = np.array([s.meas[0, 0] for s in segments])
+        dq0 = np.array([(s.meas[1, 0] - s.meas[0, 0]) / self.period if len(s) > 1 else 0.0 for s in segments])
+        kp = np.array([self.segment_kp(s) for s in segments])
+
+        params = [self._resolve(cal, eff) for cal, eff in variants]
+        v_count = len(params)
+        batch = {k: np.repeat([p[k] for p in params], s_count) for k in params[0]}
+        y = _rollout(np.tile(goal, (v_count, 1)), np.tile(q0, v_count), np.tile(dq0, v_count),
+                     np.tile(kp, v_count), batch, self)
+        y = y.reshape(v_count, s_count, n)
+        return [[y[v, i, : lens[i]].reshape(-1, 1).copy() for i in range(s_count)] for v in range(v_count)]
+
+    def _resolve(self, calibration: Mapping[str, float], effects: Effects) -> dict[str, float]:
+        """Calibration and effects folded into the plain numbers the integrator uses."""
+        cal = {p.name: float(calibration.get(p.name, p.start)) for p in self.calibration}
+        unknown = set(calibration) - set(cal)
+        if unknown:
+            raise ValueError(f"unknown calibration parameter(s) {', '.join(sorted(unknown))}")
+        p = dict(cal, gain=1.0, torque_limit=math.inf, delay=0.0, offset=0.0, backlash=0.0,
+                 spring_k=0.0, spring_k_rest=0.0, stribeck=0.0, stribeck_v=0.2, load_mu=0.0,
+                 mgl=(self.mass + self.arm_mass / 2) * self.length * G,
+                 inertia=self.mass * self.length ** 2 + self.arm_mass * self.length ** 2 / 3)
+        offered = {site.key: site for site in self.effect_sites()}
+        seen = set()
+        for site, values in effects:
+            if site.key not in offered:
+                raise ValueError(f"bench plant {self.name} cannot model {site.key}")
+            if site.key in seen:
+                raise ValueError(f"effect {site.key} given twice")
+            seen.add(site.key)
+            v = [float(x) for x in values]
+            if len(v) != len(offered[site.key].params):
+                raise ValueError(f"{site.key} takes {len(offered[site.key].params)} value(s), got {len(v)}")
+            e = site.effect
+            if e == "payload":
+                p["mgl"] += v[0] * v[1] * G
+                p["inertia"] += v[0] * v[1] ** 2
+            elif e == "spring":
+                p["spring_k"], p["spring_k_rest"] = v[0], v[0] * v[1]
+            elif e == "backlash":
+                p["backlash"] = v[0]
+            elif e == "coulomb_friction":
+                p["coulomb"] += v[0]
+            elif e == "viscous_friction":
+                p["viscous"] += v[0]
+            elif e == "gain":
+                p["gain"] = v[0]
+            elif e == "torque_limit":
+                p["torque_limit"] = v[0]
+            elif e == "delay":
+                p["delay"] = v[0]
+            elif e == "offset":
+                p["offset"] = v[0]
+            elif e == "stribeck_friction":
+                p["stribeck"], p["stribeck_v"] = v[0], v[1]
+            elif e == "load_friction":
+                p["load_mu"] = v[0]
+        p["inertia"] += p["armature"]
+        if p["inertia"] <= 1e-6:
+            raise ValueError(f"the arm's inertia {p['inertia']:g} kg.m^2 is not positive (payload too negative)")
+        return p
+
+
+def _delayed(goal: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """goal[:, k - shift] by linear interpolation, per row (shift in samples, >= 0); the
+    command before the segment's first row is taken to be its first row."""
+    n = goal.shape[1]
+    if not np.any(shift):
+        return goal
+    pos = np.clip(np.arange(n)[None, :] - shift[:, None], 0.0, n - 1)
+    i0 = np.floor(pos).astype(int)
+    i1 = np.minimum(i0 + 1, n - 1)
+    frac = pos - i0
+    return (1 - frac) * np.take_along_axis(goal, i0, 1) + frac * np.take_along_axis(goal, i1, 1)
+
+
+def _rollout(goal, q0, dq0, kp, p: Mapping[str, np.ndarray], plant: BenchPlant) -> np.ndarray:
+    """Free-run replay of B rows at once; returns the measured angle y, (B, N)."""
+    b_count, n = goal.shape
+    h = plant.period / plant.substeps
+    g_eff = _delayed(goal, p["delay"] / plant.period)
+    pgain = p["gain"] * kp * plant.error_gain
+    kt_r = p["kt"] / p["R"]
+    drive = kt_r * plant.vin
+    emf = p["kt"] * kt_r
+    inertia, mgl, offset = p["inertia"], p["mgl"], p["offset"]
+    half_play = p["backlash"] / 2
+    has_play = bool(np.any(half_play))
+    tlim = p["torque_limit"]
+    has_tlim = bool(np.any(np.isfinite(tlim)))
+    spring_k, spring_kr = p["spring_k"], p["spring_k_rest"]
+    coulomb, viscous = p["coulomb"], p["viscous"]
+    stribeck, inv_vs = p["stribeck"], 1.0 / p["stribeck_v"]
+    has_stribeck = bool(np.any(stribeck))
+    load_mu = p["load_mu"]
+    has_load = bool(np.any(load_mu))
+    i_over_h = inertia / h
+    max_duty = plant.max_duty
+
+    out = np.empty((b_count, n))
+    q = q0.astype(float).copy()
+    dq = dq0.astype(float).copy()
+    tau_m = np.zeros(b_count)
+    if has_play:
+        # start on the flank gravity loads, so y(0) = meas[0]
+        tau_m = mgl * np.sin(q0 - offset)
+        q = q + half_play * np.tanh(tau_m / BACKLASH_TORQUE_SCALE)
+    y = q0.astype(float).copy()
+    out[:, 0] = y
+    for k in range(n - 1):
+        target = g_eff[:, k]
+        for _ in range(plant.substeps):
+            if has_play:
+                y = q - half_play * np.tanh(tau_m / BACKLASH_TORQUE_SCALE)
+            else:
+                y = q
+            duty = np.clip(pgain * (target - y), -max_duty, max_duty)
+            tau_m = drive * duty - emf * dq
+            if has_tlim:
+                tau_m = np.clip(tau_m, -tlim, tlim)
+            phys = y - offset
+            tau_e = -mgl * np.sin(phys) - (spring_k * phys - spring_kr)
+            budget = coulomb + viscous * np.abs(dq)
+            if has_stribeck:
+                budget = budget + stribeck * np.exp(-np.square(dq * inv_vs))
+            net = tau_m + tau_e
+            if has_load:
+                budget = budget + load_mu * np.abs(tau_e - tau_m)
+            tau_stop = i_over_h * dq + net
+            net = net - np.sign(tau_stop) * np.minimum(np.abs(tau_stop), budget)
+            dq = np.clip(dq + net / inertia * h, -MAX_SPEED, MAX_SPEED)
+            q = q + dq * h
+        out[:, k + 1] = q - half_play * np.tanh(tau_m / BACKLASH_TORQUE_SCALE) if has_play else q
+    return out
+
+
+# --- the TOML description ------------------------------------------------------------------
+
+
+def _number(table: Mapping, key: str, where: str, *, positive: bool = True, default=None) -> float:
+    if key not in table:
+        if default is not None:
+            return float(default)
+        raise BenchPlantError(f"{where}: missing key {key!r}")
+    v = table[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise BenchPlantError(f"{where}: {key} must be a finite number, got {v!r}")
+    if positive and v <= 0:
+        raise BenchPlantError(f"{where}: {key} must be positive, got {v!r}")
+    return float(v)
+
+
+def _arm_mass(load: Mapping, where: str) -> float:
+    v = _number(load, "arm_mass", f"{where} [load]", positive=False, default=0.0)
+    if v < 0:
+        raise BenchPlantError(f"{where} [load]: arm_mass must be >= 0, got {v!r}")
+    return v
+
+
+def parse_bench_plant(doc: Mapping, where: str) -> BenchPlant:
+    """Validate a decoded bench-plant TOML document."""
+    for section in ("plant", "servo", "load", "calibration"):
+        if not isinstance(doc.get(section), dict):
+            raise BenchPlantError(f"{where}: missing [{section}] table")
+    plant, servo, load, cal = doc["plant"], doc["servo"], doc["load"], doc["calibration"]
+    name = plant.get("name", Path(where).stem)
+    joint = plant.get("joint", "arm")
+    if not isinstance(joint, str) or not joint.isidentifier():
+        raise BenchPlantError(f"{where}: [plant] joint must be an identifier, got {joint!r}")
+    substeps = plant.get("substeps", 2)
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or not 1 <= substeps <= 50:
+        raise BenchPlantError(f"{where}: [plant] substeps must be an integer in [1, 50], got {substeps!r}")
+    specs = []
+    for key in _CALIBRATION_NAMES:
+        v = cal.get(key)
+        if (not isinstance(v, list) or len(v) != 3
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+            raise BenchPlantError(f"{where}: [calibration] {key} must be [start, lo, hi], got {v!r}")
+        start, lo, hi = (float(x) for x in v)
+        if not lo <= start <= hi:
+            raise BenchPlantError(f"{where}: [calibration] {key}: start {start:g} outside [{lo:g}, {hi:g}]")
+        if key in ("kt", "R", "armature") and lo <= 0:
+            raise BenchPlantError(f"{where}: [calibration] {key}: lower bound must be positive")
+        if key in ("coulomb", "viscous") and lo < 0:
+            raise BenchPlantError(f"{where}: [calibration] {key}: lower bound must be >= 0")
+        specs.append(ParamSpec(key, lo, hi, start, _CALIBRATION_UNITS[key]))
+    extra = set(cal) - set(_CALIBRATION_NAMES)
+    if extra:
+        raise BenchPlantError(f"{where}: [calibration] unknown key(s) {', '.join(sorted(extra))}")
+    return BenchPlant(
+        name=str(name), joint=joint, period=_number(plant, "period", f"{where} [plant]"),
+        substeps=substeps, kp=_number(servo, "kp", f"{where} [servo]"),
+        error_gain=_number(servo, "error_gain", f"{where} [servo]"),
+        max_duty=_number(servo, "max_duty", f"{where} [servo]", default=1.0),
+        vin=_number(servo, "vin", f"{where} [servo]"),
+        mass=_number(load, "mass", f"{where} [load]"), length=_number(load, "length", f"{where} [load]"),
+        arm_mass=_arm_mass(load, where),
+        calibration=tuple(specs),
+        resolution=_number(servo, "resolution", f"{where} [servo]", default=2 * math.pi / 4096),
+    )
+
+
+def load_bench_plant(path: str | Path) -> BenchPlant:
+    """Read a bench-plant TOML file. Raises BenchPlantError (a ValueError) for any problem."""
+    where = str(path)
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except OSError as exc:
+        raise BenchPlantError(f"{where}: cannot read: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise BenchPlantError(f"{where}: not valid TOML: {exc}") from None
+    return parse_bench_plant(doc, where)

@@ -1,0 +1,235 @@
+"""Replays, residuals and bounded least-squares fits of plant parameters (scipy.optimize).
+
+Every fit works in normalised coordinates u in [0, 1] per parameter (u = (x - lo) / (hi - lo))
+so one finite-difference step suits every unit. Replays of many parameter sets go through the
+plant's optional `simulate_many` (one numpy pass), else through `simulate` one set at a time.
+A coarse grid over the bounds comes first because several effects have cost surfaces that are
+flat far from the answer (a torque limit above every torque the log needs, a spring at zero
+stiffness); least squares then refines from the best grid point. Grids, zooms and scans pick a
+point by `segment_cost` (an L1 norm over segments), least squares minimises the SSE.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from lab.gap.plant import EffectSite, Effects, ParamSpec, Plant, Segment
+
+GRID_1D = 9  # grid points for a one-parameter effect
+GRID_ND = 4  # per parameter for several
+FD_STEP = 0.01  # finite-difference step in normalised units (the firmware's integer ticks make
+                # the cost rough at small scales; 1 % of the range sees through that)
+MAX_BATCH_ROWS = 12000  # sets x segments per numpy pass (bounds memory)
+
+
+def replay_many(plant: Plant, segments: Sequence[Segment], calibration: Mapping[str, float],
+                effect_sets: Sequence[Effects]) -> list[list[np.ndarray]]:
+    many = getattr(plant, "simulate_many", None)
+    if many is None:
+        return [plant.simulate(segments, calibration, e) for e in effect_sets]
+    per = max(1, MAX_BATCH_ROWS // max(1, len(segments)))
+    out: list[list[np.ndarray]] = []
+    for i in range(0, len(effect_sets), per):
+        out.extend(many(segments, calibration, list(effect_sets[i:i + per])))
+    return out
+
+
+def residuals(sim: Sequence[np.ndarray], segments: Sequence[Segment]) -> np.ndarray:
+    """(rows, J) simulated minus measured, row 0 of every segment (the start state) left out."""
+    return np.concatenate([p[1:] - s.meas[1:] for p, s in zip(sim, segments)])
+
+
+def residuals_many(plant, segments, calibration, effect_sets) -> list[np.ndarray]:
+    return [residuals(sim, segments) for sim in replay_many(plant, segments, calibration, effect_sets)]
+
+
+def _to_x(specs: Sequence[ParamSpec], u) -> list[float]:
+    return [s.lo + float(np.clip(v, 0, 1)) * (s.hi - s.lo) for s, v in zip(specs, u)]
+
+
+def _to_u(specs: Sequence[ParamSpec], x) -> np.ndarray:
+    return np.array([(v - s.lo) / (s.hi - s.lo) for s, v in zip(specs, x)])
+
+
+def grid_points(specs: Sequence[ParamSpec]) -> list[list[float]]:
+    """Starting points over the bounds (and the start values)."""
+    if len(specs) == 1:
+        s = specs[0]
+        pts = sorted(set(np.linspace(s.lo, s.hi, GRID_1D).tolist()) | {s.start})
+        return [[p] for p in pts]
+    axes = [[s.lo + (i + 0.5) / GRID_ND * (s.hi - s.lo) for i in range(GRID_ND)] for s in specs]
+    return [list(p) for p in itertools.product(*axes)] + [[s.start for s in specs]]
+
+
+def segment_cost(r: np.ndarray, segments: Sequence[Segment]) -> float:
+    """What the grids, zooms and scans pick by: the sum over segments of rows x RMS residual
+    (an L1 norm over segments). Why not the SSE: a loose joint's limit cycle makes a segment
+    either keep its phase or lose it, so one or two lost segments would swing the SSE and pick
+    a play that matched them by luck; for effects without cycles every segment's error moves
+    alike and the two pick the same point. Least squares still refines on the SSE."""
+    n = np.array([len(s) - 1 for s in segments])
+    ends = np.cumsum(n)
+    sq = np.add.reduceat((r * r).sum(axis=1), np.r_[0, ends[:-1]]) if len(n) else np.zeros(0)
+    return float(np.sum(n * np.sqrt(sq / np.maximum(n * r.shape[1], 1))))
+
+
+@dataclass
+class Fitted:
+    effects: list[tuple[EffectSite, list[float]]]  # the whole model: base effects + the new ones
+    fit_sse: float
+    evaluations: int = 0
+    fit_cost: float = float("nan")  # segment_cost on the fit segments (picks a candidate's grid, zoom, scan point)
+
+    @property
+    def keys(self) -> list[str]:
+        return [s.key for s, _ in self.effects]
+
+
+def least_squares_fit(plant: Plant, segments, calibration, fixed: Effects,
+                      sites: Sequence[EffectSite], x0: Sequence[float], max_nfev: int = 10) -> Fitted:
+    """Bounded least squares over the parameters of `sites` (jointly), the `fixed` effects kept."""
+    specs = [p for s in sites for p in s.params]
+    sizes = [len(s.params) for s in sites]
+
+    def effects_of(u) -> list:
+        x = _to_x(specs, u)
+        out, i = list(fixed), 0
+        for s, n in zip(sites, sizes):
+            out.append((s, x[i:i + n]))
+            i += n
+        return out
+
+    count = [0]
+
+    def fun(u):
+        count[0] += 1
+        return residuals_many(plant, segments, calibration, [effects_of(u)])[0].ravel()
+
+    def jac(u):
+        # forward differences, all parameters in one batched replay; step away from a bound
+        steps = [np.where(u[i] + FD_STEP <= 1.0, FD_STEP, -FD_STEP) for i in range(len(u))]
+        sets = [effects_of(u)] + [effects_of(u + np.eye(len(u))[i] * steps[i]) for i in range(len(u))]
+        count[0] += len(sets)
+        r = residuals_many(plant, segments, calibration, sets)
+        base = r[0].ravel()
+        return np.column_stack([(r[i + 1].ravel() - base) / steps[i] for i in range(len(u))])
+
+    u0 = np.clip(_to_u(specs, x0), 0.0, 1.0)
+    res = least_squares(fun, u0, jac=jac, bounds=(0.0, 1.0), method="trf", max_nfev=max_nfev,
+                        x_scale=1.0, xtol=1e-4, ftol=1e-4)
+    u = res.x if 2 * res.cost <= float(np.sum(fun(u0) ** 2)) else u0
+    eff = effects_of(u)
+    r = residuals_many(plant, segments, calibration, [eff])[0]
+    return Fitted([(s, [float(v) for v in vals]) for s, vals in eff], float(np.sum(r * r)), count[0],
+                  segment_cost(r, segments))
+
+
+def grid_search(plant: Plant, segments, calibration, fixed: Effects,
+                sites: Sequence[EffectSite]) -> list[Fitted]:
+    """The best grid point of each site (one new effect on top of `fixed`), all in few passes."""
+    sets, owner = [], []
+    for i, site in enumerate(sites):
+        for point in grid_points(site.params):
+            sets.append(list(fixed) + [(site, point)])
+            owner.append(i)
+    res = residuals_many(plant, segments, calibration, sets)
+    best: dict[int, Fitted] = {}
+    for i, eff, r in zip(owner, sets, res):
+        cost = segment_cost(r, segments)
+        if i not in best or cost < best[i].fit_cost:
+            best[i] = Fitted([(s, list(v)) for s, v in eff], float(np.sum(r * r)), 0, cost)
+    counts = {i: owner.count(i) for i in best}
+    return [Fitted(best[i].effects, best[i].fit_sse, counts[i], best[i].fit_cost) for i in range(len(sites))]
+
+
+def calibrate(plant: Plant, segments, max_nfev: int = 10) -> tuple[dict[str, float], float]:
+    """Least-squares calibration of the plant's calibration parameters on a reference log.
+    Returns (calibration, fit SSE)."""
+    specs = list(plant.calibration_params())
+    if not specs:
+        return {}, float("nan")
+    names = [p.name for p in specs]
+
+    def cal_of(u):
+        return dict(zip(names, _to_x(specs, u)))
+
+    pairs_fn = getattr(plant, "simulate_pairs", None) or getattr(plant, "simulate_variants", None)
+
+    def run(u_list):
+        if pairs_fn is not None:  # one batched replay for all evaluations
+            sims = pairs_fn(segments, [(cal_of(u), []) for u in u_list])
+        else:
+            sims = [plant.simulate(segments, cal_of(u), []) for u in u_list]
+        return [residuals(sim, segments).ravel() for sim in sims]
+
+    def fun(u):
+        return run([u])[0]
+
+    def jac(u):
+        steps = [FD_STEP if u[i] + FD_STEP <= 1.0 else -FD_STEP for i in range(len(u))]
+        r = run([u] + [u + np.eye(len(u))[i] * steps[i] for i in range(len(u))])
+        return np.column_stack([(r[i + 1] - r[0]) / steps[i] for i in range(len(u))])
+
+    u0 = _to_u(specs, [p.start for p in specs])
+    res = least_squares(fun, u0, jac=jac, bounds=(0.0, 1.0), method="trf", max_nfev=max_nfev, xtol=1e-4, ftol=1e-4)
+    cost0 = float(np.sum(fun(u0) ** 2))
+    u = res.x if 2 * res.cost <= cost0 else u0
+    return cal_of(u), min(2 * float(res.cost), cost0)
+
+
+def zoom_search(plant: Plant, segments, calibration, fixed: Effects, found: Sequence[Fitted],
+                sites: Sequence[EffectSite], points: int = 5) -> list[Fitted]:
+    """A finer grid around each found point (one grid spacing either way for one parameter,
+    half a spacing for several), all sites in one batched replay; keeps the better point."""
+    sets, owner = [], []
+    for i, (f, site) in enumerate(zip(found, sites)):
+        if len(site.params) == 1:
+            s = site.params[0]
+            step = (s.hi - s.lo) / (GRID_1D - 1)
+            x = f.effects[-1][1][0]
+            for v in np.linspace(max(s.lo, x - step), min(s.hi, x + step), points):
+                sets.append(list(fixed) + [(site, [float(v)])])
+                owner.append(i)
+            continue
+        # several parameters: 3 per axis at half the grid spacing around the point
+        axes = []
+        for s, x in zip(site.params, f.effects[-1][1]):
+            h = 0.5 * (s.hi - s.lo) / GRID_ND
+            axes.append(sorted({float(np.clip(x + d, s.lo, s.hi)) for d in (-h, 0.0, h)}))
+        for point in itertools.product(*axes):
+            sets.append(list(fixed) + [(site, list(point))])
+            owner.append(i)
+    out = list(found)
+    for i, eff, r in zip(owner, sets, residuals_many(plant, segments, calibration, sets)):
+        cost = segment_cost(r, segments)
+        if cost < out[i].fit_cost:
+            out[i] = Fitted([(s, list(v)) for s, v in eff], float(np.sum(r * r)), out[i].evaluations + points, cost)
+    return out
+
+
+SCAN_POINTS = 25  # fine scan of a one-parameter candidate before least squares (1/12 grid step apart)
+
+
+def fine_scan(plant: Plant, segments, calibration, fixed: Effects, found: Fitted, site: EffectSite,
+              points: int = SCAN_POINTS) -> Fitted:
+    """A one-parameter candidate scanned over one grid step either side of its point on all
+    `segments`, keeping the best. Why: a loose joint's limit cycle makes its cost rugged at a
+    few per cent of the play (a replay either keeps the cycle's phase or loses it), so the
+    zoom on the grid's few segments can pick a lucky dip, and least squares from there stalls
+    in it (docs/gap.md, "Backlash")."""
+    if len(site.params) != 1:
+        return found
+    s = site.params[0]
+    half = (s.hi - s.lo) / (GRID_1D - 1)
+    x = found.effects[-1][1][0]
+    sets = [list(fixed) + [(site, [float(v)])] for v in np.linspace(max(s.lo, x - half), min(s.hi, x + half), points)]
+    sets.append(list(fixed) + [(site, [float(x)])])
+    res = residuals_many(plant, segments, calibration, sets)
+    cost = [segment_cost(r, segments) for r in res]
+    i = int(np.argmin(cost))
+    return Fitted([(e, list(v)) for e, v in sets[i]], float(np.sum(res[i] ** 2)), found.evaluations + len(sets), cost[i])
+
