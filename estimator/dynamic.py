@@ -317,8 +317,7 @@ class DynamicModel:
 
     @classmethod
     def from_stored(cls, s: model_store.StoredModel, where: str = "model") -> "DynamicModel":
-        if s.kind != KIND:
-            raise model_store.ModelFormatError(f"{where}: holds a {s.kind!r} model, not {KIND!r}")
+        model_store.require_kind(s, KIND, where)
         if tuple(s.joints) != JOINT_NAMES:
             raise model_store.ModelFormatError(f"{where}: joints {s.joints} are not {JOINT_NAMES}")
         margins = s.array("margins", (3,), where)

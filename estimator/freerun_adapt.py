@@ -1,48 +1,13 @@
 """Online adaptation of one leg's free-run model from the free part of its finished swings.
 
-Why after the fact. The contact decision runs on the descent, so the descent is what the model
-must get right; but while a leg descends nobody knows yet which samples are free. Once the swing
-is over they are known: a detection never comes before the contact it reports except when it is
-premature, and then everything before it was free too; a true detection comes at most a few ticks
-(`MARGIN`) after the contact. So each swing's samples from the lift-off re-anchor up to `MARGIN`
-ticks before the detection are a free segment (a swing that ended without a detection gives its
-ascent only: a missed contact cannot be located). Learning from the ascent alone does not carry
-over the apex (oe.py); the segment spans ascent, apex and the free descent.
-
-What a segment does. It is replayed, exactly as the live estimator ran it (same state anchors),
-through a recursive prediction-error update (`FastRecursivePredictionError`) of a *candidate*
-copy of the accepted parameters, a descent sample weighing DESCENT_WEIGHT ascent samples; the decision keeps using the accepted parameters meanwhile.
-The work is spread over later `update` calls (`WORK_PER_CALL`), never done in one tick.
-
-Bounds, so it cannot drift:
-  * projection: after every step each adapted parameter stays within
-    |p - p_trained| <= BOUND_RAD / psi_rms (psi_rms: the RMS sensitivity of the predicted position
-    to that parameter on training motion), i.e. no single parameter can move the free run by more
-    than about BOUND_RAD (10 AX-12 ticks) over training-like motion;
-  * covariance: after each segment, each joint's trace(P) is brought back between COV_FLOOR x
-    and 1 x its prior trace (forgetting cannot inflate it past the prior, nor can it collapse
-    so that the adaptation stops tracking);
-  * acceptance: the candidate replaces the accepted parameters only if its free-run squared error
-    is no larger than the *trained* model's on the segment it learned from and on the last
-    accepted segment (held out from this fit). A segment that holds contact teaches a model that
-    predicts a blocked leg; such a model loses on free motion, so it is refused. An unchanged leg
-    therefore never ends up with a model that is worse than the trained one on its recent motion.
-    A candidate must also not lose far to the accepted model on that held-out segment (more
-    than HELD_OUT_SLACK times the accepted model's error there): where the trained model is far
-    off (a rubber band on the femur), a candidate that learned a late detection's contact still
-    beats it, but loses to the accepted model by 90-200x (measured; clean candidates 0.5-1.07x).
-    A leg that itself changed makes every new candidate lose on the old segment: after
-    MAX_GUARDED in a row the next one is let in, so the adaptation follows the leg.
-    The error is weighed as the fit weighs it (a descent sample DESCENT_WEIGHT times): the
-    unweighted error, ~2/3 ascent, let a candidate in that beat the trained model on the ascent
-    and lost to it on the descent (measured, contact benchmark rubber(t) adapted, leg RR: femur
-    descent error up to 11.7 mrad against the trained model's 5.6, and 6 premature stops in one
-    1 m walk; weighed: none).
-
-Decision levels. The held-out check runs the accepted candidate on the previous accepted segment,
-which it was not fitted on; its residuals on that segment's descent are kept (`descents`), and a
-`levels_job` given by the estimator turns the newest of them into the leg's own decision levels
-(`own_levels`, oe.py "Thresholds under adaptation"), inside the same work budget.
+A finished swing's samples from the lift-off re-anchor up to MARGIN ticks before its detection
+(the ascent alone if nothing was detected) are free: a `FreeSegment`. It is replayed, as the live
+estimator ran it, through a recursive prediction-error update of a candidate copy of the accepted
+parameters (descent samples weighing DESCENT_WEIGHT), spread over later `update` calls. The
+candidate stays within BOUND_RAD of the trained model and is accepted only if it is no worse than
+the trained model on its segment and on the last accepted one, nor far worse than the accepted
+model there (HELD_OUT_SLACK; waived after MAX_GUARDED refusals: the leg changed). The accepted
+models' held-out descents give the leg its own decision levels. Why: docs/design/online-adaptation.md.
 """
 from __future__ import annotations
 
@@ -52,44 +17,25 @@ import numpy as np
 
 from estimator.freerun import ADAPTED_INDEX, FastRecursivePredictionError, LegModel
 
-MARGIN = 2  # ticks before a detection that may already hold the contact: covers a latency of 2
-# (the benchmark's median; a 3-tick detection leaves its first contact sample in, where the
-# deflection is still within the error clip)
+MARGIN = 2  # ticks before a detection that may already hold the contact (the benchmark's median latency)
 MIN_SAMPLES = 20  # shorter free segments carry too little to learn from
 MAX_SAMPLES = 400  # a segment longer than this (a stuck swing) is cut to its first MAX_SAMPLES
-BOUND_RAD = 0.05  # projection region, in rad of free-run position per parameter (see above)
+BOUND_RAD = 0.05  # projection region: no parameter moves the free run by more than ~this (10 ticks)
 COV_FLOOR = 0.02  # trace(P) >= COV_FLOOR x prior trace: adaptation keeps tracking
 FORGETTING = 0.998
-# A free descent sample counts as this many ascent samples in the update: the decision runs on
-# the descent, and a premature stop leaves only a few of them per swing. Measured (contact
-# benchmark walks, adapted, foot-lever decision with its drift then set from the one-sided
-# residual): 20 -> rubber(f,t) 25 premature per 100 swings, 60 -> 1.0, 200 -> 7.6 (rubber(t)
-# 6.5 / 5.6 / 4.8); with the final calibration, 60 gives 0 and 0.98 (benchmark 09:37Z).
-DESCENT_WEIGHT = 60.0
+DESCENT_WEIGHT = 60.0  # a free descent sample counts as this many ascent samples (the decision's part)
 TIE = 1e-12  # rad^2 per sample: squared errors this close are equal (float rounding, far below
 # the 1-tick resolution, 2.6e-5 rad^2); a noise-free segment of the trained model ties with it
-# The held-out guard (module doc): measured ratio candidate / accepted on the held-out segment,
-# contact benchmark replays: clean candidates 0.46-1.07, a candidate that learned a contact 92-204.
-HELD_OUT_SLACK = 1.5
+HELD_OUT_SLACK = 1.5  # a candidate may lose to the accepted model on the held-out segment up to this
 MAX_GUARDED = 3  # consecutive guarded refusals before the next candidate is let in
 PRIOR_SAMPLES = 300.0  # the trained parameters count as this many samples (a few swings)
-MAX_ERROR = 0.01  # rad: per-sample error clip of the update (one wild sample cannot throw the
-# candidate far; measured: a 0.05 clip with a 100-sample prior did worse on rubber(f))
+MAX_ERROR = 0.01  # rad: per-sample error clip of the update (one wild sample cannot throw the candidate far)
 # Work units per `update` call: one replayed RPEM step costs 1 (~40 us), one evaluation tick of a
 # free run 0.1 (~4 us), so a call spends at most ~40-50 us on adaptation.
 WORK_PER_CALL = 1.0
 FIT_COST = 1.0
 EVAL_COST = 0.1
-# The leg's own decision levels (`SwingReplayAdaptation.own_levels`) come from the free descents
-# of its most recent accepted segments, each run by the model accepted on the next one (held out
-# from that model's fit), as few as hold LEVEL_SAMPLES. 200 (about five swings of a leg): the
-# levels, and with them the push test (oe.py), are in place before the contact benchmark's scored
-# walks begin; at 500 (~14 swings, five expected exceedances of the 0.99 quantile) they arrived
-# during them. The 0.99 quantile of 200 samples rests on its top two; h and r_max keep their
-# safety factors. Measured (benchmark protocol, rubber(f) adapted, rough seeds 1-2, push test
-# on): 500: 2 touchdowns of 198 late (> 3 ticks), 300: 1 of 201, 200: 0 of 201 (seeds 3-4, not in
-# the benchmark: 0 of 198); rubber(f,t) at 500: 4 of 204, at 200: 1 of 204.
-LEVEL_SAMPLES = 200
+LEVEL_SAMPLES = 200  # held-out descent samples behind a leg's own levels (~5 swings: in place early)
 
 
 @dataclass(frozen=True)
@@ -135,7 +81,7 @@ def free_run_sse(model: LegModel, seg: FreeSegment, descent_out: list | None = N
 def _judge(model: LegModel, seg: FreeSegment, stats: dict, key: str, descent_out: list | None = None):
     """Generator (work units): stats[key] = the error acceptance judges `model` on, over `seg`:
     the free-run error the fit minimises, a descent sample weighing DESCENT_WEIGHT (the decision
-    runs on the descent; module doc, acceptance)."""
+    runs on the descent)."""
     gen = free_run_sse(model, seg, descent_out, DESCENT_WEIGHT)
     while True:
         try:
@@ -286,8 +232,7 @@ class SwingReplayAdaptation:
         # Out of sample: the accepted model on the segment it was not fitted on. Only accepted
         # segments enter (a refused one may hold a contact).
         # The newest descents that hold LEVEL_SAMPLES: the fewest swings, so the levels follow
-        # the model in use (measured: a window of 16 kept the first, still unadapted, swings of
-        # rubber(f) for 16 swings, their residual above the trained levels).
+        # the model in use (a fixed window of swings kept stale, unadapted residuals).
         self.descents.append(descent)
         while len(self.descents) > 1 and sum(len(d) for d in self.descents[1:]) >= LEVEL_SAMPLES:
             self.descents.pop(0)

@@ -228,9 +228,20 @@ def parse_model(data: bytes, where: str = "model", kind: str | None = None) -> S
         raise ModelFormatError(f"{where}: metadata has an invalid history or joint list")
     if stored.leg is not None and not isinstance(stored.leg, str):
         raise ModelFormatError(f"{where}: metadata leg {stored.leg!r} is not a leg name")
-    if kind is not None and stored.kind != kind:
-        raise ModelFormatError(f"{where}: holds a {stored.kind!r} model, not {kind!r}")
+    if kind is not None:
+        require_kind(stored, kind, where)
     return stored
+
+
+def require_kind(stored: StoredModel, kind: str | tuple[str, ...], where: str = "model",
+                 family: str | None = None) -> None:
+    """Refuse a stored model of another kind: `kind` one name, or a tuple of the kinds a
+    `family` of models shares (e.g. the regressors). The one kind check of every model class."""
+    kinds = (kind,) if isinstance(kind, str) else tuple(kind)
+    if stored.kind in kinds:
+        return
+    wanted = repr(kinds[0]) if family is None else f"a {family} ({', '.join(kinds)})"
+    raise ModelFormatError(f"{where}: holds a {stored.kind!r} model, not {wanted}")
 
 
 def _typed(meta: dict, key: str, typ: type):

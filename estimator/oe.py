@@ -1,278 +1,32 @@
-"""Our contact estimator: the free-run model, a CUSUM decision on its own error statistics, and
-online adaptation of each leg's model during free motion.
+"""Our contact estimator (kind `oe`): a free-run model of each leg, a one-sided CUSUM decision
+on its own free-motion error statistics (`estimator.oe_decision`), and online adaptation of
+each leg's model from the free part of its finished swings (`estimator.freerun_adapt`).
 
-Decision (per joint j, during the descent). The free-run residual r = expected - measured is
-counted the way a touchdown moves the joint: the ground can only push the foot up, and a push
-turns femur and tibia the way their foot lever d z_foot / d theta points (`FootLever`, from the
-link lengths), so d = -r * lever_j (lever_j in [-1, 1], full from LEVER_FULL on). A contact
-makes d grow positive; in free motion d is small. A residual the other way is not a contact,
-however large: before this rule, d was signed along the model's own velocity, and a leg with a
-rubber band on the femur, held ~10 ticks below a goal parked at the femur limit at the apex
-while the model moved on towards it, read as blocked (measured, contact benchmark, rubber(t)
-unadapted: 80.7 premature stops per 100 swings before, 0 after; rubber(f) adapted 81.4 -> 0).
-The band's lead now costs recall instead on an unadapted femur (rubber(f), rubber(f,t): every
-touchdown late, the contact must first make up the offset); adaptation learns it within about
-two swings per leg (measured: the first 12 swings of the warm-up late, none after).
-A one-sided CUSUM accumulates what exceeds the free-motion level:
-    S_j(k) = max(0, S_j(k-1) + d_j(k) - drift_j)
-Contact when S_j > h_j on a checked joint, or when d_j exceeds the largest free-motion level
-r_max_j (a blow that needs no accumulation); on a leg deciding on its own levels, also when
-the push test below fires. drift_j, h_j and r_max_j all come from the
-model's free-run residuals on free motion of the same kind as the decision is made on (the
-descents of swings in the air, `calibrate`), never from a hand-set constant: drift_j is a high
-quantile of |r_j| (the residual's size in free motion, either way), h_j the largest CUSUM the
-free data produced times a safety factor, r_max_j the largest |r_j| times a safety factor.
-
-Adaptation (`estimator.freerun_adapt`). Each swing's goals and measurements from the lift-off
-re-anchor on are recorded; when the leg's next swing starts, the part known to be free (up to
-`MARGIN` ticks before the detection, or the ascent alone if nothing was detected) is replayed
-through a recursive prediction-error update of a candidate copy of the leg's parameters, spread
-over the following update calls. The candidate is projected into a region around the trained
-parameters and replaces them (from the next swing start on) only if its free-run error on that
-segment and on the last accepted one is no larger than the trained model's. Why descents too:
-learning from the ascent alone (the earlier design, live RPEM after LIFT_OFF_TICKS) does not
-carry over the apex, where the goal reverses and a leg with a spring, friction or play lingers
-where the model moves on, so the descent's residual grew as under a contact (premature stops;
-measured: weight(t) 29/100, loosen(t) 28.7/100 against 0 unadapted). Also tried and measured
-worse: a Kalman observer with a per-swing load state, an EKF adapting the parameters as states.
-
-Thresholds under adaptation. A leg starts on drift, h and r_max calibrated on the trained model;
-once its adaptation has accepted models, it decides on its own levels (`own_levels_job`): what
-`calibrate` gives on the free descents of its most recent accepted segments, each run by the
-model accepted next, which was not fitted on it (out of sample), as few segments as hold
-`freerun_adapt.LEVEL_SAMPLES` (the levels follow the model in use), each level capped at the
-trained one. Why: the acceptance rule only admits a model whose free-run error on the leg's
-recent free motion is no larger than the trained model's, so the trained levels bound it from
-above, but loosely: on rubber(f) the adapted femur's free |r| 0.99 quantile on rough walks is
-4.5 mrad against the trained 7.2 (measured), and a touchdown had to climb the difference, a tick
-late on 22 % of touchdowns (pooled, 4 walks). An unchanged leg, whose candidates rarely beat the
-trained model, keeps the trained levels. Measured (benchmark protocol, rough seeds 1-4, adapted):
-rubber(f) 3-tick detections 22.2 % -> 14.9 %, misses (> 3 ticks) 4/405 -> 2/402, premature 0.
-
-Push test (legs on their own levels). The per-joint rule asks each joint alone whether it turned
-the way a vertical push turns it. A bump's edge pushes the foot up and inward; the tibia then
-turns inward, against its vertical lever, and only the femur counts (measured: the rubber(f)
-adapted touchdowns 4 ticks late in the contact benchmark were these, front legs, the tibia
-residual 9-27 mrad the other way). So a leg on its own levels also tests the upward push that
-both joints imply together (`upward_push`, e_z J^-T (measured - expected), the two servos taken
-as equally stiff), with a one-sided CUSUM whose drift, h and r_max `own_levels_job` sets on the
-same free descents by the same rule. Only there: J^-T mixes both joints' residuals, so a model
-that does not fit the leg reads its unmodelled torque as a force. Measured (first detections
-recomputed on logged walks, push levels from vanilla free descents): rubber(t) unadapted raised
-100 false alarms in 102 swings; on adapted legs with their own push levels, none new.
-
-State. Reset from the measurement (at rest) at swing start, as the gait requires; the position is
-re-anchored on the measurement twice more, never the velocity: after the lift-off ticks (a loaded
-leg springs back as its foot unloads, which no free-motion model knows) and at the first tick of
-the descent, the last instant known to be free. The decision then sees only what the descent
-itself does.
+Per swing: the state is reset from the measurement at swing start and re-anchored on it (the
+position, never the velocity) after LIFT_OFF_TICKS, when the foot has unloaded, and at the first
+tick of the descent, the last instant known to be free: the decision then sees only what the
+descent itself does. A swing runs on one model and one set of levels from start to end; an
+adapted leg switches at the next swing start. Decisions, alternatives and measurements:
+docs/design/oe-estimator.md, docs/design/online-adaptation.md.
 """
 from __future__ import annotations
 
-import heapq
-import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from estimator import model_store
 from estimator.freerun import N_FEATURES, GravityShape, LegModel
-from estimator.freerun_adapt import EVAL_COST, MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
+from estimator.freerun_adapt import MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
+from estimator.oe_decision import (  # noqa: F401 (Calibration, FootLever: part of this module's API)
+    DRIFT_QUANTILE, H_SAFETY, R_MAX_SAFETY, Calibration, FootLever, default_lever, lever_scale,
+    lever_signed, own_levels_job, upward_push,
+)
 from gait.contact import Estimate
 from gait.robot import JOINT_NAMES
-from hal.ax12 import RAD_PER_TICK
 
 KIND = "oe"
-DRIFT_QUANTILE = 0.99  # free-motion d below this level does not accumulate
-H_SAFETY = 1.5  # h_j = H_SAFETY x the largest free-motion CUSUM, and at least H_MIN
-H_MIN = 2 * RAD_PER_TICK
-R_MAX_SAFETY = 1.3
 LIFT_OFF_TICKS = 25  # swing ticks before the first re-anchor: the foot is still unloading
-LEVER_FULL = 0.3  # normalised foot lever from which on a residual counts in full (FootLever)
-COS_TIBIA_MIN = 0.2  # |cos theta_t| below this: femur and tibia nearly in line, the push unobservable
-
-
-@dataclass(frozen=True)
-class Calibration:
-    """Decision statistics per joint, from free-run residuals on held-out free motion."""
-
-    drift: np.ndarray  # (3,) rad
-    cusum_h: np.ndarray  # (3,) rad
-    r_max: np.ndarray  # (3,) rad
-    checked: np.ndarray  # (3,) bool
-
-    def as_arrays(self) -> dict[str, np.ndarray]:
-        return {"drift": self.drift, "cusum_h": self.cusum_h, "r_max": self.r_max, "checked": self.checked}
-
-
-@dataclass(frozen=True)
-class FootLever:
-    """Which way an upward push of the ground on the foot turns femur and tibia: the sign of
-    d z_foot / d theta (DESIGN 4: z = a_f sin tf - a_t cos(tf + tt); the generalised force of a
-    vertical push F is F dz/dtheta). The ground can only push the foot up, so a touchdown moves
-    each joint the way its lever points, whatever the model is doing; a residual the other way
-    (a spring holding the femur below its goal at the apex, a model that leads the leg) is not
-    a contact."""
-
-    femur: float  # a_f, m
-    tibia: float  # a_t, m
-
-    @classmethod
-    def from_robot(cls, robot) -> FootLever:
-        return cls(robot.femur.length, robot.tibia.length)
-
-    def directions(self, th: np.ndarray) -> np.ndarray:
-        """(..., 3) joint angles -> (..., 3) directions in [-1, 1] (coxa 0: the push is vertical).
-        The lever, normalised by the longest it can be, over LEVER_FULL, clipped: where the
-        lever is short (the foot right below the knee for the tibia) a push hardly turns the
-        joint, and a residual there says little about contact either way."""
-        th = np.asarray(th, dtype=float)
-        s12 = np.sin(th[..., 1] + th[..., 2])
-        out = np.zeros_like(th)
-        lf = (self.femur * np.cos(th[..., 1]) + self.tibia * s12) / (self.femur + self.tibia)
-        out[..., 1] = np.clip(lf / LEVER_FULL, -1.0, 1.0)
-        out[..., 2] = np.clip(s12 / LEVER_FULL, -1.0, 1.0)
-        return out
-
-
-def directional(r: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Residual (expected - measured) counted the way a touchdown moves the joint
-    (`FootLever.directions`); the coxa, which the vertical push does not turn, unsigned."""
-    d = -r * directions
-    d[..., 0] = np.abs(r[..., 0])
-    return d
-
-
-def upward_push(r, th, a_f: float, a_t: float) -> float:
-    """The upward push of the ground on the foot that the residual (expected - measured) of
-    femur and tibia implies, for one tick in floats: F_z = e_z . J^-T (measured - expected), J the
-    sagittal foot Jacobian d(rho, z)/d(theta_f, theta_t) (DESIGN 4), both servos taken as equally
-    stiff (the same AX-12 position loop), times a_f: in rad, the femur deflection the same push
-    gives on a horizontal femur over a vertical tibia. Where `lever_signed` asks each joint
-    alone whether it turned the way a vertical push turns it, this weighs both together, so a
-    push up and inward (a bump's edge: tibia turned inward, against its vertical lever) counts
-    for what it is. 0 where femur and tibia are nearly in line (|cos theta_t| < COS_TIBIA_MIN)."""
-    ct = math.cos(th[2])
-    if abs(ct) < COS_TIBIA_MIN:
-        return 0.0
-    cft = math.cos(th[1] + th[2])
-    return (-r[1] * cft - r[2] * (a_f * math.sin(th[1]) / a_t - cft)) / ct
-
-
-_DEFAULT_LEVER: FootLever | None = None
-
-
-def default_lever() -> FootLever:
-    global _DEFAULT_LEVER
-    if _DEFAULT_LEVER is None:
-        from gait.robot import load_robot
-
-        _DEFAULT_LEVER = FootLever.from_robot(load_robot())
-    return _DEFAULT_LEVER
-
-
-def cusum_peaks(d_segments: list[np.ndarray], drift: np.ndarray) -> np.ndarray:
-    """Largest one-sided CUSUM of each joint over segments of directional residuals (T_i, J)."""
-    peak = np.zeros(len(drift))
-    for d in d_segments:
-        s = np.zeros(len(drift))
-        for row in d:
-            s = np.maximum(0.0, s + row - drift)
-            peak = np.maximum(peak, s)
-    return peak
-
-
-def calibrate(residuals: list[np.ndarray], directions: list[np.ndarray],
-              checked=(False, True, True)) -> Calibration:
-    """Decision statistics from free-motion segments: residuals (expected - measured) and the
-    touchdown directions (`FootLever.directions` of the model's positions), each a list of
-    (T_i, 3) arrays over the checked part of a swing."""
-    if any(not (np.abs(s) <= 1.0).all() for s in directions):
-        # e.g. model velocities, what this took before the foot-lever rule
-        raise ValueError("calibrate: directions must lie in [-1, 1], as FootLever.directions gives")
-    d = [directional(r, s) for r, s in zip(residuals, directions)]
-    # The levels are those of the residual's size in free motion, either way: a quantile of the
-    # one-sided d alone is set by the few free samples that lean the contact's way (measured: the
-    # tibia's fell to the 2-tick floor and a held-out free air swing in 12 raised an alarm).
-    size = np.abs(np.concatenate(residuals))
-    drift = np.quantile(size, DRIFT_QUANTILE, axis=0)
-    h = np.maximum(H_SAFETY * cusum_peaks(d, drift), H_MIN)
-    r_max = np.maximum(R_MAX_SAFETY * size.max(axis=0), H_MIN)
-    return Calibration(drift, h, r_max, np.asarray(checked, dtype=bool))
-
-
-def lever_scale(lever: FootLever) -> float:
-    """The femur lever's normalisation in `lever_signed`: full from LEVER_FULL on."""
-    return 1.0 / ((lever.femur + lever.tibia) * LEVER_FULL)
-
-
-def lever_signed(r, th, lf_scale: float, a_f: float, a_t: float) -> tuple:
-    """`directional(r, FootLever.directions(th))` for one tick, in floats (the per-tick path and
-    the own-levels job): |r| on the coxa, -r x the clipped foot lever on femur and tibia."""
-    s12 = math.sin(th[1] + th[2])
-    lf = lf_scale * (a_f * math.cos(th[1]) + a_t * s12)
-    lt = s12 / LEVER_FULL
-    return (abs(r[0]), -r[1] * (1.0 if lf > 1.0 else (-1.0 if lf < -1.0 else lf)),
-            -r[2] * (1.0 if lt > 1.0 else (-1.0 if lt < -1.0 else lt)))
-
-
-def _quantile(values: list[float], q: float) -> float:
-    """np.quantile's default (linear) estimate, in floats (no numpy call on the per-tick path);
-    a high quantile needs only the largest few values, not a full sort."""
-    n = len(values)
-    x = q * (n - 1)
-    lo = int(x)
-    top = heapq.nlargest(n - lo, values)  # top[i]: the (n - 1 - i)-th smallest
-    a_lo = top[-1]
-    a_hi = top[-2] if len(top) > 1 else a_lo
-    return a_lo + (a_hi - a_lo) * (x - lo)
-
-
-def own_levels_job(descents: list, trained: Calibration, lever: FootLever):
-    """Generator (work units of `freerun_adapt`): the decision levels `calibrate` gives on an
-    adapted leg's own free descents [(residual, expected) per tick], each no higher than the
-    trained model's, and the same three levels of the `upward_push` test (which has no trained
-    levels: module doc). Returns (drift, h, r_max, (push drift, push h, push r_max)).
-    Why: the trained levels are set on the trained model's air swings; the adapted model's
-    free residual on the leg it learned is smaller (measured, rubber(f) adapted, rough walks: femur
-    |r| 0.99 quantile 4.5 mrad against the trained 7.2), and the contact must first climb the gap
-    (a tick late on ~1 in 4 touchdowns). The trained levels stay an upper bound (the acceptance
-    rule of `freerun_adapt`), so a leg never becomes less sensitive than trained. In floats, one
-    descent or one joint per step: it runs inside the estimator's per-tick budget."""
-    lf_scale = lever_scale(lever)
-    a_f, a_t = lever.femur, lever.tibia
-    sizes: list[list[float]] = [[], [], [], []]  # |r| of coxa, femur, tibia; |push|
-    d_segments = []
-    for desc in descents:
-        ds = []
-        for r, th in desc:
-            p = upward_push(r, th, a_f, a_t)
-            ds.append(lever_signed(r, th, lf_scale, a_f, a_t) + (p,))
-            for j in range(3):
-                sizes[j].append(abs(r[j]))
-            sizes[3].append(abs(p))
-        d_segments.append(ds)
-        yield EVAL_COST * len(desc) / 4
-    drift, r_max = [], []
-    for j in range(4):
-        drift.append(_quantile(sizes[j], DRIFT_QUANTILE))
-        r_max.append(max(R_MAX_SAFETY * max(sizes[j]), H_MIN))
-        yield EVAL_COST * len(sizes[j]) / 100  # heapq.nlargest: ~30 us for 500 values
-    peak = [0.0, 0.0, 0.0, 0.0]
-    for ds in d_segments:  # cusum_peaks
-        c = [0.0, 0.0, 0.0, 0.0]
-        for row in ds:
-            for j in range(4):
-                v = c[j] + row[j] - drift[j]
-                c[j] = v if v > 0.0 else 0.0
-                if c[j] > peak[j]:
-                    peak[j] = c[j]
-        yield EVAL_COST * len(ds) / 4
-    h = [max(H_SAFETY * peak[j], H_MIN) for j in range(4)]
-    trained_levels = (trained.drift, trained.cusum_h, trained.r_max)
-    joints = [[min(lv[j], float(t[j])) for j in range(3)] for lv, t in zip((drift, h, r_max), trained_levels)]
-    return joints[0], joints[1], joints[2], (drift[3], h[3], r_max[3])
 
 
 class _LegState:
@@ -297,7 +51,7 @@ class _LegState:
         self.detected: int | None = None
 
     def free_segment(self) -> FreeSegment | None:
-        """The part of this swing known to be free of contact (module doc), or None."""
+        """The part of this swing known to be free of contact (`freerun_adapt`), or None."""
         if self.goals is None:
             return None
         if self.detected is not None:
@@ -340,8 +94,7 @@ class FreeRunModel:
 
     @classmethod
     def from_stored(cls, s: model_store.StoredModel, where: str = "model") -> "FreeRunModel":
-        if s.kind != KIND:
-            raise model_store.ModelFormatError(f"{where}: a {s.kind!r} model, not {KIND!r}")
+        model_store.require_kind(s, KIND, where)
         if tuple(s.joints) != JOINT_NAMES:
             raise model_store.ModelFormatError(f"{where}: joints {s.joints}, expected {JOINT_NAMES}")
         g = s.array("gravity", (2,), where)
@@ -409,7 +162,8 @@ class FreeRunEstimator:
         return self._levels.get(leg, self._trained_levels)
 
     def push_levels(self, leg: int) -> tuple | None:
-        """(drift, h, r_max) of the `upward_push` test of `leg`, or None: not tested (module doc)."""
+        """(drift, h, r_max) of the `upward_push` test of `leg`, or None: not tested (a leg on
+        the trained levels, or femur and tibia not both checked)."""
         return self._push.get(leg)
 
     def adaptation(self, leg: int) -> SwingReplayAdaptation:

@@ -25,29 +25,18 @@ from gait.robot import LEG_NAMES, Robot
 KINDS = ("threshold", "dynamic", "linear", "poly", "relu", "oe")
 ALIASES = {
     "ols": "linear",
-    # The estimator the project recommends: our output-error estimator with online adaptation.
-    # Contact benchmark (docs/contact-benchmark.md), rough terrain, tripod, triangular swings,
-    # trained on the vanilla leg only, adapting online: it meets recall >= 99 %, <= 1 premature
-    # stop per 100 swings and a median latency <= 2 ticks on all 7 Table 3 modifications (100 %,
-    # 0, 1-2 ticks in the run of 2026-12-18), where the seed's analytic model (the recommendation before) stops
-    # early 32-89 times per 100 swings on the three rubber-band legs; on flat, steps and rough
-    # ground both detect >= 95 % (oe >= 99 %) and oe has the lower latency. The analytic model stays better on the block trials T1-T6 (single swings
-    # checked from the first row, outside the gait's descent-only check): `dynamic` by name.
+    # The estimator the project recommends: our output-error estimator with online adaptation,
+    # the one that meets the contact benchmark's criteria on every leg modification
+    # (docs/design/contact-benchmark.md). `dynamic` stays better on the block trials T1-T6.
     "recommended": "oe",
 }
 NEEDS_MODEL = ("linear", "poly", "relu")
 # Trained by `scarab train vanilla.csv --kind oe --air-swings 60 --seed 0` on the seed's vanilla
 # dataset (LF, on the block); see estimator/models/README.md.
 DEFAULT_OE_MODEL = Path(__file__).with_name("models") / "oe-vanilla.model"
-# Online adaptation of oe (estimator.freerun_adapt: free segments of finished swings, projected,
-# accepted only if no worse than the trained model on the descent-weighted error, nor far worse
-# than the accepted one on the held-out segment) is on.
-# Measured in the contact benchmark (docs/contact-benchmark.md, 2026-12-18, MuJoCo 3.17):
-# adapted meets all three criteria on 7 of 7 modifications (recall 100 %, 0 premature, median
-# 1-2 ticks), unadapted on 5 (rubber(f), rubber(f,t): recall 0 %, every touchdown late, the
-# band's offset must first be made up). With adaptation on, 5 m rough tripod walks (seeds 1 and
-# 2, shipped model) do not fall: 256/256 touchdowns each, 0 premature, median latency 1. FreeRunEstimator(model, adapt=False) for
-# the unadapted model.
+# Online adaptation of oe (estimator.freerun_adapt) is on: unadapted, the rubber-band legs'
+# touchdowns come late (docs/design/contact-benchmark.md). FreeRunEstimator(model, adapt=False)
+# is the unadapted model.
 OE_ADAPT = True
 NO_MODEL = ("threshold",)
 
@@ -107,9 +96,7 @@ def _load(kind: str, path: Path):
     if not path.is_file():
         raise EstimatorSpecError(f"{path}: model file not found")
     try:
-        stored = model_store.load_model(path)
-        if stored.kind != kind:
-            raise EstimatorSpecError(f"{path}: holds a {stored.kind!r} model, not {kind!r}")
+        stored = model_store.load_model(path, kind)
         if kind == "dynamic":
             return DynamicModel.from_stored(stored, str(path))
         if kind == "oe":

@@ -202,8 +202,7 @@ class OneStepRegressor:
 
     @classmethod
     def from_stored(cls, s: model_store.StoredModel, where: str = "model") -> "OneStepRegressor":
-        if s.kind not in KINDS:
-            raise model_store.ModelFormatError(f"{where}: holds a {s.kind!r} model, not a regressor ({', '.join(KINDS)})")
+        model_store.require_kind(s, KINDS, where, family="regressor")
         if s.history < 1:
             raise model_store.ModelFormatError(f"{where}: history {s.history} must be >= 1")
         j = len(s.joints)

@@ -60,9 +60,8 @@ class FootTransform:
 def fit_plane(points: np.ndarray) -> tuple[float, float, float]:
     """Least-squares z = a x + b y + c through the points.
 
-    The centred 2x2 normal equations in closed form: this runs in the control tick, where
-    lstsq's SVD of a 6x3 matrix costs ~10x more; degenerate (collinear) footholds fall back
-    to lstsq's minimum-norm answer."""
+    The centred 2x2 normal equations in closed form, cheaper than lstsq's SVD in the control
+    tick; degenerate (collinear) footholds fall back to lstsq's minimum-norm answer."""
     pts = np.asarray(points, dtype=float)
     m = pts.mean(axis=0)
     d = pts - m
@@ -126,3 +125,44 @@ def body_step(
     rotation = r_move @ r_lev
     translation = -r_move @ (origin + d)
     return FootTransform(matrix_to_rotvec(rotation), translation)
+
+
+def smoothstep(u: float) -> float:
+    """3u^2 - 2u^3 on [0, 1]: a move that starts and ends at rest."""
+    return u * u * (3.0 - 2.0 * u)
+
+
+@dataclass
+class FeetMove:
+    """A straight Cartesian move of all feet from `start` to `end` (6, 3) over `ticks` ticks
+    (standing up, sitting down); `tick` counts the ticks done."""
+
+    start: np.ndarray
+    end: np.ndarray
+    ticks: int
+    tick: int = 0
+
+    def feet(self) -> np.ndarray:
+        return self.start + (self.end - self.start) * smoothstep(self.tick / self.ticks)
+
+    @property
+    def done(self) -> bool:
+        return self.tick >= self.ticks
+
+
+@dataclass
+class BodyPhase:
+    """One body phase: the stance feet `start` (6, 3) carried along `transform` over `ticks`
+    ticks; `tick` counts the ticks done."""
+
+    transform: FootTransform
+    start: np.ndarray
+    ticks: int
+    tick: int = 0
+
+    def feet(self) -> np.ndarray:
+        return self.transform.apply(self.start, smoothstep(self.tick / self.ticks))
+
+    @property
+    def done(self) -> bool:
+        return self.tick >= self.ticks

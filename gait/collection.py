@@ -3,19 +3,9 @@
 One leg follows a foot path in its leg frame, one sample per 100 Hz tick, open loop; the other
 legs hold their pose. The behaviour is pure (no I/O, no clock): `step(measured)` returns the 18
 goals of the next tick, like the `Controller`, so the same object drives the robot on its block
-and the simulated world, and a dataset from either comes from identical commands.
-
-Paths:
-* `random_target_path`: random foot targets in the operational space, the segments between
-  them interpolated in Cartesian space by a fixed step (the seed's 0.4 mm), n points per cm, or
-  a random 1-10 points per cm drawn per segment (section 5.11.1). The leg rests at some targets:
-  without samples of a leg at rest, a regressor never learns that a still goal means a still
-  leg, and the ReLU net keeps the static offset the seed reports (section 5.11.3).
-* `circle_path`: the contact trials' 10 cm circle run in 1 s (section 5.9), in the vertical plane
-  across the leg (all three joints move), starting at the top and descending first.
-* `triangle_path`: the deployment swing (section 5.10): an equilateral triangle of circumradius
-  5 cm in the vertical plane of the walking direction, sampled at the controller's swing step
-  with its corner ramps.
+and the simulated world, and a dataset from either comes from identical commands. The paths:
+random targets (`random_target_path`), the contact trials' circle (`circle_path`) and the
+deployment triangle (`triangle_path`).
 """
 from __future__ import annotations
 
@@ -26,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gait.kinematics import LegKinematics, robot_kinematics
-from gait.robot import LEG_NAMES, Robot
+from gait.robot import LEG_NAMES, Robot, leg_joints
 from gait.trajectory import interpolate_by_density, interpolate_by_step, sample_with_corner_ramps
 
 DT = 0.01  # s, one sample per control tick
@@ -135,7 +125,12 @@ def random_targets(kin: LegKinematics, n: int, rng: np.random.Generator,
 def random_target_path(kin: LegKinematics, start: np.ndarray, n_targets: int, interp: Interpolation,
                        rng: np.random.Generator, space: OperationalSpace = OperationalSpace(),
                        rests: Rests = Rests()) -> np.ndarray:
-    """Per-tick foot positions from `start` through `n_targets` random targets, resting at some."""
+    """Per-tick foot positions from `start` through `n_targets` random targets, resting at some.
+
+    Segments are interpolated in Cartesian space by a fixed step (the seed's 0.4 mm), n points
+    per cm, or a random 1-10 points per cm per segment (section 5.11.1). The rests matter:
+    without samples of a leg at rest, a regressor never learns that a still goal means a still
+    leg, and the ReLU net keeps the static offset the seed reports (section 5.11.3)."""
     if n_targets < 1:
         raise ValueError(f"need at least one target, got {n_targets}")
     pieces = [np.repeat(np.asarray(start, dtype=float)[None], rests.ticks[1], axis=0)]  # settle first
@@ -150,7 +145,9 @@ def random_target_path(kin: LegKinematics, start: np.ndarray, n_targets: int, in
 
 def circle_path(center, diameter: float = 0.10, ticks: int = 100) -> np.ndarray:
     """`ticks` samples of a full circle in the leg frame's y-z plane, from the top, descending
-    on the +y side first and ascending on the -y side; the last sample closes the circle."""
+    on the +y side first and ascending on the -y side; the last sample closes the circle. The
+    contact trials run a 10 cm circle in 1 s (seed section 5.9): across the leg, all three
+    joints move."""
     phi = 2.0 * math.pi * np.arange(1, ticks + 1) / ticks
     r = diameter / 2.0
     c = np.asarray(center, dtype=float)
@@ -178,7 +175,8 @@ def triangle_waypoints(bottom_mid, direction, circumradius: float = 0.05) -> np.
 
 def triangle_path(bottom_mid, direction, cycles: int, step: float, ramp: float,
                   circumradius: float = 0.05) -> np.ndarray:
-    """`cycles` loops of the deployment triangle sampled at `step` per tick with corner ramps."""
+    """`cycles` loops of the deployment triangle (seed section 5.10: circumradius 5 cm, in the
+    vertical plane of walking) sampled at the controller's swing `step` with its corner ramps."""
     loop = sample_with_corner_ramps(triangle_waypoints(bottom_mid, direction, circumradius), step, ramp)
     return np.concatenate([loop] * cycles)
 
@@ -230,7 +228,7 @@ class FootPathBehaviour:
 
     def goals(self, k: int) -> np.ndarray:
         q = self.hold.copy()
-        q[3 * self.leg : 3 * self.leg + 3] = self.leg_goals[min(k, len(self.leg_goals) - 1)]
+        q[leg_joints(self.leg)] = self.leg_goals[min(k, len(self.leg_goals) - 1)]
         return q
 
     def step(self, measured: np.ndarray | None = None) -> np.ndarray:
@@ -250,7 +248,7 @@ def random_targets_behaviour(robot: Robot, leg: str, n_targets: int, interp: Int
     if i < 0:
         raise ValueError(f"unknown leg {leg!r}; legs are {', '.join(LEG_NAMES)}")
     kin = robot_kinematics(robot)[i]
-    start = kin.fk(np.asarray(hold_joints, dtype=float)[3 * i : 3 * i + 3])
+    start = kin.fk(np.asarray(hold_joints, dtype=float)[leg_joints(i)])
     path = random_target_path(kin, start, n_targets, interp, np.random.default_rng(seed), space, rests)
     return FootPathBehaviour(robot, leg, path, hold_joints)
 
@@ -266,7 +264,7 @@ def trial_behaviour(robot: Robot, leg: str, start, trial: np.ndarray, hold_joint
     kin = robot_kinematics(robot)[i]
     trial = np.asarray(trial, dtype=float)
     first = np.asarray(start, dtype=float)
-    here = kin.fk(np.asarray(hold_joints, dtype=float)[3 * i : 3 * i + 3]) if from_hold else first
+    here = kin.fk(np.asarray(hold_joints, dtype=float)[leg_joints(i)]) if from_hold else first
     approach = approach_path(here, first, settle=settle)
     path = np.concatenate([approach, np.repeat(first[None], lead, axis=0), trial,
                            np.repeat(trial[-1:], tail, axis=0)])

@@ -1,11 +1,11 @@
 """Gait patterns (tripod, wave, pentapod) loaded from `gaits.toml` and validated."""
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 
 from gait.robot import LEG_NAMES
+from gait.toml_file import parse_toml
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ def parse_patterns(data: dict) -> dict[str, GaitPattern]:
 
 def load_patterns() -> dict[str, GaitPattern]:
     text = resources.files("gait").joinpath("gaits.toml").read_text()
-    return parse_patterns(tomllib.loads(text))
+    return parse_patterns(parse_toml(text, "<gaits.toml>"))
 
 
 GAITS = load_patterns()

@@ -7,15 +7,29 @@ from here, so the simulated robot can never drift from the configured one. A bad
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from gait.toml_file import load_toml, parse_toml
+
 LEG_NAMES = ("LF", "LM", "LR", "RF", "RM", "RR")
 JOINT_NAMES = ("coxa", "femur", "tibia")
 DEFAULT_ROBOT = "scarab.toml"
+N_JOINTS = len(LEG_NAMES) * len(JOINT_NAMES)
+
+
+def joint_name(j: int) -> str:
+    """The name of canonical joint j (0..17, leg-major in LEG_NAMES order): 4 -> "LM.femur"."""
+    if not 0 <= j < N_JOINTS:
+        raise ValueError(f"joint index {j} is outside 0..{N_JOINTS - 1}")
+    return f"{LEG_NAMES[j // 3]}.{JOINT_NAMES[j % 3]}"
+
+
+def leg_joints(leg: int) -> slice:
+    """Where leg `leg`'s coxa, femur and tibia sit in an 18-joint array."""
+    return slice(3 * leg, 3 * leg + 3)
 
 
 class RobotConfigError(ValueError):
@@ -302,18 +316,12 @@ def parse_robot(data: dict[str, Any]) -> Robot:
 def load_robot(path: str | Path | None = None) -> Robot:
     """Load a robot description; None loads the SCARAB default shipped with the package."""
     if path is None:
-        text = resources.files("gait").joinpath("robots", DEFAULT_ROBOT).read_text()
         where = f"<default {DEFAULT_ROBOT}>"
+        text = resources.files("gait").joinpath("robots", DEFAULT_ROBOT).read_text()
+        data = parse_toml(text, where, RobotConfigError)
     else:
         where = str(path)
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise RobotConfigError(f"{where}: cannot read: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise RobotConfigError(f"{where}: not valid TOML: {exc}") from None
+        data = load_toml(path, RobotConfigError)
     try:
         return parse_robot(data)
     except RobotConfigError as exc:

@@ -160,8 +160,7 @@ def sample_with_corner_ramps(
     a servo can follow without the overshoot a velocity jump causes at the apex of a swing.
     Around each corner the path is two pieces where d shrinks, then grows, linearly (up to the
     midpoints between corners), so the time t(s) = integral of ds / v(s) and its inverse are
-    closed-form on each. This runs in a control tick (the plan of one swing), where the
-    numerical integral it replaced cost ~250 us.
+    closed-form on each: this runs in a control tick (the plan of one swing).
     """
     seg = np.sqrt(np.square(np.diff(points, axis=0)).sum(axis=1))
     cum = np.concatenate([[0.0], np.cumsum(seg)])

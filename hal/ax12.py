@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gait.robot import JOINT_NAMES, LEG_NAMES, Robot
+from gait.robot import JOINT_NAMES, LEG_NAMES, N_JOINTS, Robot, joint_name
 
 
 @dataclass(frozen=True)
@@ -171,7 +171,7 @@ class JointMap:
 
     @staticmethod
     def names() -> tuple[str, ...]:
-        return tuple(f"{leg}.{joint}" for leg in LEG_NAMES for joint in JOINT_NAMES)
+        return tuple(joint_name(j) for j in range(N_JOINTS))
 
     def to_ticks(self, q) -> np.ndarray:
         return joint_to_ticks(q, self.sign, self.offset)

@@ -44,7 +44,7 @@ class BusTiming:
     """What bus time a transaction costs (s).
 
     transaction_s: one 2-byte READ round trip, host to host: ~1 ms on an FTDI adapter at
-                   latency timer 1 ms (reference §4.3), 0.2-0.5 ms on the pty emulator
+                   latency timer 1 ms (reference §4.3); the pty emulator: docs/design/servo-bus.md
     timeout_s:     what a READ that nobody answers costs (the driver's packet timeout)
     """
 
@@ -66,7 +66,7 @@ class BusTiming:
 
 
 FTDI = BusTiming()  # the real robot: FTDI USB adapter, latency timer 1 ms
-# the emulator on a pty in its own process: 0.2-0.5 ms per READ (`scarab bench bus`, 2 cores)
+# the emulator on a pty in its own process (measured: docs/design/servo-bus.md)
 PTY = BusTiming(transaction_s=0.5e-3)
 
 
@@ -102,8 +102,8 @@ class BusSchedule:
     limit:           fraction of the tick by which every read must be over, timeouts
                      included (the HAL starts no read it cannot finish by then and shortens
                      the timeout of a late one). 0.8 of 10 ms leaves 2 ms for the
-                     controller (p99 ~0.8 ms on the 2-core VM), the goal write, the hand-off
-                     back to the control thread and a late wake-up
+                     controller, the goal write, the hand-off back to the control thread
+                     and a late wake-up (docs/design/servo-bus.md)
     health_period_s: how often each servo's health registers are read
     reprobe_every:   ticks between re-probes of a lost servo
     """

@@ -104,6 +104,17 @@ class JointLog:
             return self
         return self.take(self.leg == name)
 
+    def one_leg(self, leg: str | None, purpose: str) -> tuple["JointLog", str | None]:
+        """(rows, leg name) of the one leg a job works on: `leg` if given, else the log's only
+        leg (None for a log without a leg column). A log of several legs needs `leg`; the
+        ValueError says which one to pick for what (`purpose`, e.g. "to fit")."""
+        legs = self.legs()
+        if leg is None and len(legs) > 1:
+            raise ValueError(f"the log holds legs {', '.join(legs)}; say which one {purpose}")
+        if leg is not None:
+            return self.select_leg(leg), leg
+        return self, (legs[0] if legs else None)
+
     def segment_bounds(self, gap_factor: float = GAP_FACTOR) -> list[tuple[int, int]]:
         """[start, stop) of the runs of consecutive ticks. A step outside
         (period/gap_factor, period*gap_factor) - a lost tick, a pause between recordings, a

@@ -29,13 +29,13 @@ endpoints. Unknown sections and keys are errors (a typo must not silently become
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 from gait.controller import GaitMode
 from gait.patterns import GAIT_NAMES
+from gait.toml_file import load_toml
 from gait.trajectory import SwingShape
 from scarabd.endpoints import (EndpointError, check_endpoint, default_command_endpoint, default_telemetry_endpoint,
                                is_local)
@@ -323,12 +323,4 @@ def parse_config(data: dict, where: str = "config") -> DaemonConfig:
 def load_config(path: str | Path | None) -> DaemonConfig:
     if path is None:
         return DaemonConfig()
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    return parse_config(data, str(path))
+    return parse_config(load_toml(path, ConfigError), str(path))

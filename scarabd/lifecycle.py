@@ -21,7 +21,8 @@ import numpy as np
 
 from estimator.guarded import GuardPolicy
 from gait.controller import CommandRejected, Controller, LegState, RobotState
-from scarabd.safety import FEMUR, SafetyConfig, SafetyWatch, joint_name
+from gait.robot import joint_name
+from scarabd.safety import FEMUR, SafetyConfig, SafetyWatch
 from scarabd.estimator_slots import EstimatorSlots, parse_legs
 
 
@@ -286,10 +287,9 @@ class Supervisor:
         announced the tick it counts as lost, and while active the safety watch decides: walk on
         five legs or stop safely (sit down, torque off), by [safety] on_servo_lost. One failed
         read is not a loss (a dropped or corrupt reply happens): LOST_AFTER_READS failed reads
-        in a row are. misses: the HAL's count of them (JointSample.misses); without it, every
-        not-ok tick counts as one. (Counting not-ok ticks on the Dynamixel bus, which reads a
-        stance joint every few ticks, turned one dropped reply into a "lost" servo and a safe
-        stop: 11 in a 3-minute soak at 1 % faults.)"""
+        in a row are. misses: the HAL's count of them (JointSample.misses), what counts on a
+        bus that reads a stance joint only every few ticks, where a not-ok tick is no failed
+        read; without it, every not-ok tick counts as one (docs/design/lifecycle.md)."""
         if misses is not None:
             self._failed_reads = np.asarray(misses)
         else:
@@ -326,7 +326,7 @@ class Supervisor:
         # A lost servo is its own layer (joints_lost); every other joint's age counts, whatever
         # its latest read did: on the Dynamixel bus a read the tick's limit cut short leaves the
         # joint not-ok without counting towards lost, and a joint left that way must still stop
-        # the robot once its value is stale_s old (excluding not-ok joints let it run on for ever).
+        # the robot once its value is stale_s old (docs/design/lifecycle.md).
         actions = safety.on_ages(sample.age, self._not_lost)
         if actions:
             self._act(actions)

@@ -1,7 +1,7 @@
 """structlog for the daemon: JSON lines off a terminal (journald), console format on one.
 
 Only the asyncio thread logs. The control thread bumps counters and posts to the bounded
-EventQueue; the asyncio side turns those events into log lines (see daemon_main).
+EventQueue; the asyncio side turns those events into log lines (see scarabd.event_log).
 """
 from __future__ import annotations
 

@@ -3,12 +3,10 @@
 The only code that touches the HAL while the daemon runs. Per tick it does O(1) work besides
 the controller: drains at most a few commands from `inbox`, bumps counters, writes timings into
 preallocated ring buffers and posts one `TickFrame` into the telemetry mailbox. It never logs,
-never blocks on the asyncio side and never allocates anything that outlives the tick (the frame
-is replaced by the next one), so the heap does not grow while it runs.
-
-Deadline policy: sleep until the absolute deadline; after the tick, the next deadline is the
-next one not yet passed. Deadlines that passed during a long tick are skipped and counted
-(an "overrun"), never caught up back to back; a streak of overruns makes the robot sit down.
+never blocks on the asyncio side and keeps nothing past the tick, so the heap does not grow.
+It sleeps until the absolute deadline; deadlines that pass during a long tick are skipped and
+counted (an "overrun"), never caught up back to back; a streak of overruns makes the robot sit
+down. The tick's shape and what it costs: docs/design/control-loop.md.
 """
 from __future__ import annotations
 
@@ -23,14 +21,19 @@ from gait.controller import CommandRejected, LegState, RobotState
 from hal.interface import HAL, HealthSource
 from scarabd.clock import PERIOD_NS, DeadlineSleeper, RealtimeStatus, make_realtime, next_deadline, share_fifo
 from scarabd.lifecycle import Lifecycle, Supervisor
-from scarabd.telemetry import POSE_ODOMETRY, EventQueue, Mailbox, TickFrame, distribution
+from scarabd.telemetry import POSE_ODOMETRY, EventQueue, LoopTiming, Mailbox, TickFrame, distribution
 
 STAT_FIELDS = ("period", "late", "read", "control", "write", "world", "post", "cpu")
 # Ticks between feeds of the temperature/load watch: 10 Hz from a HAL that fills arrays in place
-# (health_into, the emulator: microseconds). A HAL that only builds per-servo records (health(),
-# the Dynamixel HAL: ~1 ms on a loaded machine; its servos are health-read about once a second)
-# is polled once a second by its own thread, off the control thread, which then runs the watch.
+# (health_into, the emulator). A HAL that only builds per-servo records (health(), the Dynamixel
+# HAL: too slow for the tick, docs/design/control-loop.md) is polled once a second by its own
+# thread, off the control thread, which then runs the watch.
 HEALTH_EVERY, HEALTH_RECORDS_S = 10, 1.0
+# ControlLoop._ends: the tick's wake-up, then the end of each timed phase (monotonic ns);
+# _WITHIN marks a step inside a phase (no stamp)
+_WAKE, _READ, _CONTROL, _WRITE, _WORLD = range(5)
+_WITHIN = 0
+_NO_ARG = object()
 
 
 class LoopStats:
@@ -135,6 +138,9 @@ class ControlLoop:
         self.tick = 0
         self.heartbeat_ns = 0
         self._last_wake = 0
+        self._ends = [0] * 5  # see _WAKE.._WORLD
+        self._clock = time.monotonic_ns  # the tick's clock (_tick's argument)
+        self._cpu_ns = 0  # the latest controller step's CPU time
         self.rt: RealtimeStatus | None = None
         self.started = threading.Event()  # real-time setup done, first deadline armed
         self.finished = threading.Event()  # a requested shutdown completed (seated, torque off)
@@ -228,59 +234,80 @@ class ControlLoop:
             self.sup.overruns_exceeded(st.consecutive)
 
     def _tick(self, now: int, deadline: int, period: int, clock) -> None:
-        sup, hal = self.sup, self.hal
+        """One tick: read, drain commands, control, write, advance, post. Each step runs in
+        `_phase`, which stamps the end of its phase and turns an exception into ERROR: no more
+        writes, the operator decides; the tick goes on, so the world advances and a frame is posted."""
         self.tick += 1
-        sample = None
-        if sup.state is not Lifecycle.ERROR:
-            try:
-                # The bus schedule reads the joints of swinging legs every tick (last tick's states).
-                hal.set_swinging(swinging_legs(sup.ctl))
-                sample = hal.read()
-                sup.joints_lost(sample.ok, sample.misses)
-            except Exception as exc:  # the bus failed: stop writing, let the operator decide
-                sup.fail(f"hal read: {type(exc).__name__}: {exc}")
-            if sample is not None:
-                try:
-                    sup.watch(sample)
-                    if self._health_in_tick and self.tick % HEALTH_EVERY == 0:
-                        hal.health_into(sup.health_temperature, sup.health_load, sup.health_shutdown)
-                        sup.check_health(HEALTH_EVERY * self.period_ns / 1e9)
-                    elif self._health_ready.is_set():
-                        self._health_ready.clear()
-                        sup.check_health(HEALTH_RECORDS_S)
-                except Exception as exc:
-                    sup.fail(f"safety watch: {type(exc).__name__}: {exc}")
-        t1 = clock()
-
+        ends, self._clock = self._ends, clock
+        ends[_WAKE] = now
+        sample = self._phase(_WITHIN, "hal read", self._read_joints)  # None: in ERROR, or it failed
+        self._phase(_WITHIN, "hal read", self._count_lost, sample)
+        self._phase(_READ, "safety watch", self._watch, sample)
         self._drain_inbox()
-        goals = None
-        c0 = time.thread_time_ns()
-        if sample is not None and sup.state is not Lifecycle.ERROR:
-            try:
-                goals = sup.step(now, sample.position)
-            except Exception as exc:
-                sup.fail(f"controller: {type(exc).__name__}: {exc}")
-                goals = None
-        cpu = time.thread_time_ns() - c0
-        if sup.finished:
-            self.finished.set()
-        t2 = clock()
+        goals = self._phase(_CONTROL, "controller", self._control, sample)
+        self._phase(_WRITE, "hal write", self._write, goals)
+        self._phase(_WORLD, "hal advance", self.hal.advance)
+        self.heartbeat_ns = ends[_WORLD]
+        t = self._post(now, sample, period, now - deadline)
+        post = clock() - ends[_WORLD]
+        self.stats.record(t.period, t.late, t.read, t.control, t.write, t.world, post, t.cpu)
 
-        if goals is not None:
-            try:
-                hal.write(goals)
-            except Exception as exc:
-                sup.fail(f"hal write: {type(exc).__name__}: {exc}")
-        t3 = clock()
+    def _phase(self, end: int, name: str, step, arg=_NO_ARG):
+        """step(arg) -> its result, or None if it raised: then the supervisor goes to ERROR with
+        "<name>: <type>: <message>". Then stamps the end of phase `end` (_READ.._WORLD) into _ends.
+        (One optional argument, not *args: this runs six times a tick.)"""
         try:
-            hal.advance()
+            result = step() if arg is _NO_ARG else step(arg)
         except Exception as exc:
-            sup.fail(f"hal advance: {type(exc).__name__}: {exc}")
-        t4 = clock()
+            self.sup.fail(f"{name}: {type(exc).__name__}: {exc}")
+            result = None
+        if end != _WITHIN:
+            self._ends[end] = self._clock()
+        return result
 
-        self.heartbeat_ns = t4
-        self._post(now, sample, sup, (period, now - deadline, t1 - now, t2 - t1, t3 - t2, t4 - t3, cpu))
-        self.stats.record(period, now - deadline, t1 - now, t2 - t1, t3 - t2, t4 - t3, clock() - t4, cpu)
+    # --- the steps of a tick (each does nothing when there is nothing to do) ------------------
+    def _read_joints(self):
+        sup = self.sup
+        if sup.state is Lifecycle.ERROR:
+            return None
+        # The bus schedule reads the joints of swinging legs every tick (last tick's states).
+        self.hal.set_swinging(swinging_legs(sup.ctl))
+        return self.hal.read()
+
+    def _count_lost(self, sample) -> None:  # its own step: a failure here keeps the sample
+        if sample is not None:
+            self.sup.joints_lost(sample.ok, sample.misses)
+
+    def _watch(self, sample) -> None:
+        """The per-tick safety watch, and the temperature/load watch when its data is due."""
+        if sample is None:
+            return
+        sup = self.sup
+        sup.watch(sample)
+        if self._health_in_tick and self.tick % HEALTH_EVERY == 0:
+            self.hal.health_into(sup.health_temperature, sup.health_load, sup.health_shutdown)
+            sup.check_health(HEALTH_EVERY * self.period_ns / 1e9)
+        elif self._health_ready.is_set():
+            self._health_ready.clear()
+            sup.check_health(HEALTH_RECORDS_S)
+
+    def _control(self, sample):
+        """-> the goals of a controller step at the tick's wake-up (timed on the thread's CPU
+        clock), None without a sample or in ERROR."""
+        sup, goals = self.sup, None
+        c0 = time.thread_time_ns()
+        try:
+            if sample is not None and sup.state is not Lifecycle.ERROR:
+                goals = sup.step(self._ends[_WAKE], sample.position)
+        finally:
+            self._cpu_ns = time.thread_time_ns() - c0
+        if sup.finished:  # not reached when the step raised: the ERROR that follows is never finished
+            self.finished.set()
+        return goals
+
+    def _write(self, goals) -> None:
+        if goals is not None:
+            self.hal.write(goals)
 
     def _drain_inbox(self) -> None:
         sup = self.sup
@@ -300,9 +327,10 @@ class ControlLoop:
             except Exception as exc:  # a bug: answer, and keep the loop alive
                 fut.set_result(("internal", f"{type(exc).__name__}: {exc}"))
 
-    def _post(self, now: int, sample, sup: Supervisor, times: tuple) -> None:
+    def _post(self, now: int, sample, period: int, late: int) -> LoopTiming:
+        """Put this tick's frame (plain, copied data) into the mailbox; -> its loop timing."""
+        sup, st, ends = self.sup, self.stats, self._ends
         ctl = sup.ctl
-        pose = None
         try:
             pose = self.hal.pose()
         except Exception:
@@ -310,15 +338,17 @@ class ControlLoop:
         if pose is None:
             self.odometry.update(ctl)
             pose = self.odometry.pose()
-        measured = sample.position.tolist() if sample is not None else ctl.measured.tolist()
-        hal_time = float(sample.t) if sample is not None else None
-        st = self.stats
-        period, late, read, control, write, world, cpu = times
-        loop = (period, late, st.overruns, st.skipped, read, control, write, world, cpu,
-                bool(self.rt and self.rt.fifo))
-        age = sample.age.tolist() if sample is not None else None
-        ok = sample.ok.tolist() if sample is not None else None
-        lost = sup.lost_joints if sample is not None else None  # a frozenset: never mutated, safe to hand over
-        self.mailbox.put(TickFrame(self.tick, now, self.tick, sup.state.value, sup.torque_on,
-                                   ctl.snapshot(), measured, hal_time, pose, sup.command_state(now),
-                                   loop, age, ok, sup.safety_state(), lost))
+        timing = LoopTiming(
+            period=period, late=late, overruns=st.overruns, skipped=st.skipped,
+            read=ends[_READ] - now, control=ends[_CONTROL] - ends[_READ], write=ends[_WRITE] - ends[_CONTROL],
+            world=ends[_WORLD] - ends[_WRITE], cpu=self._cpu_ns, fifo=bool(self.rt and self.rt.fifo))
+        got = sample is not None
+        self.mailbox.put(TickFrame(
+            seq=self.tick, t_ns=now, tick=self.tick, lifecycle=sup.state.value, torque=sup.torque_on,
+            snapshot=ctl.snapshot(), measured=(sample.position if got else ctl.measured).tolist(),
+            hal_time=float(sample.t) if got else None, pose=pose, command=sup.command_state(now),
+            loop=timing, age=sample.age.tolist() if got else None, ok=sample.ok.tolist() if got else None,
+            safety=sup.safety_state(),
+            lost=sup.lost_joints if got else None,  # a frozenset: never mutated, safe to hand over
+        ))
+        return timing

@@ -28,17 +28,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gait.robot import JOINT_NAMES, LEG_NAMES
+from gait.robot import JOINT_NAMES, LEG_NAMES, joint_name  # noqa: F401 (joint_name: re-exported)
 
 AX12_SHUTDOWN_C = 70.0  # the servo's own Temperature Limit (control table 11, default)
 ON_SERVO_LOST = ("stop", "five_legs")
 COOL_MARGIN_C = 5.0  # torque comes back this far below the reduce threshold
 FEMUR = JOINT_NAMES.index("femur")
 NO_ACTIONS: tuple = ()
-
-
-def joint_name(j: int) -> str:
-    return f"{LEG_NAMES[j // 3]}.{JOINT_NAMES[j % 3]}"
 
 
 def parse_joint(text: str) -> int:

@@ -16,6 +16,7 @@ Within schema 1 keys are only added; readers ignore unknown keys (reference 3.3)
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass
 from typing import Any, Callable
 
 from gait.robot import LEG_NAMES
@@ -31,24 +32,45 @@ POSE_ODOMETRY = "commanded_odometry"  # the commanded velocity integrated while 
 # --- hand-off from the control thread -----------------------------------------------------------
 
 
+@dataclass(slots=True, kw_only=True)
+class LoopTiming:
+    """One tick's timing (ns) and the loop's counters, as the tick message's "loop" map has them."""
+
+    period: int  # wake-up to wake-up; 0 when the previous deadline was skipped
+    late: int  # wake-up past the deadline
+    overruns: int  # ticks so far that ran past the next deadline (LoopStats.overruns)
+    skipped: int  # deadlines skipped because of them (LoopStats.skipped)
+    read: int  # the timed phases of the tick (PHASES)
+    control: int
+    write: int
+    world: int
+    cpu: int  # the controller step's thread CPU time
+    fifo: bool  # the control thread runs SCHED_FIFO
+
+
+@dataclass(slots=True, kw_only=True)
 class TickFrame:
     """What one tick hands to the asyncio side: plain data, owned by the reader once posted."""
 
-    __slots__ = ("seq", "t_ns", "tick", "lifecycle", "torque", "snapshot", "measured", "hal_time",
-                 "pose", "command", "loop", "age", "ok", "safety", "lost")
-
-    def __init__(self, seq, t_ns, tick, lifecycle, torque, snapshot, measured, hal_time, pose, command, loop,
-                 age=None, ok=None, safety=None, lost=None):
-        self.seq, self.t_ns, self.tick, self.lifecycle, self.torque = seq, t_ns, tick, lifecycle, torque
-        self.snapshot, self.measured, self.hal_time = snapshot, measured, hal_time
-        self.pose, self.command, self.loop = pose, command, loop
-        # per joint: ticks since the sample was read (0 = fresh) and False if its latest read
-        # got no good reply (stale now; one dropped reply does that)
-        self.age, self.ok = age, ok
-        # joints the supervisor counts as lost (Supervisor.lost_joints: LOST_AFTER_READS failed
-        # reads in a row), the ones servo_lost announced; None without a HAL sample
-        self.lost = lost
-        self.safety = safety  # scarabd.safety.SafetyWatch.snapshot(): what the safety layers did
+    seq: int
+    t_ns: int  # the tick's wake-up, monotonic
+    tick: int
+    lifecycle: str  # Lifecycle value
+    torque: bool
+    snapshot: dict  # Controller.snapshot()
+    measured: list  # 18 joint positions (the sample's, else the controller's)
+    hal_time: float | None  # the sample's HAL time; None without a HAL sample
+    pose: tuple | None  # (source, x, y, z, yaw, tilt), see pose_dict
+    command: dict  # Supervisor.command_state()
+    loop: LoopTiming
+    # per joint: ticks since the sample was read (0 = fresh) and False if its latest read got
+    # no good reply (stale now; one dropped reply does that); None without a HAL sample
+    age: list | None = None
+    ok: list | None = None
+    safety: dict | None = None  # scarabd.safety.SafetyWatch.snapshot(): what the safety layers did
+    # joints the supervisor counts as lost (Supervisor.lost_joints: LOST_AFTER_READS failed reads
+    # in a row), the ones servo_lost announced; None without a HAL sample
+    lost: frozenset | None = None
 
 
 class Mailbox:
@@ -150,7 +172,7 @@ def tick_message(f: TickFrame, t0_ns: int) -> dict:
     s = f.snapshot
     goal = s["goals"]
     legs = s["legs"]
-    period, late, overruns, skipped, read, control, write, world, cpu, fifo = f.loop
+    t = f.loop
     return {
         "schema": SCHEMA,
         "type": "tick",
@@ -176,10 +198,10 @@ def tick_message(f: TickFrame, t0_ns: int) -> dict:
         "estimator": s.get("estimator_detail"),
         "safety": f.safety,
         "loop": {
-            "period_us": period / 1e3, "late_us": late / 1e3, "overruns": overruns,
-            "skipped": skipped, "fifo": fifo, "control_cpu_us": cpu / 1e3,
-            "phase_us": {"read": read / 1e3, "control": control / 1e3, "write": write / 1e3,
-                         "world": world / 1e3},
+            "period_us": t.period / 1e3, "late_us": t.late / 1e3, "overruns": t.overruns,
+            "skipped": t.skipped, "fifo": t.fifo, "control_cpu_us": t.cpu / 1e3,
+            "phase_us": {"read": t.read / 1e3, "control": t.control / 1e3, "write": t.write / 1e3,
+                         "world": t.world / 1e3},
         },
     }
 

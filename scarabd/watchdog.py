@@ -18,6 +18,10 @@ without one (Restart=on-failure); a short hiccup costs one skipped ping and noth
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from scarabd.telemetry import TickFrame
 
 TICK_S = 0.01
 
@@ -40,9 +44,9 @@ class LoopSample:
     freshest_age_ticks: int | None  # min over joints of ticks since a good read; None = unknown
 
 
-def loop_sample(loop, frame, now_ns: int) -> LoopSample:
+def loop_sample(loop, frame: TickFrame | None, now_ns: int) -> LoopSample:
     """Read a LoopSample from a scarabd.loop.ControlLoop and its latest TickFrame (or None)."""
-    age = getattr(frame, "age", None) if frame is not None else None
+    age = frame.age if frame is not None else None
     return LoopSample(now_ns, loop.heartbeat_ns, loop.tick, loop.stats.skipped,
                       min(age) if age else None)
 

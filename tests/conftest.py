@@ -180,14 +180,14 @@ def subscribe():
 
 
 
-def scarab(*argv) -> int:
+def _scarab(*argv) -> int:
     """`scarab ARGV` in-process (no interpreter start-up); returns the exit status."""
     from lab.cli import toolbox
 
     return toolbox.main([str(a) for a in argv])
 
 
-def standing_controller(**kw):
+def _standing_controller(**kw):
     """A controller with the threshold estimator and ideal servos, stood up: (controller, joints)."""
     from estimator.threshold import ThresholdEstimator
     from gait.controller import Controller, RobotState
@@ -201,9 +201,27 @@ def standing_controller(**kw):
     return c, q
 
 
-def one_error_line(capsys) -> str:
-    """The one stderr line a user mistake gets (no traceback)."""
+def _one_error_line(capsys) -> str:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1, err
     assert "Traceback" not in err[0]
     return err[0]
+
+
+@pytest.fixture(scope="session")
+def scarab():
+    """scarab(*argv) -> exit status: the `scarab` tool run in-process (no interpreter start-up)."""
+    return _scarab
+
+
+@pytest.fixture(scope="session")
+def standing_controller():
+    """standing_controller(**Controller kwargs) -> (controller, joints): the threshold
+    estimator on ideal servos, stood up."""
+    return _standing_controller
+
+
+@pytest.fixture
+def error_line(capsys):
+    """error_line() -> the one stderr line a user mistake got since the last call (no traceback)."""
+    return lambda: _one_error_line(capsys)

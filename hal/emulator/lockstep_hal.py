@@ -77,13 +77,13 @@ class WorldLockstepHAL(HAL):
 
     def health(self):
         """Per servo, canonical order, from the servo model."""
-        from gait.robot import JOINT_NAMES, LEG_NAMES
+        from gait.robot import joint_name
         from hal.protocol1 import decode_error
 
         s = self.world.servos
         out = []
         for j in range(len(self.dead)):
-            name = f"{LEG_NAMES[j // 3]}.{JOINT_NAMES[j % 3]}"
+            name = joint_name(j)
             err = int(s.error[j])
             dead = bool(self.dead[j])
             out.append(ServoHealth(name, "world", j + 1, None if dead else float(s.voltage[j]),

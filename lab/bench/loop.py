@@ -72,7 +72,7 @@ def bench_loop(seconds: float, fifo: bool | None, load: bool, hal: str = "emulat
     load and scheduling, and reported beside the daemon's numbers."""
     from lab.bench.floor import run_floor
     from scarabd.config import DaemonConfig
-    from scarabd.daemon_main import Daemon
+    from scarabd.daemon import Daemon
     from scarabd.logging_setup import configure_logging
 
     configure_logging("error")  # the bench reports overruns itself

@@ -122,7 +122,8 @@ def _cmd_bench(args) -> int:
 
 # Modules that add their own subcommands: each has `register(subparsers)`, and its handlers
 # raise UserError for bad input. Imported lazily so `scarab walk` does not load sklearn.
-SUBCOMMAND_MODULES = ("lab.cli.emulate", "lab.cli.estimators", "lab.cli.log", "lab.cli.gap")
+SUBCOMMAND_MODULES = ("lab.cli.emulate", "lab.cli.collect", "lab.cli.estimators", "lab.cli.experiment",
+                      "lab.cli.log", "lab.cli.gap")
 
 
 def build_parser() -> argparse.ArgumentParser:

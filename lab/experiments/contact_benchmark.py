@@ -1,49 +1,13 @@
 """`scarab experiment contact-benchmark`: every contact estimator on the same scenarios.
 
-Estimators (`cb_models`): threshold, dynamic (the seed's analytic baseline), the seed's linear /
-poly / relu one-step regressors and our oe; every learned one trained on vanilla data only (the
-unmodified leg), by the benchmark or from its model directory.
-
-Scenarios, the same for every estimator:
-  trials   seed 5.9 T1-T6 on the block (LF, 10 cm circle in 1 s; T1 free, T2-T4 a slab met 7.5 /
-           4.5 / 1.5 cm above the lowest point, T5-T6 the femur meets a slab): each trial is one
-           swing checked from its first row, the estimator deciding with its own rule
-  flat, steps, rough   the tripod gait with triangular swings, adaptive mode, walking `distance`
-           m over that terrain (rough: several terrain seeds, pooled)
-  mod:NAME each Table 3 leg modification (every leg modified), tripod + triangle on rough
-           terrain; variant `vanilla` (the estimator as trained, adaptation off) and `adapted`
-           (for estimators that adapt: adaptation on through a warm-up walk on other rough
-           ground and on through the scored walk; `n/a` for the others)
-
-Metrics per estimator, scenario and variant (`cb_metrics`): touchdown recall (detected within 3
-ticks of the first tick that can show the contact / touchdowns), latency in ticks (median, p90),
-premature stops per 100 swings, late detections (the commanded foot travelled > 5 mm past where
-it was when the contact began), free-run cRMSE on free motion of that leg (restarted from the
-measurement every 100 ticks; the vanilla test half, the modification's Table 3 dataset, T1), and
-prediction time per leg-update in microseconds, measured around every estimator call in the walks.
-
-JSON `scarab-contact-benchmark/1`:
-  schema, quick, created_utc, wall_seconds
-  machine        {cpus, load_avg_start, load_avg_end, python, platform}
-  config         {walk_distance_m, warmup_distance_m, free_run_horizon_ticks, within_ticks,
-                  late_push_mm, must_show criteria, ...}
-  estimators     {kind: {label, adapts, trained_on, settings, training_code_sha256, model_file, from_cache,
-                  train_seconds, prediction_us_per_leg: {mean, median_of_walks, walks, calls}}}
-  scenarios      [{id, group (trials | terrain | modification), title, terrain, seeds,
-                  effects, free_motion}]
-  results        [{scenario, estimator, variant (vanilla | adapted), status (ok | n/a),
-                  swings, touchdowns, detected, late, missed, premature, no_ground, recall,
-                  premature_per_100_swings, latency_ticks {median, p90, max}, latencies [..],
-                  late_5mm, late_5mm_per_100_touchdowns, push_mm {median, p90, max},
-                  free_run_crmse, prediction_us_per_leg, walks [{seed, distance_m, fell}],
-                  fell, trials {T1: {kind, latency, first_flag_row, push_mm}} (trials only),
-                  warmup {distance_m, fell, seed}, adaptation_updates {after_warmup, at_end}
-                  (adapted only: adaptation steps summed over the six legs)}]
-  must_show      {criteria, rows [{scenario, estimator, variant, recall, premature_per_100_swings,
-                  median_latency, meets {recall, premature, median_latency, all}}],
-                  summary {"KIND (VARIANT)": {modifications, meeting_all, meets_all_on}}, holds (every
-                  modification), holds_on / fails_on (modifications where an oe variant meets all
-                  three and linear does not / the others)}
+`run_benchmark(plan, kinds)` trains (or reuses) each estimator on vanilla data only
+(`cb_models`), runs the seed's block trials T1-T6, tripod walks over flat, steps and rough
+terrain, and rough walks with each Table 3 leg modification (vanilla and, for estimators that
+adapt, adapted after a warm-up walk), scores them (`cb_metrics`) and returns the
+`scarab-contact-benchmark/1` document with the issue's must-show table (`must_show`). Scenarios,
+metrics and every JSON field are described where the report renders them
+(`cb_report.SCENARIOS_AND_SCHEMA`, in docs/contact-benchmark.md); the protocol's decisions and
+the verdict: docs/design/contact-benchmark.md.
 """
 from __future__ import annotations
 
@@ -92,8 +56,7 @@ class Plan:
 PLANS = {
     "full": Plan("full", "full", tuple(t[0] for t in ds.TRIALS), (("flat", (0,)), ("steps", (0,)), ("rough", (1, 2))),
                  # two rough seeds per modification, as the rough scenario: ~200 touchdowns, so the
-                 # 99 % recall verdict does not hang on a single touchdown of one 1 m walk (one seed:
-                 # rubber(f) adapted 98.0 % from 2 touchdowns at 4 ticks of 102, in session 5)
+                 # 99 % recall verdict does not hang on one touchdown (docs/design/contact-benchmark.md)
                  tuple(d.name for d in ds.TABLE3[1:]), (1, 2), 1.0, 0.6, 7, 6000, 60, 60),
     "quick": Plan("quick", "tiny", ("T1", "T4"), (("rough", (1,)),), ("weight(t)",), (1,), 0.4, 0.3, 7, 1500, 16, 15),
 }

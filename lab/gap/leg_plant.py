@@ -1,45 +1,24 @@
 """The SCARAB leg on its block as a fast numpy plant for the gap diagnosis (`--plant leg`).
 
-Why not replay through the MuJoCo world: diagnosing one log fits ~25 candidate effects with tens
-of replays each; the world runs all 18 joints at 1 kHz in a Python loop (~30x real time), so a
-5-minute log would take hours. This plant is the same physics written for one leg and vectorised
-over the replay segments (every segment advances in the same numpy operation), so a replay of
-the whole log costs as many numpy steps as one segment has physics steps.
-
-What it models, as the world does (hal/emulator/world.py, servo_model.py):
-  * the leg: estimator.dynamic.LegDynamics (point masses at the link centres plus thin-rod
-    inertia about them, gravity -z in the leg frame; the block keeps the trunk level),
-  * each joint's servo: rotor inertia, gear damping and gear (Coulomb) friction reflected to the
-    joint; the AX-12 firmware's compliance curve (margin, slope, punch, Torque Limit) on the
-    integer error between the goal ticks and the 10-bit potentiometer reading, at 1 kHz; the
-    DC motor line tau = k_t/R (d V - k_e w) (MotorConstants),
-  * the DESIGN 5.3 effects at the sites a leg on a block can show them: payload (mass at the
-    link's centre of mass; femur and tibia only - gravity does not load the coxa axis and its
-    inertia change is < 1 % of the rotor's), spring (on the link angle), backlash (a separate
-    motor body and link body with a free play between them; a soft tooth contact at the
-    ends), coulomb/viscous friction, gain, torque_limit, delay (goal line in 1 ms steps), offset.
-Coulomb friction and the backlash teeth are MuJoCo's soft constraints, as in the world (a hard
-stick-slip friction left the calibrated plant 0.34 mrad from a vanilla reference, the soft one
-0.16; a rigid inelastic tooth let a loose coxa's limit cycle drift out of phase). With a
-backlash, the leg runs at the world's 1 kHz and its friction and tooth forces are solved
-together through the links' mass matrix, damping implicit, as MuJoCo does (`coupled_step`):
-the free tibia link of a loose joint is pushed by the femur's gear friction, which the
-one-by-one solve missed (a 7 rad/s^2 error that lost a limit cycle's phase within 0.1 s).
-Where the motor sits inside the play, and the leg's speeds, at a segment's start are fitted
-on the log's rows before the segment (`_start_state`).
-
-Calibration parameters (what `--reference` fits): a torque scale of the servo drive, the gear
-damping and friction, and a transport delay, all global to the leg.
+`LegPlant` implements `lab.gap.plant.Plant`: the same physics as the MuJoCo world (the leg's
+`LegDynamics`, each joint's servo with rotor inertia, gear damping and friction, the AX-12
+firmware's compliance curve at 1 kHz, the DC motor line), written for one leg and vectorised over
+the replay segments and effect sets, so a replay of a whole log costs as many numpy steps as one
+segment has physics steps (`lab.gap.leg_physics`). It models the DESIGN 5.3 effects a leg on a
+block can show (no coxa payload: gravity does not load that axis), and with a backlash fits the
+hidden motor state at a segment's start on the log's rows before it (`_start_state`).
+`--reference` calibrates a torque scale, gear damping and friction, and a transport delay.
+Why a numpy plant, and what each modelling choice was measured against: docs/design/gap-leg-plant.md.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
 
 from estimator.dynamic import _ARRAY, LegDynamics
+from lab.gap.leg_physics import run
 from lab.gap.plant import EffectSite, Effects, ParamSpec, Segment
 from gait.robot import JOINT_NAMES, LEG_NAMES, Robot, load_robot
 from hal.ax12 import CENTER_TICK, MAX_TICK, RAD_PER_TICK, quantize_slope
@@ -51,62 +30,6 @@ MAX_DELAY = 0.1  # s, upper bound of the delay parameters
 START_GUESSES = 7  # motor places across the play tried on a segment's history (LegPlant._start_state)
 MOTOR_SPEED_GUESSES = (-1.0, 0.0, 1.0)  # rad/s, motor speed relative to the link's, times each place
 MIN_HISTORY = 10  # rows of history needed to fit them
-
-
-def _stick(v, d):
-    """Coulomb friction over one step: velocity change d (>= 0) removed, never reversing."""
-    return np.where(np.abs(v) <= d, 0.0, v - np.copysign(d, v))
-
-
-# MuJoCo's frictionloss is a soft constraint (default solref 0.02 1, solimp 0.9 0.95): below
-# the friction limit it does not stop the joint, it pulls the velocity towards a slow creep,
-# a = (1 - d) a0 - d b v with d = 0.9, b = 2 / (0.95 * 0.02 s). A gravity-loaded joint in the
-# servo's dead band therefore creeps to where the drive holds it, instead of sticking anywhere
-# the friction could hold (the hard-stick model leaves ~1 mrad there: docs/gap.md, "Floor").
-SOFT_IMPEDANCE = 0.9
-SOFT_B = 2.0 / (0.95 * 0.02)
-
-
-# The world's backlash tooth is a MuJoCo joint limit, solref "0.004 1" (world.PLAY_SOLREF),
-# default solimp (0.9 0.95 0.001 0.5 2): a critically damped contact of 4 ms that the link
-# penetrates, not a rigid inelastic stop. Over a limit cycle of the loose joint the difference
-# decides whether the cycle lasts.
-TOOTH_TC = 0.004
-TOOTH_IMP = (0.9, 0.95, 0.001)  # impedance at zero / full penetration, width (rad)
-TOOTH_B = 2.0 / (TOOTH_IMP[1] * TOOTH_TC)
-TOOTH_K = 1.0 / (TOOTH_IMP[1] ** 2 * TOOTH_TC ** 2)
-PLAY_DAMPING = 1e-4  # N*m*s/rad between motor and link inside the play (the world's, world.PLAY_DAMPING)
-
-
-def _soft_tooth(r, v, vm, vn, vmn, half, has_play, jr, ilink, dt):
-    """Link and motor velocities after a step with the tooth contact at |r| = half (r = link -
-    motor angle): the relative acceleration is pulled towards the limit's reference, as
-    MuJoCo's soft constraint does (a = (1 - d) a0 + d a_ref, pushing only). The impulse is
-    shared by the link (its diagonal inertia `ilink`) and the rotor. Only for `coupled = False`
-    (the plant before the coupled solve, kept for comparison in docs/gap.md)."""
-    pen = np.abs(r) - half
-    touch = has_play & (pen > 0)
-    if not touch.any():
-        return vn, vmn
-    s = np.sign(r)
-    a0 = s * ((vn - v) - (vmn - vm)) / dt  # outward relative acceleration without the tooth
-    x = np.clip(pen / TOOTH_IMP[2], 0.0, 1.0)
-    imp = TOOTH_IMP[0] + (TOOTH_IMP[1] - TOOTH_IMP[0]) * np.where(x < 0.5, 2 * x * x, 1 - 2 * (1 - x) ** 2)
-    aref = -TOOTH_B * s * (v - vm) - TOOTH_K * imp * pen
-    dvr = np.where(touch, dt * np.minimum(imp * (aref - a0), 0.0), 0.0)  # outward change, <= 0
-    return vn + s * dvr * jr / (jr + ilink), vmn - s * dvr * ilink / (jr + ilink)
-
-
-SOLVER_SWEEPS = 3  # Gauss-Seidel sweeps of the coupled constraint solve (weak couplings: converged)
-PLAY_SUBSTEPS = 10  # steps per tick with play: the world's 1 kHz (a loose joint's limit cycle is chaotic;
-                    # at 2 ms the replay from the world's exact state loses it within ~0.3 s, at 1 ms it holds)
-
-
-def _soft_friction(v0, v_free, d, dt):
-    """Friction over one step as MuJoCo's soft frictionloss: v0 the velocity before the step,
-    v_free after it without friction, d (>= 0) the most friction can remove (F dt / m)."""
-    need = SOFT_IMPEDANCE * (SOFT_B * dt * v0 + (v_free - v0))
-    return v_free - np.clip(need, -d, d)
 
 
 @dataclass(frozen=True)
@@ -179,7 +102,7 @@ class LegPlant:
         out = []
         for j, name in enumerate(JOINT_NAMES):
             if name == "coxa":
-                continue  # module docstring: a coxa payload does not show on the block
+                continue  # a coxa payload does not show on the block (module doc)
             m = r.links[j].mass
             out.append(EffectSite("payload", name, (ParamSpec("mass", -0.8 * m, 0.3, 0.0, "kg"),)))
         for name in JOINT_NAMES:
@@ -330,18 +253,12 @@ class LegPlant:
         q = out[0] - p.offset  # link angles
         v = np.tile(vel0, (M, 1))
         q, v, qm, vm = self._start_state(p, q, v, segments, M)
-        self._run(p, goal_ticks, q, v, qm, vm, out)
+        run(self, p, goal_ticks, q, v, qm, vm, out)
         return [[out[:n, m * S + i].copy() for i, n in enumerate(lengths)] for m in range(M)]
 
     soft_friction = True  # MuJoCo's soft frictionloss (as the world); False: hard stick-slip
     soft_tooth = True  # backlash teeth as the world's soft joint limit; False: inelastic, rigid
-    coupled = True  # with play: friction and teeth solved together (_run.coupled_step); False: one by one
-
-    def _friction_law(self, dt):
-        """(v0, v_free, d) -> velocity after a step with friction."""
-        if self.soft_friction:
-            return lambda v0, v_free, d: _soft_friction(v0, v_free, d, dt)
-        return lambda v0, v_free, d: _stick(v_free, d)
+    coupled = True  # with play: friction and teeth solved together (LegSteps.coupled_step); False: one by one
 
     def _start_state(self, p: _Folded, q, v, segments, M):
         """Link and motor angles and speeds at row 0: the measured link state (position of
@@ -393,7 +310,7 @@ class LegPlant:
         qmh, vmh = qh + frac * (pk.play / 2), vh + dvm * (pk.play > 0)
         out = np.empty_like(hq)
         out[0] = hq[0]
-        self._run(pk, ticks, qh, vh, qmh, vmh, out)
+        run(self, pk, ticks, qh, vh, qmh, vmh, out)
         sse = ((out - hq) ** 2).sum(axis=(0, 2)).reshape(K, M * S)
         # a history that does not tell (a still link) keeps the guess nearest the gravity side
         prior = np.abs(qmh - qh - np.tile(resting - q, (K, 1))).sum(axis=1).reshape(K, M * S)
@@ -406,249 +323,6 @@ class LegPlant:
         rel = np.clip(qmh[best] - qh[best], -half, half)
         return (np.where(has, q_fit, q), np.where(has, vh[best], v),
                 np.where(has, q_fit + rel, resting), np.where(has, vmh[best], v))
-
-    @staticmethod
-    def _mass_terms(p: _Folded, q, v):
-        """LegDynamics.terms at link angles q, speeds v, with the thin-rod inertia of each link
-        about its centre (the rods form, with the folded inertias)."""
-        c, f, t = q
-        vc, vf, vt = v
-        i_c, i_f, i_t = p.inertia
-        dcc, dff, dft, dtt, hc, hf, ht, gf, gt = p.leg.terms(q, v, _ARRAY)
-        sf, cf = np.sin(f), np.cos(f)
-        ss, cs = np.sin(f + t), np.cos(f + t)
-        vc2 = vc * vc
-        return (dcc + i_c + i_f * cf * cf + i_t * ss * ss, dff + i_f + i_t, dft + i_t, dtt + i_t,
-                hc - 2 * i_f * sf * cf * vf * vc + 2 * i_t * cs * ss * (vf + vt) * vc,
-                hf + i_f * vc2 * sf * cf - i_t * vc2 * cs * ss,
-                ht - i_t * vc2 * cs * ss, gf, gt)
-
-    def _run(self, p: _Folded, goal_ticks, q, v, qm, vm, out) -> None:
-        n_max, S, _ = goal_ticks.shape
-        has_play = p.play > 0
-        any_play = bool(has_play.any())
-        substeps = self.substeps
-        if any_play and self.coupled:
-            substeps = max(substeps, PLAY_SUBSTEPS)
-        dt = self.period / substeps
-        fr = self._friction_law(dt)
-        jr = self._armature
-        sign = self._sign
-        bias = CENTER_TICK + 0.5 + sign * (self._map_offset + p.offset) / RAD_PER_TICK
-        gain_tick = sign / RAD_PER_TICK
-        lut, lut0 = self._lut, MAX_TICK
-        half = p.play / 2
-        # joint coupled to its motor: friction and damping of gear and effect act together;
-        # with play the link side keeps only the positive extras (negative ones act on the
-        # motor, as in the world)
-        fric_rigid = np.maximum(p.friction + p.extra_friction, 0.0)
-        damp_rigid = p.damping + p.extra_damping
-        fric_link = np.maximum(p.extra_friction, 0.0)
-        damp_link = np.maximum(p.extra_damping, 0.0)
-        fric_motor = np.maximum(p.friction + np.minimum(p.extra_friction, 0.0), 0.0)
-        damp_motor = p.damping + np.minimum(p.extra_damping, 0.0)
-        drive, brake, cap = p.drive, p.brake, p.cap
-        capped = bool(np.isfinite(cap).any())
-        spring_k, spring_m = p.spring_k, p.spring_moment
-        delay = np.rint(p.delay_steps * (substeps / self.substeps)).astype(np.int64)  # (R,) physics steps
-        same_delay = bool((delay == delay[0]).all())
-        rows = np.arange(S)
-        rigid0 = ~has_play
-
-        def velocity_step(rigid, tau, v0, dm):
-            """Link velocities after dt; `rigid` joints carry their rotor (no play open)."""
-            dcc, dff, dft, dtt, hc, hf, ht, gf, gt = dm
-            arm = np.where(rigid, jr, 0.0)
-            fric = np.where(rigid, fric_rigid, fric_link)
-            damp = np.where(rigid, damp_rigid, damp_link)
-            link_tau = np.where(rigid, tau, 0.0) - damp * v0 - (spring_k * q - spring_m)
-            rc = link_tau[:, 0] - hc
-            rf = link_tau[:, 1] - hf - gf
-            rt = link_tau[:, 2] - ht - gt
-            mcc, mff, mtt = dcc + arm[:, 0], dff + arm[:, 1], dtt + arm[:, 2]
-            det = mff * mtt - dft * dft
-            vn = np.empty_like(v0)
-            vn[:, 0] = fr(v0[:, 0], v0[:, 0] + dt * rc / mcc, fric[:, 0] * dt / mcc)
-            vn[:, 1] = fr(v0[:, 1], v0[:, 1] + dt * (mtt * rf - dft * rt) / det, fric[:, 1] * dt / mff)
-            vn[:, 2] = fr(v0[:, 2], v0[:, 2] + dt * (mff * rt - dft * rf) / det, fric[:, 2] * dt / mtt)
-            return vn
-
-        # With play, friction and teeth are solved together (coupled_step). Constraints: per
-        # joint j, friction on the link ("L", j), on the motor ("M", j), the tooth ("T", j) on
-        # the distance half - |link - motor|. Only those some row can use are kept.
-        fric_l = np.where(rigid0, fric_rigid, fric_link)
-        fric_m = np.where(has_play, fric_motor, 0.0)
-        damp_l = np.where(rigid0, damp_rigid, damp_link)
-        cons = [("L", j) for j in range(3) if (fric_l[:, j] > 0).any()] \
-            + [("M", j) for j in range(3) if (fric_m[:, j] > 0).any()] + [("T", j) for j in range(3) if has_play[:, j].any()]
-        arm = np.where(rigid0, jr, 0.0)
-        im = 1.0 / jr
-        if any_play:
-            # MuJoCo regularises each constraint with its inverse inertia at qpos0 (all joints 0)
-            z = np.zeros(S)
-            dcc0, dff0, dft0, dtt0, *_ = self._mass_terms(p, (z, z, z), (z, z, z))
-            ml0 = _link_inverse(dcc0 + arm[:, 0], dff0 + arm[:, 1], dft0, dtt0 + arm[:, 2])
-            a0diag = {c: _cons_inverse_inertia(c, c, ml0, im, 1.0, 1.0) for c in cons}
-            couplings = [[k for k, ck in enumerate(cons) if k != i and _coupled(ci, ck)] for i, ci in enumerate(cons)]
-
-        def coupled_step(tau, dm):
-            """One step of links and motors with friction and teeth solved together, as the
-            world's solver does: a friction or tooth force on one joint also moves the others
-            through the links' mass matrix (a free tibia link hanging on a femur that its gear
-            friction brakes is pushed by that friction); damping implicit (MuJoCo's Euler)."""
-            dcc, dff, dft, dtt, hc, hf, ht, gf, gt = dm
-            r = q - qm
-            slip = np.where(has_play, PLAY_DAMPING * (v - vm), 0.0)  # the world's damping in the play
-            link_tau = np.where(rigid0, tau, 0.0) - damp_l * v - slip - (spring_k * q - spring_m)
-            force_l = [link_tau[:, 0] - hc, link_tau[:, 1] - hf - gf, link_tau[:, 2] - ht - gt]
-            force_m = tau - damp_motor * vm + slip
-            mcc, mff, mtt = dcc + arm[:, 0], dff + arm[:, 1], dtt + arm[:, 2]
-            ml = _link_inverse(mcc, mff, dft, mtt)
-            a0l = [ml[0, 0] * force_l[0], ml[1, 1] * force_l[1] + ml[1, 2] * force_l[2],
-                   ml[1, 2] * force_l[1] + ml[2, 2] * force_l[2]]
-            a0m = force_m * im
-            sv = -np.where(r >= 0, 1.0, -1.0)  # tooth direction: the distance grows with sv (link - motor)
-            pen = np.abs(r) - half
-            touch = has_play & (pen > 0)
-            x = np.clip(pen / TOOTH_IMP[2], 0.0, 1.0)
-            imp_t = TOOTH_IMP[0] + (TOOTH_IMP[1] - TOOTH_IMP[0]) * np.where(x < 0.5, 2 * x * x, 1 - 2 * (1 - x) ** 2)
-            b, lo, hi, diag = [], [], [], []
-            for kind, j in cons:  # reference minus unconstrained acceleration, bounds, A + R
-                if kind == "L":
-                    b.append(-SOFT_B * v[:, j] - a0l[j])
-                    lo.append(-fric_l[:, j]), hi.append(fric_l[:, j])
-                    imp = SOFT_IMPEDANCE
-                elif kind == "M":
-                    b.append(-SOFT_B * vm[:, j] - a0m[:, j])
-                    lo.append(-fric_m[:, j]), hi.append(fric_m[:, j])
-                    imp = SOFT_IMPEDANCE
-                else:
-                    jv, ja = sv[:, j] * (v[:, j] - vm[:, j]), sv[:, j] * (a0l[j] - a0m[:, j])
-                    b.append(-TOOTH_B * jv + TOOTH_K * imp_t[:, j] * pen[:, j] - ja)
-                    lo.append(0.0), hi.append(np.where(touch[:, j], np.inf, 0.0))
-                    imp = imp_t[:, j]
-                diag.append(_cons_inverse_inertia((kind, j), (kind, j), ml, im, sv[:, j], sv[:, j])
-                            + (1.0 - imp) / imp * a0diag[(kind, j)])
-            pairs = [[(k, _cons_inverse_inertia(cons[i], cons[k], ml, im, sv[:, cons[i][1]], sv[:, cons[k][1]]))
-                      for k in ks] for i, ks in enumerate(couplings)]
-            f = [np.zeros(S) for _ in cons]
-            for sweep in range(SOLVER_SWEEPS if len(cons) > 1 else 1):  # projected Gauss-Seidel
-                for i in range(len(cons)):
-                    g = b[i]
-                    for k, a_ik in pairs[i]:
-                        g = g - a_ik * f[k]
-                    f[i] = np.minimum(np.maximum(g / diag[i], lo[i]), hi[i])
-            gl, gm = list(force_l), force_m.copy()  # smooth + constraint forces
-            for (kind, j), fk in zip(cons, f):
-                if kind == "L":
-                    gl[j] = gl[j] + fk
-                elif kind == "M":
-                    gm[:, j] += fk
-                else:
-                    gl[j] = gl[j] + sv[:, j] * fk
-                    gm[:, j] -= sv[:, j] * fk
-            # implicit damping: (M + dt D) a = forces
-            v[:, 0] += dt * gl[0] / (mcc + dt * damp_l[:, 0])
-            mi = _link_inverse(mcc, mff + dt * damp_l[:, 1], dft, mtt + dt * damp_l[:, 2])
-            v[:, 1] += dt * (mi[1, 1] * gl[1] + mi[1, 2] * gl[2])
-            v[:, 2] += dt * (mi[1, 2] * gl[1] + mi[2, 2] * gl[2])
-            vm[:] = np.where(has_play, vm + dt * gm / (jr + dt * damp_motor), v)
-            q[:] += dt * v
-            qm[:] = np.where(has_play, qm + dt * vm, q)
-
-        for k in range(1, n_max):
-            for sub in range(substeps):
-                step = (k - 1) * substeps + sub
-                if same_delay:
-                    goal = goal_ticks[max(step - int(delay[0]), 0) // substeps]
-                else:
-                    goal = goal_ticks[np.maximum(step - delay, 0) // substeps, rows]
-                # servo: potentiometer on the output (link) shaft, integer error, compliance curve
-                pos = np.clip(np.floor(q * gain_tick + bias), 0, MAX_TICK)
-                err = (goal - pos).astype(np.int64) + lut0
-                tau = sign * drive * lut[err] - brake * (np.where(has_play, vm, v) if any_play else v)
-                if capped:
-                    tau = np.clip(tau, -cap, cap)
-                dm = self._mass_terms(p, (q[:, 0], q[:, 1], q[:, 2]), (v[:, 0], v[:, 1], v[:, 2]))
-                if not any_play:
-                    v[:] = velocity_step(rigid0, tau, v, dm)
-                    q += dt * v
-                    continue
-                # play: motor and link move apart until a tooth closes the play; the soft
-                # tooth pushes them back as the world's joint limit does; the rigid one
-                # (soft_tooth False) makes the pair one body for the step, momentum kept
-                if self.coupled:
-                    coupled_step(tau, dm)
-                    continue
-                vn = velocity_step(rigid0, tau, v, dm)
-                vmn = fr(vm, vm + dt * (tau - damp_motor * vm) / jr, fric_motor * dt / jr)
-                if self.soft_tooth:
-                    vn, vmn = _soft_tooth(q - qm, v, vm, vn, vmn, half, has_play, jr,
-                                          np.column_stack([dm[0], dm[1], dm[3]]), dt)
-                    q += dt * vn
-                    qm += dt * vmn
-                    vm[:] = vmn
-                    v[:] = vn
-                    continue
-                d = (q + dt * vn) - (qm + dt * vmn)
-                over = has_play & (np.abs(d) > half)
-                if over.any():
-                    ilink = np.column_stack([dm[0], dm[1], dm[3]])
-                    v0 = np.where(over, (jr * vm + ilink * v) / (jr + ilink), v)
-                    vn = velocity_step(~has_play | over, tau, v0, dm)
-                    q += dt * vn
-                    qm[:] = np.where(over, q - np.clip(d, -half, half), qm + dt * vmn)
-                    vm[:] = np.where(over, vn, vmn)
-                else:
-                    q += dt * vn
-                    qm += dt * vmn
-                    vm[:] = vmn
-                v[:] = vn
-            out[k] = q + p.offset
-
-
-def _link_inverse(mcc, mff, dft, mtt) -> dict:
-    """Inverse of the links' mass matrix (the coxa is decoupled from femur and tibia on the
-    block), as {(i, k): entry} for the non-zero entries."""
-    det = mff * mtt - dft * dft
-    return {(0, 0): 1.0 / mcc, (1, 1): mtt / det, (2, 2): mff / det, (1, 2): -dft / det, (2, 1): -dft / det}
-
-
-def _cons_dofs(c, s):
-    """A constraint's Jacobian as (dof kind, joint, coefficient): link friction on the link,
-    motor friction on the motor, the tooth on s * (link - motor)."""
-    kind, j = c
-    if kind == "L":
-        return (("l", j, 1.0),)
-    if kind == "M":
-        return (("m", j, 1.0),)
-    return (("l", j, s), ("m", j, -s))
-
-
-def _inverse_entry(a, b, ml, im):
-    """Entry of the inverse mass matrix of links and motors between dofs a and b, or None."""
-    if a[0] == b[0] == "l":
-        return ml.get((a[1], b[1]))
-    if a[0] == b[0] == "m" and a[1] == b[1]:
-        return im
-    return None
-
-
-def _cons_inverse_inertia(ci, ck, ml, im, si, sk):
-    """J_i M^-1 J_k^T between two constraints (MuJoCo's A)."""
-    total = 0.0
-    for a in _cons_dofs(ci, si):
-        for b in _cons_dofs(ck, sk):
-            e = _inverse_entry(a, b, ml, im)
-            if e is not None:
-                total = total + a[2] * b[2] * e
-    return total
-
-
-def _coupled(ci, ck) -> bool:
-    """Whether two constraints share inertia (a non-zero A entry)."""
-    ml = _link_inverse(1.0, 1.0, 0.0, 1.0)
-    return any(_inverse_entry(a, b, ml, 1.0) is not None for a in _cons_dofs(ci, 1.0) for b in _cons_dofs(ck, 1.0))
 
 
 def _stack(folds: list[_Folded], S: int) -> _Folded:

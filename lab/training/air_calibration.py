@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from lab.logio import JointLog
-from estimator.oe import Calibration, FootLever, FreeRunEstimator, FreeRunModel, calibrate
+from estimator.oe import FreeRunEstimator, FreeRunModel
+from estimator.oe_decision import Calibration, FootLever, calibrate
 from gait.air_swings import plan_air_swings
 from gait.kinematics import robot_kinematics
 from gait.robot import JOINT_NAMES, LEG_NAMES, Robot

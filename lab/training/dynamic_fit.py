@@ -19,13 +19,7 @@ def fit_dynamic(log: JointLog, robot: Robot | None = None, *, leg: str | None = 
     """Calibrate the model on contact-free motion: optionally the controller gain k_p (golden
     section on log k_p, minimising the `horizon`-tick free-run cRMSE - a swing's length), then
     the margins from the free-run residuals as for the regressors (quantile x factor, floor)."""
-    legs = log.legs()
-    if leg is None and len(legs) > 1:
-        raise ValueError(f"the log holds legs {', '.join(legs)}; say which one to fit")
-    if leg is not None:
-        log = log.select_leg(leg)
-    elif legs:
-        leg = legs[0]
+    log, leg = log.one_leg(leg, "to fit")
     if tuple(log.joints) != JOINT_NAMES:
         raise ValueError(f"the dynamic model needs joints {JOINT_NAMES}, the log has {log.joints}")
     model = DynamicModel.from_robot(robot, rods=rods)

@@ -136,9 +136,10 @@ def train_free_run(log: JointLog, robot, *, air_swings: JointLog | None = None,
     calibrate its decision on the descents of the air swings (else on held-out windows).
     progress(fraction) follows the fit."""
     from lab.training.air_calibration import descent_residuals
-    from estimator.oe import FootLever, FreeRunModel, calibrate
+    from estimator.oe import FreeRunModel
+    from estimator.oe_decision import FootLever, calibrate
 
-    log = log.select_leg(leg)
+    log, _ = log.one_leg(leg, "to fit")
     if log.contact is not None and log.contact.any():
         log = log.take(np.flatnonzero(~log.contact))  # free motion only (a gap marks each cut)
     fit_log, holdout = split_log(log)

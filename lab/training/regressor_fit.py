@@ -60,13 +60,7 @@ def train_regressor(
         raise ValueError(f"unknown regressor kind {kind!r}; kinds are {', '.join(KINDS)}")
     if history < 1:
         raise ValueError(f"history must be >= 1, got {history}")
-    legs = log.legs()
-    if leg is None and len(legs) > 1:
-        raise ValueError(f"the log holds legs {', '.join(legs)}; say which one to train on")
-    if leg is not None:
-        log = log.select_leg(leg)
-    elif legs:
-        leg = legs[0]
+    log, leg = log.one_leg(leg, "to train on")
     x, y = training_pairs(log, history)
     if len(x) < MIN_SAMPLES:
         raise ValueError(

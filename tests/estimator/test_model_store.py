@@ -67,6 +67,9 @@ def test_round_trip(tmp_path):
         s.array("w", (4, 3))
     with pytest.raises(ModelFormatError, match="holds a 'linear' model, not 'poly'"):
         load_model(p, kind="poly")
+    with pytest.raises(ModelFormatError, match=r"holds a 'linear' model, not a regressor \(poly, relu\)"):
+        model_store.require_kind(s, ("poly", "relu"), str(p), family="regressor")
+    model_store.require_kind(s, ("linear", "poly"), str(p), family="regressor")
     assert sorted(x.name for x in tmp_path.iterdir()) == ["m.model"]  # no temporary left
 
 

@@ -10,7 +10,8 @@ from lab.training.air_calibration import NEVER, replace_calibration
 from estimator.freerun import GravityShape, LegModel, step
 from estimator.freerun_adapt import (DESCENT_WEIGHT, MAX_GUARDED, FreeSegment, SwingReplayAdaptation,
                                      free_run_sse)
-from estimator.oe import FreeRunEstimator, FreeRunModel, calibrate, default_lever
+from estimator.oe import FreeRunEstimator, FreeRunModel
+from estimator.oe_decision import calibrate, default_lever
 from gait.robot import load_robot
 
 GRAV = GravityShape.from_robot(load_robot())

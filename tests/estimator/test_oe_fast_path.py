@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from conftest import one_error_line, scarab
 
 from estimator import registry
 from lab.training.air_calibration import NEVER, replace_calibration
 from estimator.freerun import GravityShape, step
-from estimator.oe import LIFT_OFF_TICKS, Calibration, FreeRunEstimator, FreeRunModel, time_update
+from estimator.oe import LIFT_OFF_TICKS, FreeRunEstimator, FreeRunModel, time_update
+from estimator.oe_decision import Calibration
 from gait.robot import load_robot
 
 ROBOT = load_robot()
@@ -101,10 +101,10 @@ def test_the_shipped_default_model_loads_with_validation_and_serves_every_leg():
     (["--kind", "oe", "--air-swings", "100000"], "--air-swings must be 0 to"),
     (["--kind", "linear", "--air-swings", "5"], "--air-swings applies to oe"),
 ])
-def test_train_refuses_bad_air_swing_counts(tmp_path, capsys, argv, message):
+def test_train_refuses_bad_air_swing_counts(tmp_path, argv, message, scarab, error_line):
     log = tmp_path / "free.csv"
     log.write_text("# scarab-log v1 period=0.01 source=test\nt,set_coxa,set_femur,set_tibia,"
                    "meas_coxa,meas_femur,meas_tibia\n0,0,0,0,0,0,0\n")
     assert scarab("train", log, *argv, "-o", tmp_path / "m.model") == 2
-    assert message in one_error_line(capsys)
+    assert message in error_line()
     assert not (tmp_path / "m.model").exists()

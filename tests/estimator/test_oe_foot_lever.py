@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from estimator.freerun import GravityShape
-from estimator.oe import Calibration, FootLever, FreeRunEstimator, FreeRunModel, directional, upward_push
+from estimator.oe import FreeRunEstimator, FreeRunModel
+from estimator.oe_decision import Calibration, FootLever, directional, upward_push
 from gait.robot import load_robot
 
 ROBOT = load_robot()

@@ -1,4 +1,4 @@
-"""An adapted leg's decision levels come from its own free descents (estimator.oe.own_levels_job,
+"""An adapted leg's decision levels come from its own free descents (estimator.oe_decision.own_levels_job,
 SwingReplayAdaptation.own_levels): what `calibrate` gives on the held-out descents of its accepted
 models, never above the trained levels, only once enough samples are in, and a contact is then
 seen sooner without alarms on free swings. With them comes the push test (oe.upward_push), which
@@ -17,7 +17,8 @@ from test_oe_adaptation import (
 )
 
 from estimator.freerun_adapt import LEVEL_SAMPLES
-from estimator.oe import H_MIN, FreeRunEstimator, calibrate, cusum_peaks, default_lever, upward_push
+from estimator.oe import FreeRunEstimator
+from estimator.oe_decision import H_MIN, calibrate, cusum_peaks, default_lever, upward_push
 
 NOISY = 0.002  # rad: the free swings the trained levels are calibrated on
 PLANT = spring_leg()
@@ -111,7 +112,7 @@ def test_own_levels_see_a_contact_sooner_and_raise_no_alarm_on_free_swings():
 
 
 def test_the_float_quantile_is_numpys():
-    from estimator.oe import _quantile
+    from estimator.oe_decision import _quantile
 
     rng = np.random.default_rng(3)
     for n in (1, 2, 7, 520):

@@ -7,17 +7,14 @@ from gait.controller import CommandRejected, Controller, LegState, RobotState
 from gait.patterns import GAITS, parse_patterns
 from gait.robot import load_robot
 
-from conftest import standing_controller
 
 ROBOT = load_robot()
-
-_standing = standing_controller
 
 
 @pytest.mark.parametrize("gait, support", [("tripod", 3), ("wave", 4), ("pentapod", 5)])
 @pytest.mark.parametrize("shape", ["triangle", "rectangle", "half-ellipse"])
-def test_each_gait_keeps_its_legs_in_stance_and_goals_continuous(gait, support, shape):
-    c, q = _standing(gait=gait, swing=shape)
+def test_each_gait_keeps_its_legs_in_stance_and_goals_continuous(gait, support, shape, standing_controller):
+    c, q = standing_controller(gait=gait, swing=shape)
     c.walk(1.0, 0.0, 0.2)
     swinging_seen = set()
     for _ in range(2500):
@@ -40,11 +37,11 @@ def test_gait_patterns_are_data_and_validated():
         parse_patterns({"bad": {"frames": [["XX"]]}})
 
 
-def test_lifecycle_and_rejected_commands():
+def test_lifecycle_and_rejected_commands(standing_controller):
     c = Controller(ROBOT, ThresholdEstimator())
     with pytest.raises(CommandRejected, match="stand up first"):
         c.walk(0.01, 0, 0)
-    c, q = _standing()
+    c, q = standing_controller()
     v = c.walk(5.0, 0.0, 0.0)
     assert 0 < v.vx < 5.0  # clamped to the longest stride
     with pytest.raises(CommandRejected, match="stop walking"):
@@ -64,26 +61,26 @@ def test_lifecycle_and_rejected_commands():
     assert np.allclose(q, c.sit_joints(), atol=1e-9)
 
 
-def test_missing_ground_ends_the_swing_at_the_final_position():
+def test_missing_ground_ends_the_swing_at_the_final_position(standing_controller):
     # Ideal servos never show an error: every swing ends at its final position.
-    c, q = _standing()
+    c, q = standing_controller()
     c.walk(1.0, 0, 0)
     for _ in range(400):
         q = c.step(q).copy()
     assert c.swings and all(r.reason == "final" for r in c.swings)
 
 
-def test_regular_mode_swings_open_loop():
-    c, q = _standing(mode="regular")
+def test_regular_mode_swings_open_loop(standing_controller):
+    c, q = standing_controller(mode="regular")
     c.walk(1.0, 0, 0)
     for _ in range(400):
         q = c.step(q).copy()
     assert c.swings and all(r.reason == "open_loop" for r in c.swings)
 
 
-def test_blocked_leg_is_detected_and_held():
+def test_blocked_leg_is_detected_and_held(standing_controller):
     # Joint measurements frozen for LF's femur while it descends -> growing error -> contact.
-    c, q = _standing()
+    c, q = standing_controller()
     c.walk(1.0, 0, 0)
     frozen = None
     for _ in range(400):

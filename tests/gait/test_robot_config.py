@@ -51,3 +51,34 @@ def test_unreadable_and_invalid_toml(tmp_path):
     bad.write_text("[robot\nname=1")
     with pytest.raises(RobotConfigError, match="not valid TOML"):
         load_robot(bad)
+
+
+def test_toml_errors_are_one_line_naming_the_file(tmp_path):
+    from gait.toml_file import load_toml
+
+    missing = tmp_path / "missing.toml"
+    with pytest.raises(ValueError) as err:
+        load_toml(missing)
+    assert str(err.value) == f"{missing}: cannot read: No such file or directory"
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[robot\nname=1")
+    with pytest.raises(RobotConfigError) as err:
+        load_toml(bad, RobotConfigError)
+    assert str(err.value).startswith(f"{bad}: not valid TOML: ")
+    good = tmp_path / "good.toml"
+    good.write_text("[a]\nb = 1\n")
+    assert load_toml(good) == {"a": {"b": 1}}
+
+
+def test_joint_names_and_slices_follow_the_canonical_order():
+    import numpy as np
+
+    from gait.robot import JOINT_NAMES, joint_name, leg_joints
+
+    assert joint_name(0) == "LF.coxa" and joint_name(4) == "LM.femur" and joint_name(17) == "RR.tibia"
+    assert [joint_name(j) for j in range(18)] == [f"{leg}.{j}" for leg in LEG_NAMES for j in JOINT_NAMES]
+    for bad in (-1, 18):
+        with pytest.raises(ValueError, match="outside 0..17"):
+            joint_name(bad)
+    q = np.arange(18)
+    assert [q[leg_joints(k)].tolist() for k in (0, 5)] == [[0, 1, 2], [15, 16, 17]]

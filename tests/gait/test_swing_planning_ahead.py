@@ -3,32 +3,29 @@ paths walked are exactly the ones planning at the frame start would give."""
 import numpy as np
 import pytest
 
-import gait.controller as controller_module
+import gait.strides as strides_module
 from gait.controller import FramePhase
 from gait.robot import load_robot
 
-from conftest import standing_controller
 
 ROBOT = load_robot()
-
-_standing = standing_controller
 
 
 def _count_plans(monkeypatch):
     calls = []
-    real = controller_module.plan_swing
+    real = strides_module.plan_swing
 
     def counting(*a, **k):
         calls.append(1)
         return real(*a, **k)
 
-    monkeypatch.setattr(controller_module, "plan_swing", counting)
+    monkeypatch.setattr(strides_module, "plan_swing", counting)
     return calls
 
 
 @pytest.mark.parametrize("gait", ["tripod", "wave", "pentapod"])
-def test_no_tick_plans_more_than_one_swing_once_walking(monkeypatch, gait):
-    c, q = _standing(gait=gait)
+def test_no_tick_plans_more_than_one_swing_once_walking(monkeypatch, gait, standing_controller):
+    c, q = standing_controller(gait=gait)
     c.walk(1.0, 0.0, 0.1)
     for _ in range(200):  # the first frame plans at its start: nothing was ahead of it
         q = c.step(q).copy()
@@ -41,20 +38,24 @@ def test_no_tick_plans_more_than_one_swing_once_walking(monkeypatch, gait):
     assert c.frame - frames >= 5
 
 
-def test_planned_ahead_swings_equal_swings_planned_at_the_frame_start():
-    c, q = _standing(gait="tripod")
+def test_planned_ahead_swings_equal_swings_planned_at_the_frame_start(standing_controller):
+    c, q = standing_controller(gait="tripod")
     c.walk(1.0, 0.0, 0.1)
     checked = 0
     for _ in range(1500):
         was_body = c.phase is FramePhase.BODY
         q = c.step(q).copy()
         if was_body and c.phase is FramePhase.SWING:  # this tick began a frame
-            for leg, sw in c._swing.items():
+            for leg, sw in _swings(c):
                 fresh = c._plan(c.feet[leg], _target(c, leg), True)
                 np.testing.assert_array_equal(sw.path.points, fresh.points)
                 np.testing.assert_array_equal(sw.path.descending, fresh.descending)
                 checked += 1
     assert checked >= 9
+
+
+def _swings(c):
+    return [(st.index, st.swing) for st in c._swinging]
 
 
 def _target(c, leg):
@@ -63,15 +64,15 @@ def _target(c, leg):
     return t
 
 
-def test_a_new_velocity_during_the_body_phase_is_planned_for_not_the_stale_plan():
-    c, q = _standing(gait="tripod")
+def test_a_new_velocity_during_the_body_phase_is_planned_for_not_the_stale_plan(standing_controller):
+    c, q = standing_controller(gait="tripod")
     c.walk(1.0, 0.0, 0.0)
-    while not (c.phase is FramePhase.BODY and c._body[3] > 10):
+    while not (c.phase is FramePhase.BODY and c._body.tick > 10):
         q = c.step(q).copy()
     c.walk(-1.0, 0.0, 0.0)  # after the next frame's swings were planned ahead
     while c.phase is FramePhase.BODY:
         q = c.step(q).copy()
-    for leg, sw in c._swing.items():
+    for leg, sw in _swings(c):
         fresh = c._plan(c.feet[leg], _target(c, leg), True)
         np.testing.assert_array_equal(sw.path.points, fresh.points)
         foothold = sw.path.points[sw.path.touchdown_index]

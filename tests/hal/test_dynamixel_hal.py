@@ -355,7 +355,7 @@ def test_a_bus_slower_than_planned_puts_stance_reads_off_instead_of_overrunning(
     put off, and no stance joint waits longer than MAX_CUT_WAIT ticks for its turn. At 2 ms the
     9 reads of a bus take >= 18 ms, past the 15 ms budget (75 % of the 20 ms tick) on any host;
     at 1 ms a fast host's pty fitted them (1.75 ms a read, 14 ms a tick) and nothing was cut."""
-    from hal.dynamixel_hal import MAX_CUT_WAIT
+    from hal.bus_worker import MAX_CUT_WAIT
 
     # (the tick's limit moved to its end: this is about the budget, which cuts stance reads only)
     with robot_on_ptys(**SLOW_PLAN, limit=1.0, packet_timeout_ms=50.0, lost_after=1000) as (emu, hal):
@@ -397,7 +397,7 @@ def test_a_bus_too_slow_for_its_swing_reads_still_reads_every_stance_joint():
     tick's limit and the last ones are cut every tick. A stance joint that has waited
     MAX_CUT_WAIT ticks goes first in the next one: LM (stance) is never starved into the
     0.5 s stale-data stop (before, it was never read at all)."""
-    from hal.dynamixel_hal import MAX_CUT_WAIT
+    from hal.bus_worker import MAX_CUT_WAIT
 
     with robot_on_ptys(timing=FTDI, tick_s=0.01, packet_timeout_ms=50.0, lost_after=1000) as (emu, hal):
         slow_every_read(hal, 0.001)

@@ -12,8 +12,6 @@ from lab.touchdowns import SwingOutcome
 from gait.kinematics import robot_kinematics
 from gait.robot import load_robot
 
-from conftest import scarab
-
 
 def swing(kind, latency=None, push=None):
     return Scored(SwingOutcome(0, "contact", 10, latency, kind), push)
@@ -125,35 +123,29 @@ def test_report_shows_the_must_show_table_and_embeds_its_figures(tmp_path):
 # --- the command line -------------------------------------------------------------------------------------
 
 
-def one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "Traceback" not in err[0], err
-    return err[0]
-
-
 @pytest.mark.parametrize("argv, message", [
     (["--estimators", "bogus"], "unknown estimator kind 'bogus'"),
     (["--profile", "tiny"], "--profile does not apply"),
     (["--estimators", ","], "no estimator named"),
 ])
-def test_bad_input_is_one_line_and_exit_2_with_no_output(tmp_path, capsys, argv, message):
+def test_bad_input_is_one_line_and_exit_2_with_no_output(tmp_path, argv, message, scarab, error_line):
     out = tmp_path / "cb.json"
     assert scarab("experiment", "contact-benchmark", "--json", out, *argv) == 2
-    assert message in one_error_line(capsys)
+    assert message in error_line()
     assert not out.exists()
 
 
-def test_missing_output_directory_and_options_of_other_experiments_are_refused(tmp_path, capsys):
+def test_missing_output_directory_and_options_of_other_experiments_are_refused(tmp_path, scarab, error_line):
     assert scarab("experiment", "contact-benchmark", "--json", tmp_path / "no" / "cb.json") == 2
-    assert "does not exist" in one_error_line(capsys)
+    assert "does not exist" in error_line()
     assert scarab("experiment", "contact-benchmark") == 2
-    assert "nothing to write" in one_error_line(capsys)
+    assert "nothing to write" in error_line()
     assert scarab("experiment", "history", "--quick", "--json", tmp_path / "h.json") == 2
-    assert "contact-benchmark only" in one_error_line(capsys)
+    assert "contact-benchmark only" in error_line()
 
 
 @pytest.mark.slow
-def test_quick_benchmark_end_to_end(tmp_path, capsys):
+def test_quick_benchmark_end_to_end(tmp_path, capsys, scarab):
     """The --quick subset (about a minute): every scenario scored for every estimator, outputs written."""
     out, plots = tmp_path / "cb.json", tmp_path / "fig"
     assert scarab("experiment", "contact-benchmark", "--quick", "--estimators", "threshold", "linear", "oe",

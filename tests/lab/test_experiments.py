@@ -149,7 +149,7 @@ def scarab(*argv) -> int:
     from lab.cli import toolbox
 
     saved = toolbox.SUBCOMMAND_MODULES
-    toolbox.SUBCOMMAND_MODULES = tuple(dict.fromkeys(saved + ("lab.cli.estimators",)))
+    toolbox.SUBCOMMAND_MODULES = tuple(dict.fromkeys(saved + ("lab.cli.experiment",)))
     try:
         return toolbox.main([str(a) for a in argv])
     finally:

@@ -96,6 +96,21 @@ def test_segments_split_at_gaps_and_select_leg():
     assert rep.segment_bounds() == [(0, 2), (2, 5)]
 
 
+
+def test_one_leg_picks_the_leg_a_job_works_on():
+    both = _log(n=10, legs=("LF", "RR"))
+    with pytest.raises(ValueError, match="the log holds legs LF, RR; say which one to fit"):
+        both.one_leg(None, "to fit")
+    rr, leg = both.one_leg("RR", "to fit")
+    assert leg == "RR" and len(rr) == 10 and set(rr.leg.tolist()) == {"RR"}
+    lf = _log(n=10)
+    got, leg = lf.one_leg(None, "to fit")
+    assert got is lf and leg == "LF"
+    bench = JointLog({"period": "0.01", "source": "x"}, np.arange(3) * 0.01, None, ("arm",),
+                     np.zeros((3, 1)), np.zeros((3, 1)))
+    got, leg = bench.one_leg(None, "to fit")
+    assert got is bench and leg is None
+
 BAD_ROWS = [
     ("0.01,LF,0.1,0.2,0.3,0.1,0.2,0.3", "missing values"),
     ("0.01,LF,0.1,0.2,0.3,0.1,0.2,0.3,0,9", "extra values"),

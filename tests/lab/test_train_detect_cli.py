@@ -6,11 +6,9 @@ import pytest
 
 from lab.logio import JointLog, read_log, write_log
 
-from conftest import one_error_line, scarab
-
 
 @pytest.fixture(scope="module")
-def work(tmp_path_factory):
+def work(tmp_path_factory, scarab):
     d = tmp_path_factory.mktemp("cli")
     assert scarab("collect", "--targets", 8, "--step", "1mm", "--seed", 2, "-o", d / "free.csv",
                   "--json", d / "collect.json") == 0
@@ -26,7 +24,7 @@ def test_collect_writes_a_log_and_its_summary(work):
     assert log.meta["interpolation"] == "1mm" and log.meta["leg"] == "LF"
 
 
-def test_collect_with_an_effect_and_a_density(tmp_path):
+def test_collect_with_an_effect_and_a_density(tmp_path, scarab):
     out = tmp_path / "w.csv"
     assert scarab("collect", "--targets", 2, "--density", "3/cm", "--effect", "payload:tibia:+0.031",
                   "--leg", "RM", "-o", out) == 0
@@ -42,18 +40,18 @@ def test_collect_with_an_effect_and_a_density(tmp_path):
     (["--leg", "XX"], "unknown leg"),
     (["--targets", "0"], "--targets"),
 ])
-def test_collect_rejects_bad_input_in_one_line(tmp_path, capsys, args, words):
+def test_collect_rejects_bad_input_in_one_line(tmp_path, args, words, scarab, error_line):
     assert scarab("collect", *args, "-o", tmp_path / "x.csv") == 2
-    assert words in one_error_line(capsys)
+    assert words in error_line()
     assert not (tmp_path / "x.csv").exists()
 
 
-def test_collect_refuses_a_missing_output_directory(tmp_path, capsys):
+def test_collect_refuses_a_missing_output_directory(tmp_path, scarab, error_line):
     assert scarab("collect", "--targets", 1, "-o", tmp_path / "no" / "x.csv") == 2
-    assert "does not exist" in one_error_line(capsys)
+    assert "does not exist" in error_line()
 
 
-def test_train_detect_round_trip(work):
+def test_train_detect_round_trip(work, scarab):
     train = json.loads((work / "train.json").read_text())
     assert train["schema"] == "scarab-train/1" and train["kind"] == "linear" and train["history"] == 5
     assert len(train["decision"]["margins"]) == 3 and train["leg"] == "LF"
@@ -69,7 +67,7 @@ def test_train_detect_round_trip(work):
     assert leg["score"]["events"] == 0 and leg["score"]["false_alarms"] <= 2
 
 
-def test_train_oe_round_trip_as_the_recommended_kind(work):
+def test_train_oe_round_trip_as_the_recommended_kind(work, scarab):
     # `recommended` is our oe (registry.ALIASES): the name trains and loads it
     assert scarab("train", work / "free.csv", "--kind", "recommended", "-o", work / "oe.model",
                   "--json", work / "oe_t.json") == 0
@@ -80,7 +78,7 @@ def test_train_oe_round_trip_as_the_recommended_kind(work):
         assert json.loads((work / "oe.json").read_text())["legs"][0]["rows"] == len(read_log(work / "free.csv"))
 
 
-def test_train_dynamic_round_trip(work):
+def test_train_dynamic_round_trip(work, scarab):
     assert scarab("train", work / "free.csv", "--kind", "dynamic", "-o", work / "dyn.model") == 0
     assert scarab("detect", work / "free.csv", "--estimator", f"dynamic:{work / 'dyn.model'}",
                   "--sum-threshold", 0.044, "--json", work / "dyn.json") == 0
@@ -101,7 +99,7 @@ def _blocked(log: JointLog, joint: int = 2, span: int = 60):
                     meas, contact), k
 
 
-def test_detect_flags_a_synthetic_blocked_joint(work):
+def test_detect_flags_a_synthetic_blocked_joint(work, scarab):
     blocked, k = _blocked(read_log(work / "free.csv"))
     write_log(work / "blocked.csv", blocked)
     results = {}
@@ -116,7 +114,7 @@ def test_detect_flags_a_synthetic_blocked_joint(work):
     assert results["linear"]["detected"] == 1  # whether it holds on is the experiments' question
 
 
-def test_malformed_log_names_the_line(tmp_path, capsys, work):
+def test_malformed_log_names_the_line(tmp_path, work, scarab, error_line):
     text = (work / "free.csv").read_text().splitlines()
     text[4] = text[4].replace(",", ",x", 1)
     bad = tmp_path / "bad.csv"
@@ -124,20 +122,20 @@ def test_malformed_log_names_the_line(tmp_path, capsys, work):
     for argv in (("train", bad, "--kind", "linear", "-o", tmp_path / "m"),
                  ("detect", bad, "--estimator", "threshold", "--json", tmp_path / "d.json")):
         assert scarab(*argv) == 2
-        assert f"{bad}:5:" in one_error_line(capsys)
+        assert f"{bad}:5:" in error_line()
     assert not (tmp_path / "m").exists() and not (tmp_path / "d.json").exists()
 
 
-def test_missing_files_are_one_line_errors(tmp_path, capsys, work):
+def test_missing_files_are_one_line_errors(tmp_path, work, scarab, error_line):
     assert scarab("train", tmp_path / "none.csv", "--kind", "linear", "-o", tmp_path / "m") == 2
-    assert "cannot read" in one_error_line(capsys)
+    assert "cannot read" in error_line()
     assert scarab("detect", work / "free.csv", "--estimator", f"linear:{tmp_path / 'none.model'}",
                   "--json", tmp_path / "d.json") == 2
-    assert "not found" in one_error_line(capsys)
+    assert "not found" in error_line()
     assert not (tmp_path / "d.json").exists()
 
 
-def test_tampered_and_foreign_models_are_refused(tmp_path, capsys, work):
+def test_tampered_and_foreign_models_are_refused(tmp_path, work, scarab, error_line):
     data = bytearray((work / "linear.model").read_bytes())
     i = data.find(b"__checksum__")  # flip a byte well inside the archive, away from its header
     data[len(data) // 2] ^= 0xFF
@@ -145,33 +143,33 @@ def test_tampered_and_foreign_models_are_refused(tmp_path, capsys, work):
     assert i > 0
     assert scarab("detect", work / "free.csv", "--estimator", f"linear:{tmp_path / 'tampered.model'}",
                   "--json", tmp_path / "d.json") == 2
-    line = one_error_line(capsys)
+    line = error_line()
     assert "tampered.model" in line and any(w in line for w in ("checksum", "damaged", "not a"))
     (tmp_path / "pickle.model").write_bytes(b"\x80\x04K\x01.")
     assert scarab("detect", work / "free.csv", "--estimator", f"linear:{tmp_path / 'pickle.model'}") == 2
-    assert "pickle" in one_error_line(capsys)
+    assert "pickle" in error_line()
     assert not (tmp_path / "d.json").exists()
 
 
-def test_wrong_kinds_are_refused(tmp_path, capsys, work):
+def test_wrong_kinds_are_refused(tmp_path, work, scarab, error_line):
     assert scarab("detect", work / "free.csv", "--estimator", f"poly:{work / 'linear.model'}") == 2
-    assert "holds a 'linear' model, not 'poly'" in one_error_line(capsys)
+    assert "holds a 'linear' model, not 'poly'" in error_line()
     assert scarab("detect", work / "free.csv", "--estimator", "banana") == 2
-    assert "unknown estimator kind" in one_error_line(capsys)
+    assert "unknown estimator kind" in error_line()
     assert scarab("train", work / "free.csv", "--kind", "threshold", "-o", tmp_path / "m") == 2
-    assert "no model to train" in one_error_line(capsys)
+    assert "no model to train" in error_line()
     assert scarab("train", work / "free.csv", "--kind", "banana", "-o", tmp_path / "m") == 2
-    assert "unknown estimator kind" in one_error_line(capsys)
+    assert "unknown estimator kind" in error_line()
     assert scarab("train", work / "free.csv", "--kind", "dynamic", "--history", 3, "-o", tmp_path / "m") == 2
-    assert "--history" in one_error_line(capsys)
+    assert "--history" in error_line()
     assert not (tmp_path / "m").exists()
 
 
-def test_train_on_several_logs_and_leg_selection(tmp_path, capsys, work):
+def test_train_on_several_logs_and_leg_selection(tmp_path, work, scarab, error_line):
     assert scarab("train", work / "free.csv", work / "free.csv", "--kind", "poly", "--history", 2,
                   "--leg", "LF", "-o", tmp_path / "p.model", "--json", tmp_path / "p.json") == 0
     summary = json.loads((tmp_path / "p.json").read_text())
     n = len(read_log(work / "free.csv"))
     assert summary["rows"] == 2 * n and summary["training"]["samples"] == 2 * (n - 2)  # no window spans the join
     assert scarab("train", work / "free.csv", "--kind", "linear", "--leg", "RR", "-o", tmp_path / "q") == 2
-    assert "no rows of leg RR" in one_error_line(capsys)
+    assert "no rows of leg RR" in error_line()

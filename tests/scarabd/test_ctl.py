@@ -12,7 +12,8 @@ import time
 
 import pytest
 
-from scarabd.ctl import decode_keys, format_message, format_status, teleop_key
+from scarabd.ctl_format import format_message, format_status
+from scarabd.teleop import decode_keys, teleop_key
 
 from conftest import VENV_BIN
 

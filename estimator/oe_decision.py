@@ -1,0 +1,209 @@
+"""The oe estimator's contact decision: what counts as a push of the ground, and its levels.
+
+A residual r = expected - measured counts the way a touchdown turns the joint (`FootLever`:
+the ground can only push the foot up), d = -r * lever; a one-sided CUSUM on d with drift `drift`
+and threshold `cusum_h`, or one d above `r_max`, is a contact. The levels are never hand-set:
+`calibrate` takes them from the model's own residuals on free descents, `own_levels_job` from
+an adapted leg's recent free descents (capped at the trained levels), together with those of the
+`upward_push` test that weighs femur and tibia together. Decisions and measurements:
+docs/design/oe-estimator.md.
+"""
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimator.freerun_adapt import EVAL_COST
+from hal.ax12 import RAD_PER_TICK
+
+DRIFT_QUANTILE = 0.99  # free-motion d below this level does not accumulate
+H_SAFETY = 1.5  # h_j = H_SAFETY x the largest free-motion CUSUM, and at least H_MIN
+H_MIN = 2 * RAD_PER_TICK
+R_MAX_SAFETY = 1.3
+LEVER_FULL = 0.3  # normalised foot lever from which on a residual counts in full (FootLever)
+COS_TIBIA_MIN = 0.2  # |cos theta_t| below this: femur and tibia nearly in line, the push unobservable
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Decision statistics per joint, from free-run residuals on held-out free motion."""
+
+    drift: np.ndarray  # (3,) rad
+    cusum_h: np.ndarray  # (3,) rad
+    r_max: np.ndarray  # (3,) rad
+    checked: np.ndarray  # (3,) bool
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        return {"drift": self.drift, "cusum_h": self.cusum_h, "r_max": self.r_max, "checked": self.checked}
+
+
+@dataclass(frozen=True)
+class FootLever:
+    """Which way an upward push of the ground on the foot turns femur and tibia: the sign of
+    d z_foot / d theta (DESIGN 4: z = a_f sin tf - a_t cos(tf + tt); the generalised force of a
+    vertical push F is F dz/dtheta). The ground can only push the foot up, so a touchdown moves
+    each joint the way its lever points, whatever the model is doing; a residual the other way
+    (a spring holding the femur below its goal at the apex, a model that leads the leg) is not
+    a contact."""
+
+    femur: float  # a_f, m
+    tibia: float  # a_t, m
+
+    @classmethod
+    def from_robot(cls, robot) -> FootLever:
+        return cls(robot.femur.length, robot.tibia.length)
+
+    def directions(self, th: np.ndarray) -> np.ndarray:
+        """(..., 3) joint angles -> (..., 3) directions in [-1, 1] (coxa 0: the push is vertical).
+        The lever, normalised by the longest it can be, over LEVER_FULL, clipped: where the
+        lever is short (the foot right below the knee for the tibia) a push hardly turns the
+        joint, and a residual there says little about contact either way."""
+        th = np.asarray(th, dtype=float)
+        s12 = np.sin(th[..., 1] + th[..., 2])
+        out = np.zeros_like(th)
+        lf = (self.femur * np.cos(th[..., 1]) + self.tibia * s12) / (self.femur + self.tibia)
+        out[..., 1] = np.clip(lf / LEVER_FULL, -1.0, 1.0)
+        out[..., 2] = np.clip(s12 / LEVER_FULL, -1.0, 1.0)
+        return out
+
+
+def directional(r: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Residual (expected - measured) counted the way a touchdown moves the joint
+    (`FootLever.directions`); the coxa, which the vertical push does not turn, unsigned."""
+    d = -r * directions
+    d[..., 0] = np.abs(r[..., 0])
+    return d
+
+
+def upward_push(r, th, a_f: float, a_t: float) -> float:
+    """The upward push of the ground on the foot that the residual (expected - measured) of
+    femur and tibia implies, for one tick in floats: F_z = e_z . J^-T (measured - expected), J the
+    sagittal foot Jacobian d(rho, z)/d(theta_f, theta_t) (DESIGN 4), both servos taken as equally
+    stiff (the same AX-12 position loop), times a_f: in rad, the femur deflection the same push
+    gives on a horizontal femur over a vertical tibia. Where `lever_signed` asks each joint
+    alone whether it turned the way a vertical push turns it, this weighs both together, so a
+    push up and inward (a bump's edge: tibia turned inward, against its vertical lever) counts
+    for what it is. 0 where femur and tibia are nearly in line (|cos theta_t| < COS_TIBIA_MIN)."""
+    ct = math.cos(th[2])
+    if abs(ct) < COS_TIBIA_MIN:
+        return 0.0
+    cft = math.cos(th[1] + th[2])
+    return (-r[1] * cft - r[2] * (a_f * math.sin(th[1]) / a_t - cft)) / ct
+
+
+_DEFAULT_LEVER: FootLever | None = None
+
+
+def default_lever() -> FootLever:
+    global _DEFAULT_LEVER
+    if _DEFAULT_LEVER is None:
+        from gait.robot import load_robot
+
+        _DEFAULT_LEVER = FootLever.from_robot(load_robot())
+    return _DEFAULT_LEVER
+
+
+def cusum_peaks(d_segments: list[np.ndarray], drift: np.ndarray) -> np.ndarray:
+    """Largest one-sided CUSUM of each joint over segments of directional residuals (T_i, J)."""
+    peak = np.zeros(len(drift))
+    for d in d_segments:
+        s = np.zeros(len(drift))
+        for row in d:
+            s = np.maximum(0.0, s + row - drift)
+            peak = np.maximum(peak, s)
+    return peak
+
+
+def calibrate(residuals: list[np.ndarray], directions: list[np.ndarray],
+              checked=(False, True, True)) -> Calibration:
+    """Decision statistics from free-motion segments: residuals (expected - measured) and the
+    touchdown directions (`FootLever.directions` of the model's positions), each a list of
+    (T_i, 3) arrays over the checked part of a swing."""
+    if any(not (np.abs(s) <= 1.0).all() for s in directions):
+        # e.g. model velocities, what this took before the foot-lever rule
+        raise ValueError("calibrate: directions must lie in [-1, 1], as FootLever.directions gives")
+    d = [directional(r, s) for r, s in zip(residuals, directions)]
+    # The levels are those of the residual's size in free motion, either way: a quantile of the
+    # one-sided d alone is set by the few free samples that lean the contact's way, too low to
+    # hold on held-out free swings (docs/design/oe-estimator.md, "Levels").
+    size = np.abs(np.concatenate(residuals))
+    drift = np.quantile(size, DRIFT_QUANTILE, axis=0)
+    h = np.maximum(H_SAFETY * cusum_peaks(d, drift), H_MIN)
+    r_max = np.maximum(R_MAX_SAFETY * size.max(axis=0), H_MIN)
+    return Calibration(drift, h, r_max, np.asarray(checked, dtype=bool))
+
+
+def lever_scale(lever: FootLever) -> float:
+    """The femur lever's normalisation in `lever_signed`: full from LEVER_FULL on."""
+    return 1.0 / ((lever.femur + lever.tibia) * LEVER_FULL)
+
+
+def lever_signed(r, th, lf_scale: float, a_f: float, a_t: float) -> tuple:
+    """`directional(r, FootLever.directions(th))` for one tick, in floats (the per-tick path and
+    the own-levels job): |r| on the coxa, -r x the clipped foot lever on femur and tibia."""
+    s12 = math.sin(th[1] + th[2])
+    lf = lf_scale * (a_f * math.cos(th[1]) + a_t * s12)
+    lt = s12 / LEVER_FULL
+    return (abs(r[0]), -r[1] * (1.0 if lf > 1.0 else (-1.0 if lf < -1.0 else lf)),
+            -r[2] * (1.0 if lt > 1.0 else (-1.0 if lt < -1.0 else lt)))
+
+
+def _quantile(values: list[float], q: float) -> float:
+    """np.quantile's default (linear) estimate, in floats (no numpy call on the per-tick path);
+    a high quantile needs only the largest few values, not a full sort."""
+    n = len(values)
+    x = q * (n - 1)
+    lo = int(x)
+    top = heapq.nlargest(n - lo, values)  # top[i]: the (n - 1 - i)-th smallest
+    a_lo = top[-1]
+    a_hi = top[-2] if len(top) > 1 else a_lo
+    return a_lo + (a_hi - a_lo) * (x - lo)
+
+
+def own_levels_job(descents: list, trained: Calibration, lever: FootLever):
+    """Generator (work units of `freerun_adapt`): the decision levels `calibrate` gives on an
+    adapted leg's own free descents [(residual, expected) per tick], each no higher than the
+    trained model's, and the same three levels of the `upward_push` test (which has no trained
+    levels). Returns (drift, h, r_max, (push drift, push h, push r_max)).
+    Why: the adapted model's free residual on the leg it learned is smaller than the trained
+    model's, whose levels a contact would first have to climb; the trained levels stay an upper
+    bound, so a leg never becomes less sensitive than trained (docs/design/oe-estimator.md,
+    "Own levels"). In floats, one descent or one joint per step: it runs inside the estimator's
+    per-tick budget."""
+    lf_scale = lever_scale(lever)
+    a_f, a_t = lever.femur, lever.tibia
+    sizes: list[list[float]] = [[], [], [], []]  # |r| of coxa, femur, tibia; |push|
+    d_segments = []
+    for desc in descents:
+        ds = []
+        for r, th in desc:
+            p = upward_push(r, th, a_f, a_t)
+            ds.append(lever_signed(r, th, lf_scale, a_f, a_t) + (p,))
+            for j in range(3):
+                sizes[j].append(abs(r[j]))
+            sizes[3].append(abs(p))
+        d_segments.append(ds)
+        yield EVAL_COST * len(desc) / 4
+    drift, r_max = [], []
+    for j in range(4):
+        drift.append(_quantile(sizes[j], DRIFT_QUANTILE))
+        r_max.append(max(R_MAX_SAFETY * max(sizes[j]), H_MIN))
+        yield EVAL_COST * len(sizes[j]) / 100  # heapq.nlargest: ~30 us for 500 values
+    peak = [0.0, 0.0, 0.0, 0.0]
+    for ds in d_segments:  # cusum_peaks
+        c = [0.0, 0.0, 0.0, 0.0]
+        for row in ds:
+            for j in range(4):
+                v = c[j] + row[j] - drift[j]
+                c[j] = v if v > 0.0 else 0.0
+                if c[j] > peak[j]:
+                    peak[j] = c[j]
+        yield EVAL_COST * len(ds) / 4
+    h = [max(H_SAFETY * peak[j], H_MIN) for j in range(4)]
+    trained_levels = (trained.drift, trained.cusum_h, trained.r_max)
+    joints = [[min(lv[j], float(t[j])) for j in range(3)] for lv, t in zip((drift, h, r_max), trained_levels)]
+    return joints[0], joints[1], joints[2], (drift[3], h[3], r_max[3])
+

@@ -1,0 +1,94 @@
+"""`scarab collect`: generate a dataset in the world on the block (scarab-log v1).
+
+  scarab collect --leg LF --targets 1000 --step 0.4mm [--density 3/cm | --random-density]
+                 [--effect payload:tibia:+0.031 ...] [--seed N] -o FILE [--json PATH]
+  scarab collect --dataset NAME -o FILE          a dataset of the seed's catalogue (--list)
+
+Bad input is a UserError (one line, exit 2); the output is written once the dataset is complete.
+"""
+from __future__ import annotations
+
+import time
+
+from lab.cli.inputs import check_output
+from scarabd.cliutil import Progress, UserError, write_json_atomic
+
+COLLECT_SCHEMA = "scarab-collect/1"
+
+
+def register(sub) -> None:
+    c = sub.add_parser("collect", help="generate a dataset in the world on the block (scarab-log v1)")
+    c.add_argument("--dataset", metavar="NAME", help="a dataset of the seed's catalogue (see --list)")
+    c.add_argument("--list", action="store_true", help="list the catalogue's dataset names and exit")
+    c.add_argument("--leg", default="LF")
+    c.add_argument("--targets", type=int, default=1000, help="random foot targets (default 1000)")
+    c.add_argument("--step", metavar="LEN", help="Cartesian interpolation step, e.g. 0.4mm (the default)")
+    c.add_argument("--density", metavar="N/cm", help="interpolation density, e.g. 3/cm")
+    c.add_argument("--random-density", action="store_true", help="a random 1-10 points per cm per segment")
+    c.add_argument("--rest-probability", type=float, default=None,
+                   help="chance of resting 10-50 ticks at a target (default 0.25)")
+    c.add_argument("--effect", action="append", default=[], help="leg modification, e.g. payload:tibia:+0.031")
+    c.add_argument("--seed", type=int, default=0, help="target seed")
+    c.add_argument("-o", "--output", metavar="FILE")
+    c.add_argument("--json", metavar="PATH", help="write a scarab-collect/1 summary")
+    c.set_defaults(func=cmd_collect)
+
+
+def _collect_spec(args):
+    from lab.datasets import DatasetSpec, catalogue
+    from gait.collection import Interpolation
+
+    if args.dataset:
+        cat = catalogue()
+        if args.dataset not in cat:
+            raise UserError(f"--dataset: unknown dataset {args.dataset!r}; see 'scarab collect --list'")
+        return cat[args.dataset]
+    chosen = [o for o, v in (("--step", args.step), ("--density", args.density),
+                             ("--random-density", args.random_density)) if v]
+    if len(chosen) > 1:
+        raise UserError(f"give one of --step, --density, --random-density (got {', '.join(chosen)})")
+    interp = "random" if args.random_density else args.density or args.step or "0.4mm"
+    try:
+        Interpolation.parse(interp)
+    except ValueError as exc:
+        raise UserError(f"{chosen[0] if chosen else '--step'}: {exc}") from None
+    if not 1 <= args.targets <= 1_000_000:
+        raise UserError(f"--targets must be 1 to 1000000, got {args.targets}")
+    extra = {} if args.rest_probability is None else {"rest_probability": args.rest_probability}
+    try:
+        return DatasetSpec("custom", leg=args.leg, targets=args.targets, interp=interp,
+                           effects=tuple(args.effect), seed=args.seed, **extra)
+    except ValueError as exc:
+        raise UserError(str(exc).replace("dataset custom: ", "")) from None
+
+
+def cmd_collect(args) -> int:
+    from lab.datasets import catalogue, collect, write_dataset
+    from gait.robot import load_robot
+
+    if args.list:
+        for name, spec in catalogue().items():
+            print(f"{name:14s} {spec.description}")
+        return 0
+    if not args.output:
+        raise UserError("-o FILE is required")
+    spec = _collect_spec(args)
+    check_output(args.output, "-o")
+    check_output(args.json, "--json")
+    robot = load_robot()
+    progress = Progress(f"collect {spec.name}")
+    wall0 = time.perf_counter()
+    log = collect(spec, robot, progress=progress)
+    progress.done()
+    wall = time.perf_counter() - wall0
+    write_dataset(args.output, log)
+    contact_rows = int(log.contact.sum())
+    print(f"collected {len(log)} rows of {spec.leg} ({len(log) * log.period:.0f} s at 100 Hz), "
+          f"{contact_rows} with contact, in {wall:.1f} s -> {args.output}")
+    if args.json:
+        write_json_atomic(args.json, {
+            "schema": COLLECT_SCHEMA, "output": str(args.output), "dataset": spec.name, "leg": spec.leg,
+            "rows": len(log), "contact_rows": contact_rows, "meta": log.meta, "data_sha256": log.sha256(),
+            "sim_seconds": len(log) * log.period, "wall_seconds": wall,
+        })
+    return 0

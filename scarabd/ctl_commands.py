@@ -1,0 +1,178 @@
+"""scarabctl's subcommands: each sends its request(s), prints one result line (or JSON) and
+returns the exit status. DaemonUnavailable and CommandFailed propagate to scarabd.ctl.main,
+which prints them and exits 1.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import sys
+import time
+
+import msgpack
+import zmq
+
+from scarabd.client import WALK_RESEND_S, Client, CommandFailed, DaemonUnavailable
+from scarabd.ctl_format import format_message, format_status, json_safe
+from scarabd.endpoints import ipc_path
+from scarabd.telemetry import TOPIC_STATE
+
+
+def cmd_simple(client: Client, args) -> int:
+    result = client.call(args.command)
+    print(f"{args.command}: ok  lifecycle {result.get('lifecycle')}  robot {result.get('robot')}")
+    return 0
+
+
+def cmd_named(client: Client, args) -> int:
+    result = client.call(args.command, name=args.name)
+    pending = "  (from the next gait frame)" if result.get("pending") else ""
+    print(f"{args.command} {args.name}: ok{pending}")
+    return 0
+
+
+ESTIMATOR_ACTIONS = ("load", "promote", "drop-shadow", "rearm")
+
+
+def _absolute_spec(spec: str) -> str:
+    """KIND:FILE[,FILE] with the files made absolute: the daemon does not share our directory."""
+    kind, sep, rest = spec.partition(":")
+    if not sep:
+        return spec
+    return kind + ":" + ",".join(os.path.abspath(p.strip()) if p.strip() else p for p in rest.split(","))
+
+
+def cmd_estimator(client: Client, args) -> int:
+    """estimator NAME | load FILE [--kind] [--leg ...] [--shadow] | promote | drop-shadow | rearm."""
+    legs = ",".join(args.leg) if args.leg else "all"
+    slot = "shadow" if args.shadow else "active"
+    if args.name == "promote":
+        r = client.call("estimator_promote")
+        print(f"estimator promote: ok  {r.get('promoted')} on {','.join(r.get('legs') or [])}  active {r.get('active')}")
+        return 0
+    if args.name == "drop-shadow":
+        r = client.call("estimator_drop_shadow")
+        print(f"estimator drop-shadow: ok  dropped {r.get('dropped')}  active {r.get('active')}")
+        return 0
+    if args.name == "rearm":
+        r = client.call("estimator_rearm", legs=legs)
+        print(f"estimator rearm: ok  re-armed {','.join(r.get('rearmed') or []) or 'none (no leg in fallback)'}")
+        return 0
+    target = {"legs": legs, "slot": slot, "budget_us": args.budget_us}
+    if args.name == "load":
+        r = client.call("estimator_load", file=os.path.abspath(args.file), kind=args.kind, **target)
+    else:
+        r = client.call("estimator", name=_absolute_spec(args.name), **target)
+    print(f"estimator {args.name}: ok  {slot} {r.get('estimator')} on {','.join(r.get('legs') or [])}  "
+          f"active {r.get('active')}  shadow {r.get('shadow')}")
+    return 0
+
+
+def cmd_inject(client: Client, args) -> int:
+    result = client.call("inject", fault=args.fault, target=args.target, value=args.value)
+    extra = {k: v for k, v in result.items() if k not in ("fault", "lifecycle", "robot")}
+    print(f"inject {args.fault}: ok  {json.dumps(json_safe(extra))}")
+    return 0
+
+
+def cmd_status(client: Client, args) -> int:
+    s = client.call("status")
+    print(json.dumps(json_safe(s), indent=2) if args.json else format_status(s))
+    return 0
+
+
+def cmd_walk(client: Client, args) -> int:
+    v = {"vx": args.vx, "vy": args.vy, "yaw_rate": args.yaw}
+    result = client.call("walk", **v)
+    applied = result.get("velocity", [0, 0, 0])
+    note = "  (scaled to the gait's stride limit)" if result.get("clamped") else ""
+    print(f"walking: vx {applied[0]:+.4f} m/s  vy {applied[1]:+.4f} m/s  yaw {applied[2]:+.4f} rad/s{note}")
+    end = math.inf if args.duration is None else time.monotonic() + args.duration
+    try:
+        nxt = time.monotonic() + WALK_RESEND_S
+        while nxt < end:
+            time.sleep(max(0.0, nxt - time.monotonic()))
+            client.call("walk", **v)  # keeps the deadman fed
+            nxt += WALK_RESEND_S
+        time.sleep(max(0.0, min(end, nxt) - time.monotonic()))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        try:
+            client.call("stop")
+        except (CommandFailed, DaemonUnavailable):
+            pass  # the deadman stops the robot anyway
+    print("stopped")
+    return 0
+
+
+def cmd_telemetry(args) -> int:
+    path = ipc_path(args.telemetry)
+    if path is not None and not path.exists():
+        raise DaemonUnavailable(f"scarabd is not running (no socket at {path})")
+    ctx = zmq.Context.instance()
+    sub = ctx.socket(zmq.SUB)
+    sub.linger = 0
+    sub.rcvhwm = 1000
+    if args.curve is not None:
+        from scarabd.security import make_curve_client
+
+        make_curve_client(sub, *args.curve)
+    sub.connect(args.telemetry)
+    for topic in args.topic or [TOPIC_STATE]:
+        sub.subscribe(topic.encode())
+    n = 0
+    try:
+        while args.count is None or n < args.count:
+            if not sub.poll(int(args.wait * 1000)):
+                raise DaemonUnavailable(f"no telemetry from {args.telemetry} within {args.wait:g} s; is scarabd running?")
+            frames = sub.recv_multipart()
+            if len(frames) != 2:
+                continue
+            msg = msgpack.unpackb(frames[1], raw=False)
+            topic = frames[0].decode(errors="replace")
+            if args.json:
+                print(json.dumps({"topic": topic, **json_safe(msg)}), flush=True)
+            else:
+                print(format_message(topic, msg), flush=True)
+            n += 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sub.close()
+    return 0
+
+
+def cmd_record(args) -> int:
+    """Run the recorder (scarabd.recorder) as its own process and wait for it in the foreground:
+    recording never shares this process's GIL or sockets, so teleop and recording do not
+    disturb each other. Ctrl-C reaches both (one process group); SIGTERM is passed on."""
+    import subprocess
+
+    cmd = [sys.executable, "-m", "scarabd.recorder", "--telemetry", args.telemetry, "--mcap", args.mcap]
+    if args.topics:
+        cmd += ["--topics", ",".join(args.topics)]
+    if args.duration is not None:
+        cmd += ["--duration", repr(args.duration)]
+    if args.force:
+        cmd.append("--force")
+    # key *files*, never keys, on the command line (ps shows it); the environment is inherited
+    for flag, value in (("--server-key", args.server_key), ("--client-key", args.client_key)):
+        if value:
+            cmd += [flag, value]
+    proc = subprocess.Popen(cmd)
+    while True:
+        try:
+            return proc.wait()  # the recorder's status: 0 recorded, 1 no telemetry, 2 usage
+        except KeyboardInterrupt:  # ours; the recorder finishes its file on SIGINT
+            proc.send_signal(signal.SIGINT)
+
+
+def cmd_keygen(args) -> int:
+    from scarabd.security import generate_keypair
+
+    public, secret = generate_keypair(args.directory, args.name)
+    print(f"wrote {public} (public: give it to the other side) and {secret} (secret, mode 0600: keep it)")
+    return 0

@@ -1,0 +1,77 @@
+"""scarabctl's text: status, tick, event and other telemetry messages as lines for a terminal,
+and any message made JSON-safe (non-finite floats -> null, bytes -> hex).
+"""
+from __future__ import annotations
+
+import math
+
+
+def _f(v, fmt="+.3f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def format_status(s: dict) -> str:
+    robot = s.get("robot") or {}
+    cmd = s.get("command") or {}
+    pose = s.get("pose")
+    loop = s.get("loop") or {}
+    last = loop.get("last_second") or {}
+    rt = s.get("realtime") or {}
+    v = cmd.get("velocity") or [0, 0, 0]
+    lines = [
+        f"scarabd {s.get('version')}  pid {s.get('pid')}  hal {s.get('hal')}  lifecycle {s.get('lifecycle')}"
+        + (f"  ERROR: {s['error']}" if s.get("error") else ""),
+        f"robot    {robot.get('state')}  gait {robot.get('gait')}  mode {robot.get('mode')}  "
+        f"swing {robot.get('swing')}  estimator {robot.get('estimator')}  swings {robot.get('swings')}",
+        f"command  vx {_f(v[0])} m/s  vy {_f(v[1])} m/s  yaw {_f(v[2])} rad/s  "
+        f"deadman {_f(cmd.get('deadman_s'), '.2f')} s  deadman stops {cmd.get('deadman_stops')}",
+    ]
+    if pose:
+        p = pose["position"]
+        lines.append(f"pose     x {_f(p[0])} y {_f(p[1])} z {_f(p[2])} m  yaw {_f(math.degrees(pose['yaw']), '+.1f')} deg  ({pose['source']})")
+    jit = last.get("jitter_us") or {}
+    late = last.get("late_us") or {}
+    lines.append(
+        f"loop     ticks {loop.get('ticks')}  overruns {loop.get('overruns')}  "
+        f"jitter p99 {_f(jit.get('p99'), '.0f')} us  late p99 {_f(late.get('p99'), '.0f')} us  "
+        f"fifo {'yes' if rt.get('fifo') else 'no (' + str(rt.get('reason')) + ')'}"
+    )
+    return "\n".join(lines)
+
+
+def format_tick(m: dict) -> str:
+    r = m.get("robot") or {}
+    v = (m.get("command") or {}).get("velocity") or [0, 0, 0]
+    pose = m.get("pose")
+    where = ""
+    if pose:
+        p = pose["position"]
+        where = f"  x {_f(p[0])} y {_f(p[1])} yaw {_f(math.degrees(pose['yaw']), '+.1f')}deg"
+    contacts = "".join("x" if c else "." for c in m.get("contact") or [])
+    lp = m.get("loop") or {}
+    return (f"t {m.get('t', 0):9.2f}  tick {m.get('tick')}  {m.get('lifecycle')}/{r.get('state')}  "
+            f"v {_f(v[0])} {_f(v[1])} {_f(v[2])}{where}  contact {contacts}  late {_f(lp.get('late_us'), '.0f')}us")
+
+
+def format_message(topic: str, m: dict) -> str:
+    kind = m.get("type")
+    if kind == "tick":
+        return f"[{topic}] " + format_tick(m)
+    if kind == "status":
+        return f"[{topic}] " + format_status(m).replace("\n", " | ")
+    if kind == "event":
+        fields = " ".join(f"{k}={v}" for k, v in m.items() if k not in ("schema", "type", "t", "event"))
+        return f"[{topic}] t {m.get('t', 0):9.2f}  {m.get('event')}  {fields}"
+    return f"[{topic}] {m}"
+
+
+def json_safe(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, bytes):
+        return obj.hex()
+    return obj
