@@ -43,14 +43,15 @@ def cmd_experiment(args) -> int:
     if args.name == "list":
         for n in names:
             print(f"{n:16s} {experiments.describe(n)}")
-        print(f"{CONTACT_BENCHMARK:16s} issue 6: every contact estimator on T1-T6, terrains and leg modifications")
+        print(f"{CONTACT_BENCHMARK:16s} every contact estimator on T1-T6, terrains and leg modifications")
         return 0
     if args.name == CONTACT_BENCHMARK:
         return cmd_contact_benchmark(args)
     if args.quick or args.estimators:
         raise UserError(f"--quick and --estimators apply to {CONTACT_BENCHMARK} only")
     if args.name != "all" and args.name not in names:
-        raise UserError(f"unknown experiment {args.name!r}; experiments are {', '.join(names)}, all")
+        raise UserError(f"unknown experiment {args.name!r}; experiments are {', '.join(names)}, "
+                        f"{CONTACT_BENCHMARK}, all")
     if args.profile not in PROFILES:
         raise UserError(f"--profile must be one of {', '.join(PROFILES)}, got {args.profile!r}")
     if not args.json and not args.plots and not args.report:

@@ -142,6 +142,8 @@ def test_missing_output_directory_and_options_of_other_experiments_are_refused(t
     assert "nothing to write" in error_line()
     assert scarab("experiment", "history", "--quick", "--json", tmp_path / "h.json") == 2
     assert "contact-benchmark only" in error_line()
+    assert scarab("experiment", "bogus", "--json", tmp_path / "b.json") == 2
+    assert "unknown experiment 'bogus'" in (line := error_line()) and "contact-benchmark" in line
 
 
 @pytest.mark.slow

@@ -153,3 +153,16 @@ def test_teleop_without_a_terminal_is_a_usage_error(tmp_path):
     r = subprocess.run([str(VENV_BIN / "scarabctl"), "--command-endpoint", f"ipc://{tmp_path}/c.ipc", "teleop"],
                        stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "terminal" in r.stderr
+
+
+def test_status_into_a_pipe_whose_reader_left_is_no_traceback(daemon):
+    """`scarabctl status | head`: head may be gone before scarabctl writes."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        r = subprocess.run([str(VENV_BIN / "scarabctl"), "--command-endpoint", daemon.command, "status"],
+                           stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=30)
+    finally:
+        os.close(write_end)
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr and "BrokenPipe" not in r.stderr
