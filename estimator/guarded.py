@@ -2,22 +2,13 @@
 
 A model that raises, returns anything but finite (3,) arrays, or keeps overrunning its time
 budget must never stop the robot or cost a deadline: that leg's call is answered by the
-threshold estimator in the same tick, and the leg stays on it until re-armed. The reason is kept
-per leg for telemetry and reported once through `on_fallback`.
+threshold estimator in the same tick, and the leg stays on it until re-armed. The reason is
+kept per leg for telemetry and reported once through `on_fallback`. Per leg, because the
+estimators keep their state per leg. Budget: CPU time per `update`, `k` over `budget_ns`
+among the leg's last `n` calls, or one over `hard_ns`, falls back; `start_swing` is guarded
+for exceptions only.
 
-Per leg, not the whole estimator: the estimators keep their state per leg (the free-run model
-adapts each leg separately, `--leg` installs a model on some legs only), so a failure is
-evidence about that leg's model; the legs that work keep the better model. A systematic bug
-still reaches every leg within one gait cycle.
-
-Time budget, "k of n": a call is over budget when its CPU time (this thread's, so preemption by
-other processes and waits for the GIL do not count against the model: the loop's overrun
-counters see those) exceeds `budget_ns` (300 us: a tripod frame updates 3 legs a tick, 3 x 300
-us fits the controller's 1 ms). One stray call (a cold cache on a model's first call, a page
-fault) is tolerated; `k` over-budget calls among the leg's last `n` mean the model is too slow
-and it falls back, so a slow model costs at most k ticks of extra time, each far inside the
-10 ms tick. A single call beyond `hard_ns` (2 ms, twice the whole controller budget) falls back
-at once. The budget is per leg update (`update`); `start_swing` is guarded for exceptions only.
+Why per leg, and the budget's numbers: docs/design/estimator-guard.md.
 """
 from __future__ import annotations
 
@@ -29,6 +20,7 @@ from typing import Callable
 import numpy as np
 
 from estimator.threshold import ThresholdEstimator
+from estimator.update_cost import UpdateCost
 from gait.contact import ContactEstimator, Estimate
 
 N_LEGS = 6
@@ -79,6 +71,7 @@ class GuardedEstimator:
         self._ring = [[False] * policy.n for _ in range(N_LEGS)]
         self._pos = [0] * N_LEGS
         self._over = [0] * N_LEGS
+        self.cost = UpdateCost(N_LEGS)  # CPU per update, per leg (telemetry, benchmarks)
 
     # --- the ContactEstimator protocol -------------------------------------------------------
     def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
@@ -101,7 +94,9 @@ class GuardedEstimator:
             except Exception as exc:
                 reason = f"raised {_describe(exc)}"
             if reason is None:
-                reason = self._timed(leg, self._clock() - t0)
+                elapsed = self._clock() - t0
+                self.cost.record(leg, elapsed)
+                reason = self._timed(leg, elapsed)
                 if reason is None:
                     return est
             self._fail(leg, reason)

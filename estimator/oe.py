@@ -11,11 +11,13 @@ docs/design/oe-estimator.md, docs/design/online-adaptation.md.
 """
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
 
 from estimator import model_store
+from estimator.adaptation_worker import AdaptationSetup, AdaptationWorker, LegAdaptationState
 from estimator.freerun import N_FEATURES, GravityShape, LegModel
 from estimator.freerun_adapt import MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
 from estimator.oe_decision import (  # noqa: F401 (Calibration, FootLever: part of this module's API)
@@ -26,6 +28,7 @@ from gait.contact import Estimate
 from gait.robot import JOINT_NAMES
 
 KIND = "oe"
+_ESTIMATOR_IDS = itertools.count()  # keys of a worker's legs: ids of live objects get reused
 LIFT_OFF_TICKS = 25  # swing ticks before the first re-anchor: the foot is still unloading
 
 
@@ -119,11 +122,14 @@ class FreeRunEstimator:
     """ContactEstimator over a FreeRunModel, with per-leg online adaptation.
 
     The per-tick path runs on plain floats (`LegModel`); adaptation records the swing and
-    spends a bounded amount of work per call on finished swings (`SwingReplayAdaptation`):
-    `time_update` measures it."""
+    either spends a bounded amount of work per call on finished swings (`SwingReplayAdaptation`;
+    `time_update` measures it) or, given a worker, hands them to its process at swing start
+    (`estimator.adaptation_worker`) and does none in `update`."""
 
     def __init__(self, model: FreeRunModel, *, adapt: bool = True, name: str = KIND,
-                 lever: FootLever | None = None):
+                 lever: FootLever | None = None, worker: AdaptationWorker | None = None):
+        """worker: run the adaptation in that worker's child process (the daemon), not in
+        slices inside `update` (the lab's lockstep runs, deterministic tick by tick)."""
         self.model = model
         lever = lever or default_lever()
         self._a_f, self._a_t = lever.femur, lever.tibia
@@ -140,6 +146,12 @@ class FreeRunEstimator:
         self._push: dict[int, tuple] = {}  # per leg, with them: (drift, h, r_max) of the push test
         self._checked = [j for j in range(3) if cal.checked[j]]
         self._push_checked = bool(cal.checked[1] and cal.checked[2])  # the push reads both
+        self._worker = worker
+        self._key = next(_ESTIMATOR_IDS)
+        self._installed: dict[int, LegAdaptationState] = {}  # the worker's state each leg runs on
+        self._setup = None if worker is None else AdaptationSetup(
+            model.params, (model.grav.femur_near, model.grav.tibia_far), model.psi_rms, cal.drift,
+            cal.cusum_h, cal.r_max, cal.checked, (lever.femur, lever.tibia))
 
     def _model(self, leg: int) -> LegModel:
         m = self._models.get(leg)
@@ -152,6 +164,8 @@ class FreeRunEstimator:
         return self.model.params if m is None else np.array(m.rows)
 
     def reset_adaptation(self) -> None:
+        self._key = next(_ESTIMATOR_IDS)  # a worker starts the legs afresh under a new key
+        self._installed.clear()
         self._models.clear()
         self._adapt.clear()
         self._levels.clear()
@@ -176,23 +190,45 @@ class FreeRunEstimator:
         return ad
 
     def adaptation_updates(self, leg: int) -> int:
-        """Replayed samples in the accepted updates of `leg` so far."""
+        """Replayed samples in the accepted updates of `leg` so far (with a worker: as far as
+        its answers have come in)."""
+        if self._worker is not None:
+            state = self._worker.latest((self._key, leg))
+            return 0 if state is None else state.stats["steps"]
         ad = self._adapt.get(leg)
         return 0 if ad is None else ad.stats["steps"]
 
+    def _install(self, leg: int, own_levels) -> None:
+        if own_levels is not None:  # a swing runs on one set of decision levels
+            drift, h, r_max, push = own_levels
+            self._levels[leg] = (drift, h, r_max)
+            if self._push_checked:
+                self._push[leg] = push
+
+    def _start_swing_offloaded(self, leg: int, seg: FreeSegment | None) -> None:
+        key = (self._key, leg)
+        if seg is not None:
+            self._worker.submit(key, self._setup, seg)
+        state = self._worker.latest(key)
+        if state is not None and state is not self._installed.get(leg):
+            model = LegModel(self.model.params, self.model.grav)
+            model.rows = [list(r) for r in state.rows]
+            self._models[leg] = model
+            self._installed[leg] = state
+            self._install(leg, state.own_levels)
+
     def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
         if self.adapt:
-            ad = self.adaptation(leg)
             prev = self._legs.get(leg)
             seg = prev.free_segment() if prev is not None else None
-            if seg is not None:
-                ad.submit(seg)
-            self._models[leg] = ad.accepted  # a swing runs on one model from start to end
-            if ad.own_levels is not None:  # and on one set of decision levels
-                drift, h, r_max, push = ad.own_levels
-                self._levels[leg] = (drift, h, r_max)
-                if self._push_checked:
-                    self._push[leg] = push
+            if self._worker is not None:
+                self._start_swing_offloaded(leg, seg)
+            else:
+                ad = self.adaptation(leg)
+                if seg is not None:
+                    ad.submit(seg)
+                self._models[leg] = ad.accepted  # a swing runs on one model from start to end
+                self._install(leg, ad.own_levels)
         # A swing starts from rest: the state is the measurement with zero velocity.
         self._legs[leg] = _LegState([float(v) for v in measured])
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from estimator import model_store
+from estimator.adaptation_worker import shared_worker
 from estimator.dynamic import DynamicEstimator, DynamicModel
 from estimator.oe import FreeRunEstimator, FreeRunModel
 from estimator.regressors import OneStepRegressor, RegressorEstimator
@@ -106,19 +107,21 @@ def _load(kind: str, path: Path):
         raise EstimatorSpecError(str(exc)) from None
 
 
-def _leg_estimator(kind: str, model) -> ContactEstimator:
+def _leg_estimator(kind: str, model, offload: bool = False) -> ContactEstimator:
     try:
         if kind == "dynamic":
             return DynamicEstimator(model)
         if kind == "oe":
-            return FreeRunEstimator(model, adapt=OE_ADAPT)
+            return FreeRunEstimator(model, adapt=OE_ADAPT, worker=shared_worker() if offload else None)
         return RegressorEstimator(model)
     except ValueError as exc:
         raise EstimatorSpecError(f"{kind} model: {exc}") from None
 
 
-def make_estimator(spec: str, robot: Robot) -> ContactEstimator:
-    """The ContactEstimator named by `spec` for `robot`; raises EstimatorSpecError."""
+def make_estimator(spec: str, robot: Robot, *, offload_adaptation: bool = False) -> ContactEstimator:
+    """The ContactEstimator named by `spec` for `robot`; raises EstimatorSpecError.
+    offload_adaptation: online adaptation runs in a child process (the daemon: nothing but the
+    decision on the control thread), not inside each update (lockstep runs)."""
     s = parse_spec(spec)
     if s.kind == "threshold":
         return ThresholdEstimator()
@@ -127,16 +130,16 @@ def make_estimator(spec: str, robot: Robot) -> ContactEstimator:
         return PerLegEstimator([DynamicEstimator(model) for _ in LEG_NAMES], "dynamic")
     if s.kind == "oe" and not s.files:
         model = _load("oe", DEFAULT_OE_MODEL)
-        return PerLegEstimator([_leg_estimator("oe", model) for _ in LEG_NAMES], "oe")
+        return PerLegEstimator([_leg_estimator("oe", model, offload_adaptation) for _ in LEG_NAMES], "oe")
     models = [_load(s.kind, p) for p in s.files]
     name = f"{s.kind}:{','.join(str(p) for p in s.files)}"
     if len(models) == 1:
-        return PerLegEstimator([_leg_estimator(s.kind, models[0]) for _ in LEG_NAMES], name)
+        return PerLegEstimator([_leg_estimator(s.kind, models[0], offload_adaptation) for _ in LEG_NAMES], name)
     by_leg: dict[str, ContactEstimator] = {}
     for path, model in zip(s.files, models):
         if model.leg not in LEG_NAMES:
             raise EstimatorSpecError(f"{path}: the model names no leg; with several files each must belong to one leg")
         if model.leg in by_leg:
             raise EstimatorSpecError(f"{path}: a second model for leg {model.leg}")
-        by_leg[model.leg] = _leg_estimator(s.kind, model)
+        by_leg[model.leg] = _leg_estimator(s.kind, model, offload_adaptation)
     return PerLegEstimator([by_leg[leg] for leg in LEG_NAMES], name)

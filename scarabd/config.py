@@ -2,29 +2,10 @@
 
 Every key has a default, so `scarabd` with no file runs the emulator world on the default ipc
 endpoints. Unknown sections and keys are errors (a typo must not silently become a default).
+Sections: [robot] [hal] [endpoints] [safety] [gait] [estimator] [realtime] [telemetry] [log]
+[systemd] [security]; `DaemonConfig` holds them all, flattened, with their defaults.
 
-    [robot]      description = "path/to/robot.toml"          # default: the packaged SCARAB
-    [hal]        kind = "emulator" | "mock" | "dynamixel"
-                 ports = { left = "/dev/...", right = "/dev/..." }  (dynamixel; default: the robot's buses)
-                 terrain = "flat" | "steps" | "rough"; seed = 0   (emulator world only)
-                 packet_timeout_ms = 3   (dynamixel: wait for a servo's reply; see open_hal)
-    [endpoints]  command = "ipc://..."; telemetry = "ipc://..."; allow_remote = false
-    [safety]     deadman_timeout_s = 0.5; max_consecutive_overruns = 25; shutdown_timeout_s = 20
-                 on_servo_lost = "stop" | "five_legs"; temperature_reduce_c = 60; temperature_stop_c = 66
-                 reduced_torque = 0.6; load_limit = 0.9; load_s = 2; lifted_s = 0.2; stale_s = 0.5
-                 (the safety watches, scarabd.safety)
-    [gait]       gait = "tripod"; mode = "adaptive"; swing = "triangle"
-    [estimator]  name = "recommended"
-    [realtime]   fifo = "auto" | true | false; priority = 45; cpu = -1 (no pinning)
-                 mlock = false; timer_slack_ns = 1000; switch_interval_s = 0.0005
-                 spin_us = 200   (the tick's last microseconds spun, not slept: scarabd.clock)
-    [telemetry]  decimation = 10; hwm = 1000
-    [log]        level = "info"; format = "auto" | "json" | "console"
-    [systemd]    heartbeat_timeout_s = 0.25; stale_bus_s = 1.0; overrun_storm_fraction = 0.5
-                 (the watchdog health rule, scarabd.watchdog; used only under WatchdogSec=)
-    [security]   server_secret_key = "keys/server.key_secret"; authorized_clients = "keys/clients"
-                 (both or neither: CURVE on the command and telemetry sockets, scarabd.security;
-                 a non-loopback endpoint is refused without them)
+Every key, its default and who reads it: docs/design/config.md.
 """
 from __future__ import annotations
 
@@ -66,10 +47,11 @@ def estimator_kind(spec: str) -> str:
 
 
 def build_estimator(spec: str, robot):
-    """Build the estimator (may read model files: keep it off the control thread)."""
+    """Build the estimator (may read model files: keep it off the control thread). Its online
+    adaptation runs in a worker process, so the control thread only decides."""
     from estimator.registry import make_estimator
 
-    return make_estimator(spec, robot)
+    return make_estimator(spec, robot, offload_adaptation=True)
 
 
 # --- the configuration -----------------------------------------------------------------------

@@ -1,24 +1,14 @@
 """Which estimator each leg uses: the active ones (they decide) and an optional shadow.
 
 `EstimatorSlots` is the ContactEstimator the daemon's controller calls. Per leg it holds a
-guarded active estimator (`estimator.guarded`) and, after a shadow load, a guarded shadow that
-gets the same calls on the same inputs with its own swing state; the shadow's estimates go to
-telemetry only and never decide anything. Commands change the slots between ticks (the loop
-applies them from its inbox before stepping the controller), and every change is a few list
-assignments: the models are built and validated off the control thread beforehand.
+guarded active estimator (`estimator.guarded`) and optionally a guarded shadow that gets the
+same calls on the same inputs; the shadow's estimates go to telemetry only and never decide.
+Commands (load, promote, rearm) change the slots between ticks with a few list assignments:
+the models are built and validated off the control thread beforehand. A shadow failure drops
+the whole shadow; an active failure falls that leg back to the threshold estimator. Pure
+except `file_spec`, which reads a model file's metadata and is called off the loop.
 
-* load into the active slot (all legs or some): those legs switch at once; a leg that is
-  mid-swing starts the new model's state from the current measurement at its next update (what
-  Controller.set_estimator does for the whole robot).
-* load into the shadow slot: the same, for the shadow; legs without a shadow stay without.
-* promote: each shadowed leg's shadow becomes its active estimator, state and all, so a leg
-  mid-swing continues seamlessly; the shadow slot empties.
-* a shadow failure (raise, non-finite, over budget) drops the whole shadow with an event: it
-  is a candidate under test, and the active estimators are not touched.
-* an active failure falls back that leg to the threshold estimator (the guard), with an event;
-  `rearm` tries the model again from the leg's next swing.
-
-Pure except `file_spec`, which reads a model file's metadata and is called off the loop.
+Each command's effect: docs/design/estimator-guard.md ("The slots").
 """
 from __future__ import annotations
 
@@ -184,6 +174,11 @@ class EstimatorSlots:
 
     def fallback_reasons(self) -> list[str | None]:
         return [g.reasons[k] for k, g in enumerate(self.active)]
+
+    def update_cost(self) -> dict:
+        """Per leg, the CPU its active estimator's updates took ({count, p50_us, p99_us,
+        max_us}, or None before its first update); read off the control thread."""
+        return {LEG_NAMES[k]: g.cost.summary(k) for k, g in enumerate(self.active)}
 
     def telemetry(self) -> dict:
         """Plain data for the tick message: {"name", "active", "fallback", "shadow"}. The parts

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 from gait.patterns import GAIT_NAMES
 from scarabd import telemetry as tel
 from scarabd.config import estimator_names
+from scarabd.estimator_slots import EstimatorSlots
 
 if TYPE_CHECKING:
     from scarabd.daemon import Daemon
@@ -38,6 +39,7 @@ def status_report(d: Daemon) -> dict:
         "shutting_down": d.stopping,
         "robot": robot,
         "estimator": tel.estimator_status(f.snapshot) if f is not None else None,
+        "estimator_update_us": _update_cost(sup),
         # live, as the robot state: a status just after `walk` shows the walk it answered
         "command": sup.command_state(now) if f is not None else None,
         "pose": tel.pose_dict(f.pose) if f is not None else None,
@@ -56,6 +58,12 @@ def status_report(d: Daemon) -> dict:
         "curve": d.curve is not None,
         "watchdog": _watchdog(d),
     }
+
+
+def _update_cost(sup) -> dict | None:
+    """CPU per estimator update of each leg since its model was installed (the guard's clock)."""
+    slots = sup.ctl.estimator if sup.ctl is not None else None
+    return slots.update_cost() if isinstance(slots, EstimatorSlots) else None
 
 
 def _robot(f: tel.TickFrame | None, sup) -> dict | None:

@@ -280,6 +280,9 @@ def test_stand_walk_forward_turn_stop_sit(daemon, subscribe, walk_refresher):
     assert reply["lifecycle"] == "stopping"
     s = daemon.wait_for(lambda s: s["lifecycle"] == "inactive", what="seated")
     assert s["robot"]["state"] == "sitting" and s["torque"] is False
+    cost = s["estimator_update_us"]  # every leg swung, so every leg's updates were timed
+    assert set(cost) == {"LF", "LM", "LR", "RF", "RM", "RR"}
+    assert all(c["count"] > 0 and 0 <= c["p50_us"] <= c["p99_us"] <= c["max_us"] + 1 for c in cost.values())
 
     msgs = [m for topic, m in drain(sub) if m["type"] == "tick"]
     assert all(m["schema"] == "scarab-telemetry/1" for m in msgs)
