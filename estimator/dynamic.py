@@ -1,39 +1,14 @@
 """The analytic leg model of Faigl & Cizek (seed eqs. 5-9, Tables 1-2) as a contact estimator.
 
-Leg (seed eq. 7):  D(q) qdd + C(q, qd) qd + G(q) = tau, three links, Euler-Lagrange.
-  Links are point masses at the Table 1 centres of mass (`rods=True` adds the rotational
-  inertia of thin rods of the link lengths about those centres, the seed's other option).
-  Frames and signs (DESIGN section 4): leg frame z up, gravity g = 9.81 m/s^2 along -z (the
-  body is assumed level; its tilt is ignored, as in the seed); q = (coxa, femur, tibia), coxa
-  about +z, femur 0 = horizontal and + = tip up, tibia 0 = perpendicular to the femur pointing
-  down and + = swinging outward/up. The centres of mass in the leg plane (rho radial, z up):
-      coxa  rho = a_cc
-      femur rho = a_c + a_cf cos f,                  z = a_cf sin f
-      tibia rho = a_c + a_f cos f + a_ct sin(f+t),   z = a_f sin f - a_ct cos(f+t)
-  The coxa's inertia does not couple to femur and tibia (D is block diagonal), and vertical
-  gravity loads only femur and tibia.
+Leg D(q) qdd + C(q, qd) qd + G(q) = tau (seed eq. 7, three point-mass links, optionally thin
+rods) driven by the seed's DC actuator with a P controller (eqs. 8-9), parameters from the
+robot description; semi-implicit Euler at 1 kHz, 10 steps per 10 ms tick with the goal held.
+Frames and signs: DESIGN section 4 (leg frame z up, gravity along -z, body assumed level).
+Contact when |q_est - q_real| > eps_j on a checked joint (seed eqs. 5-6). The state is reset at
+swing start from the measurement with zero velocity and then runs free on the goals only, so
+a blocked joint keeps its error.
 
-Actuator (seed eq. 8, written at the output shaft, q = q_M R with R = 1/N):
-      J N^2 qdd + B N^2 qd + F N sgn(qd) + tau = k_v (V - k_e qd),  V = clip(k_p (goal - q), +-V_s)
-  (eq. 9 for V). k_e (`back_emf`) is 0 by default, the seed's form, where B stands for all the
-  damping; set one to model a motor with back-EMF (as the emulator's is).
-  J, B, F, N, K come from the robot description (`Servo.reflected_*`). k_v = N K / R_a is the
-  torque per volt; R_a defaults to the value that makes the model stall at the datasheet stall
-  torque at 12 V (R_a = N K 12 V / tau_stall ~ 7.9 ohm), the seed's eq. 8 leaving it implicit.
-  k_p defaults to V_s / (S * rad_per_tick) with S the compliance slope the firmware uses: the
-  AX-12 reaches full drive S ticks past its margin (reference dynamixel-ax12.md 2.3). With the
-  defaults (11.1 V, slope 32) that is 68 V/rad, a stiffness k_v k_p of ~8.5 N m/rad (slope 16:
-  twice that).
-  Coulomb friction sticks when the net torque cannot overcome it (per joint, on the diagonal
-  of the mass matrix). Integration: semi-implicit Euler at 1 kHz, the servo controller rate,
-  10 steps per 10 ms tick with the goal held.
-
-Decision (eqs. 5-6): err = q_des - q_real > e_thld = q_des - q_est + eps  <=>  q_est - q_real > eps;
-  the sign of that difference follows the direction of motion, so the magnitude is compared:
-  contact when |q_est - q_real| > eps_j on a checked joint. The state is reset at swing start
-  from the measurement with zero velocity (a leg starts its swing from rest) and then runs
-  free, driven by the goals only, so a blocked joint keeps its error (it never sees the
-  measurement again until the next swing).
+Equations, defaults and the decision's derivation: docs/design/dynamic-model.md.
 """
 from __future__ import annotations
 

@@ -1,25 +1,14 @@
 """A free-run (output-error) model of one leg's collision-free motion, driven by the goals only.
 
-Why: the seed's one-step regressors are fed the last measured position and learn "next = last";
-once a foot is blocked, the measurement carries the blockage into the prediction and the
-residual vanishes after a sample or two. This model never sees a measurement between swing
-start and the decision: its state (position, per-tick velocity) is reset from the measurement
-at swing start and then runs free on the commanded goals, so a blocked joint keeps a residual
-that grows for as long as the goal keeps moving (reference contact-and-gap.md section B).
+Why: the seed's one-step regressors are fed the last measured position and learn "next = last",
+so once a foot is blocked the residual vanishes after a sample or two. This model's state
+(position, per-tick velocity) is reset from the measurement at swing start and then runs free
+on the commanded goals, so a blocked joint keeps a residual that grows for as long as the goal
+keeps moving. Per joint a grey-box velocity update on learned weights (servo P loop, friction,
+gravity load, spring); trained on the free-run error (multiple shooting), adapted online by
+recursive least squares on the model's own state, so adaptation never learns "next = last".
 
-Structure, per joint j and 10 ms tick (grey box: the servo's P loop, its friction and the
-leg's gravity load enter as features; their weights are learned):
-    e      = u(k-1) - th(k-1)                         position error the servo sees
-    w(k)   = p . [w(k-1), clip(e, +-E_SMALL), clip(e, +-E_FULL), g_j(th(k-1)),
-                  tanh(w(k-1)/W_FRIC), th(k-1), 1]
-    th(k)  = th(k-1) + w(k)
-g_j is the gravity moment shape on joint j from the link masses of the robot description
-(femur and tibia; the coxa turns about the vertical and has none). `th` as a feature lets a
-spring (a rubber band) be learned; the two clipped errors the punch and dead band near the goal
-and the saturated drive far from it (the compliance slope's end); `tanh(w)` Coulomb friction. Trained by minimising the free-run (simulation) error over swing-length windows,
-each started from the measured state (multiple shooting), starting from the one-step
-least-squares solution. Adapted online by recursive least squares on the same regressor built
-from the model's own state (pseudo-linear regression), so adaptation never learns "next = last".
+Structure and training: docs/design/oe-estimator.md ("The free-run model").
 """
 from __future__ import annotations
 

@@ -1,20 +1,12 @@
 """Estimator model files: a plain `.npz` archive, never a pickle.
 
-Layout (format `scarab-model`, version 1):
+Format `scarab-model`, version 1: a canonical JSON `__meta__`, a sha256 `__checksum__` over
+the meta and every array, and the model's finite numeric arrays. Loading never unpickles
+(`np.load(..., allow_pickle=False)`), and any damage, foreign archive, missing or misshapen
+array, NaN or wrong checksum becomes a `ModelFormatError` naming the file. The checksum detects
+corruption and careless edits; it is not a signature against a deliberate forger.
 
-    __meta__      uint8 (M,)  UTF-8 JSON, canonical (sorted keys, no NaN):
-                  {"format": "scarab-model", "version": 1, "kind": ..., "history": n,
-                   "joints": [...], "leg": "LF" | null, "data_sha256": hex | null,
-                   "training": {...}, "params": {...}, "libraries": {...},
-                   "arrays": {name: {"dtype": "<f8", "shape": [...]}}}
-    __checksum__  uint8 (64,) hex sha256 over the meta JSON and every array (name, dtype,
-                  shape, bytes), so an edited value or a swapped array is refused
-    <name>        the model's numeric arrays (float64/int64/bool, finite)
-
-Loading never unpickles: `np.load(..., allow_pickle=False)` refuses object arrays and pickled
-files, and everything else (zip damage, a foreign archive, a missing array, a wrong shape or
-dtype, a NaN, a wrong checksum) becomes a `ModelFormatError` naming the file. The checksum
-detects corruption and careless edits; it is not a signature against a deliberate forger.
+Layout: docs/design/model-files.md.
 """
 from __future__ import annotations
 

@@ -3,26 +3,11 @@
     q(t+1) = f(u(t-n+1), ..., u(t), q(t-n+1), ..., q(t))
 
 per leg, with u the goals and q the measured positions of its joints and n the history size
-(the number of (u, q) pairs; the seed settled on n = 5). Kinds:
-
-  linear  OLS (sklearn LinearRegression) on the raw window
-  poly    OLS on the window and all its degree-2 products
-  relu    a 3-layer feed-forward net (input, one ReLU hidden layer of 100, linear output;
-          sklearn MLPRegressor, Adam, early stopping on a 10 % validation split - the seed's
-          0.9:0.1 split) on standardised inputs and targets
-
-Feature row of the window ending at t (oldest first): [u(t-n+1) .. u(t), q(t-n+1) .. q(t)],
-each a J-vector of joints. Windows never span a time gap of the log (see
-`JointLog.segment_bounds`), so nothing leaks across recordings or lost ticks. The target is
-q(t+1) itself, as in the seed, not the increment; for the ReLU net that is what leaves the
-position-dependent static offset the seed reports (its section 5.11.3).
-
-sklearn only trains. Prediction runs in plain numpy from the exported weights, so a saved
+(the seed settled on n = 5). Kinds: linear, poly (degree-2 products), relu (sklearn MLP).
+sklearn only trains; prediction runs in plain numpy from the exported weights, so a saved
 model is a handful of arrays (model_store) and one leg-prediction takes microseconds.
 
-Decision margins: eps_j = max(MARGIN_FACTOR * quantile_{MARGIN_QUANTILE}(|r_j|), MIN_MARGIN)
-over the one-step training residuals r of joint j; 1.5 x the 99.9 % quantile, but never below
-two AX-12 ticks, where the position quantisation alone makes residuals.
+Kinds, features, windows and decision margins: docs/design/regressors.md.
 """
 from __future__ import annotations
 

@@ -1,21 +1,12 @@
 """Which servo reads happen in one control tick on one bus, within the tick's bus-time budget.
 
 Pure: no I/O, no clock; time is the tick number and the cost model below. The AX-12 has no sync
-or bulk read, so every servo read is its own READ round trip (reference dynamixel-ax12.md §0,
-§4): through an FTDI adapter at latency timer 1 ms that is ~1 ms each, so a 10 ms tick cannot
-read the 9 servos of a bus *and* leave margin. What is read, in priority order:
+or bulk read, so every read is its own ~1 ms round trip and a 10 ms tick cannot read all 9
+servos of a bus. Priority: every joint of a swinging leg every tick; one health read when due;
+one re-probe of a lost servo; stance joints round-robin, least recently read first, in what is
+left. The plan never exceeds the budget: swinging joints that do not fit are deferred (reported).
 
-  1. every joint of a swinging leg, every tick: contact detection compares these with the
-     estimator's expectation, one stale tick is a late touchdown;
-  2. one health read (torque enable .. present temperature, 20 bytes @24) when due, about
-     once a second per servo, sooner for a servo flagged `urgent` (a new alarm, a servo that
-     came back): it carries voltage, temperature, load, torque limit and the RAM state a
-     brown-out resets; it also carries the position, so it counts as that joint's read;
-  3. one re-probe of a lost servo every `reprobe_every` ticks, if its timeout fits (performed
-     last in the tick);
-  4. stance joints round-robin, least recently read first, in what is left of the budget.
-
-The plan never exceeds the budget: swinging joints that do not fit are deferred (reported).
+Details: docs/design/servo-bus.md ("What one tick reads").
 """
 from __future__ import annotations
 
@@ -95,17 +86,14 @@ class BusSchedule:
     legs:            leg index -> its joint indices, for the legs on this bus
     timing:          the cost model
     tick_s:          the control period
-    budget:          fraction of the tick the bus may use; the rest is margin for a
-                     timeout, the controller and thread hand-offs. 0.75 of 10 ms at FTDI
-                     timing holds the 6 joints of two swinging legs plus one stance or
-                     health read, so a stance leg is never starved for a whole swing
-    limit:           fraction of the tick by which every read must be over, timeouts
-                     included (the HAL starts no read it cannot finish by then and shortens
-                     the timeout of a late one). 0.8 of 10 ms leaves 2 ms for the
-                     controller, the goal write, the hand-off back to the control thread
-                     and a late wake-up (docs/design/servo-bus.md)
+    budget:          fraction of the tick the bus may use; the rest is margin for a timeout,
+                     the controller and thread hand-offs
+    limit:           fraction of the tick by which every read must be over, timeouts included
+                     (the HAL starts no read it cannot finish by then and shortens a late one)
     health_period_s: how often each servo's health registers are read
     reprobe_every:   ticks between re-probes of a lost servo
+
+    Why 0.75 and 0.8: docs/design/servo-bus.md ("Timing model and tick fractions").
     """
 
     def __init__(self, legs: Mapping[int, Sequence[int]], timing: BusTiming = FTDI, *, tick_s: float = 0.01,

@@ -1,21 +1,13 @@
 """Protocol 1.0 driver for a chain of AX-12A servos on the ROBOTIS dynamixel-sdk.
 
 Reads are individual READ round trips (the AX-12 has no sync/bulk read); goals go out in one
-broadcast SYNC_WRITE. On top of the SDK this adds what a 10 ms control tick needs
-(reference §3, §4, §7):
+broadcast SYNC_WRITE. On top of the SDK it adds what a 10 ms control tick needs: packet
+timeouts of a few ms (`hal.dynamixel_port`), every reply re-checked so a bad one is a flagged
+sample, never an exception (`hal.dynamixel_reply`), lost servos re-probed only now and then, a
+start-up self-check (`hal.self_check`) and recovery helpers. Single-threaded by design: one
+DynamixelBus per port, used from one thread.
 
-* a per-packet timeout of a few ms instead of the SDK's hard-wired ~34 ms, and a read that
-  blocks in select() instead of busy-polling (`hal.dynamixel_port`);
-* every reply checked again (ID, LENGTH against the request, error byte decoded bit by bit),
-  an echoing adapter tolerated, so a bad reply is a flagged sample, never an exception
-  (`hal.dynamixel_reply`);
-* per-servo samples with age and flags; a servo that keeps timing out is marked lost and only
-  re-probed every few ticks, so it cannot eat the tick;
-* a start-up self-check (`hal.self_check`: IDs, duplicates, a servo reset to ID 1, model,
-  Return Delay, angle limits, voltage) and recovery helpers for alarm shutdowns and brown-outs.
-
-Single-threaded by design: one DynamixelBus per port, used from one thread (the SDK's port
-"busy" flag is not a lock; an internal lock only guards against accidents).
+Details: docs/design/servo-bus.md ("The driver over the SDK").
 """
 from __future__ import annotations
 

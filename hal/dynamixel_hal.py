@@ -1,35 +1,13 @@
 """The HAL over the real servo buses: one `DynamixelBus` per bus, each served by its own thread.
 
-    hal = DynamixelHAL(robot, {"left": "/dev/scarab-left", "right": "/dev/scarab-right"})
-    hal.open()                  # self-check of every bus; refuses a robot not fit to start
-    hal.torque(True)
-    while running:
-        hal.set_swinging(legs)  # which legs swing this tick: they are read every tick
-        sample = hal.read()     # both buses read in parallel, per the tick schedule
-        hal.write(goals)        # one SYNC_WRITE per bus, queued on the bus thread
-    hal.close()                 # torque off
+Per tick each bus thread performs the reads `hal.bus_schedule.BusSchedule` plans and the HAL
+assembles the 18 joints: `age` = ticks since that joint's last good read, `ok` = False for a
+joint whose servo is lost, did not answer its latest read, or was never read; stale values are
+the last good ones. No read runs past the tick's limit, so a lost reply costs one stale joint,
+not a deadline. Alarm shutdowns, brown-outs and lost servos are recovered without stopping the
+bus. Parts: `hal.bus_worker`, `hal.read_cost`, `hal.alarm_recovery`, `hal.servo_track`.
 
-Per tick each bus thread performs the reads `hal.bus_schedule.BusSchedule` plans (swinging
-legs every tick, stance legs round-robin, a health read now and then) and the HAL assembles
-the 18 joints: `age` = ticks since that joint's last good read, `ok` = False for a joint whose
-servo is lost, did not answer its latest read, or was never read. Stale values are the last
-good ones. A stance read that would end past the bus budget (after a timeout, or on a bus
-slower than planned: each bus measures its read cost) is left for the next tick (`BusStats.cut`)
-rather than making the tick overrun. And no read of any kind runs past the tick's limit: one
-is started only if an answer fits before it, and waits at most until it (`BusStats.limit_cut`,
-`shortened`), so a lost or mangled reply late in a tick costs one stale joint, not a deadline.
-
-Recovery, without stopping the bus:
-* alarm shutdown (overload/overheat zero the Torque Limit): detected from the status error
-  byte of any read, reported in `health()`; after `RecoveryPolicy.cooldown_s`, and for overheat
-  once the temperature is below `resume_below_c`, the Torque Limit is written again;
-* brown-out (RAM back to defaults, torque off): detected by a health read whose RAM state is
-  not what was set; the RAM settings (and torque, if on) are re-sent to every bus;
-* lost servo (`lost_after` timeouts in a row): skipped, re-probed every `reprobe_every` ticks.
-
-The parts: `hal.bus_worker` (a thread per bus and the tick's reads), `hal.read_cost` (what a
-read costs on this bus, the clock's yardstick), `hal.alarm_recovery` (alarm shutdowns) and
-`hal.servo_track` (one servo's bookkeeping); the decisions behind them: docs/design/servo-bus.md.
+Usage, the tick and recovery: docs/design/servo-bus.md ("The HAL: usage, the tick, recovery").
 """
 from __future__ import annotations
 

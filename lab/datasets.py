@@ -1,31 +1,14 @@
 """The seed thesis's datasets, generated in the physics world on the block (seed 5.3, 5.9-5.11).
 
-A `DatasetSpec` says what to collect: which behaviour (`random` targets, the contact trials'
-`circle`, the deployment `triangle`), which leg, which effects (DESIGN 5.3) and which obstacles.
-`collect` runs the `gait.collection` behaviour against `World(block=True)` in lockstep at
-100 Hz and returns a scarab-log v1 `JointLog` with ground-truth contact. Row k holds the goal
-sent in tick k and the position read at the start of tick k, and `contact[k]` says whether any
-part of the leg touched anything during tick k-1 - the tick whose motion meas[k] shows
-(`lab.touchdowns` uses the same alignment).
+A `DatasetSpec` says what to collect (behaviour, leg, effects, obstacles). `collect` runs the
+`gait.collection` behaviour against `World(block=True)` in lockstep at 100 Hz and returns a
+scarab-log v1 `JointLog` with ground-truth contact: row k holds the goal sent in tick k and the
+position read at the start of tick k, and `contact[k]` says whether the leg touched anything
+during tick k-1. Everything is deterministic from the spec, so `DatasetCache` regenerates a
+dataset on demand, named by a hash of the spec, the robot and `GENERATOR_VERSION`; datasets
+are never committed. `TABLE3` holds the effect magnitudes for the seed's Table 3.
 
-Everything is deterministic from the spec (targets from its seed; the world is deterministic),
-so `DatasetCache` regenerates a dataset on demand from its spec, and names the file by a hash of
-the spec, the robot description and `GENERATOR_VERSION`. Datasets are never committed.
-
-Effect magnitudes for the seed's Table 3 (`TABLE3`), chosen from its descriptions:
-  halved(t)   payload -12 g on the tibia at 99 mm (the middle of its distal half): the seed
-              sawed off the end of the tibia, removing 12 g; the world cannot shorten a link,
-              so the lost mass is taken from where it was
-  weight(t)   payload +31 g on the tibia at its centre of mass (seed: 31 g added)
-  weight(f)   payload +31 g on the femur at its centre of mass
-  loosen(t)   backlash 0.15 rad (8.6 deg) in the tibia joint: "freely moving regardless of the
-              servo position" is play, and 0.15 rad is a loose horn (it shows clearly against
-              the servo's 0.005 rad resolution but keeps the leg usable)
-  rubber(t)   spring 0.2 N*m/rad about -1 rad on the tibia: a pre-tensioned band always pulling
-              one way, 0.2-0.45 N*m over the workspace, i.e. 2-5 AX-12 ticks of static deflection
-              against the servo's ~8.5 N*m/rad position stiffness (13-30 % of stall torque)
-  rubber(f)   the same band on the femur (pulling the femur down, adding to gravity)
-  rubber(f,t) both
+Row alignment and why each Table 3 magnitude: docs/design/datasets.md.
 """
 from __future__ import annotations
 

@@ -3,16 +3,11 @@
 Pure logic, no sockets: the daemon's ROUTER hands in the frames it received and sends back the
 frames this module builds. Anything a client can send (garbage bytes, wrong multipart shapes,
 oversized frames, wrong types, values beyond the robot's limits) ends as a structured error
-reply; nothing here raises anything but `CommandError`.
+reply; nothing here raises anything but `CommandError`. Retries are harmless: a request with
+the same (client, seq) as that client's last one gets the cached reply and is not executed
+again (zguide lazy pirate).
 
-Request (a msgpack map; unknown top-level keys are ignored, as schema 1 may grow):
-    {"schema": "scarab-cmd/1", "client": str, "seq": int, "cmd": str, "args": {...}}
-Reply:
-    {"schema": "scarab-cmd/1", "seq": int | None, "ok": true,  "result": {...}}
-    {"schema": "scarab-cmd/1", "seq": int | None, "ok": false, "error": {"code": str, "message": str}}
-
-Retries are harmless: a request with the same (client, seq) as that client's last one gets the
-cached reply and is not executed again (zguide lazy pirate; reference section 3.2).
+Request and reply shapes: docs/design/protocols.md ("Commands").
 """
 from __future__ import annotations
 

@@ -1,20 +1,12 @@
 """The telemetry recorder: scarabd's PUB telemetry -> an MCAP file (JSON messages, JSON Schema).
 
 A separate process (`scarabctl record` spawns it; `python -m scarabd.recorder` runs it
-directly), so recording never shares a GIL or a socket with the daemon or with teleop. The
-daemon's PUB never waits for a subscriber: a recorder that falls behind loses messages, it
-cannot slow the control loop. Lost ticks are not silent: every hole in the tick sequence is
-counted, written as a `gap` message on /scarab/recorder and summed up in the closing metadata.
+directly), so recording never shares a GIL or a socket with the daemon and cannot slow the
+control loop; a recorder that falls behind loses messages, and every hole in the tick sequence
+is counted and written as a `gap` message. Chunks are flushed and fsync'ed every
+`flush_interval` seconds, so a killed recorder loses at most the chunk in progress.
 
-Crash safety: messages go into MCAP chunks that are closed, written and fsync'ed every
-`flush_interval` seconds (and whenever a chunk reaches `chunk_size`), so a recorder killed with
-SIGKILL or a power cut loses at most the chunk in progress; `scarab log export` reads a file
-without its summary up to its last complete chunk. A clean stop (SIGINT, SIGTERM, --duration,
-the daemon's `exit` event) finishes the file with the summary and index.
-
-Channels: /scarab/<topic> for each recorded topic, /scarab/recorder for the recorder's own
-notes. log_time and publish_time are the telemetry time `t` (seconds since the daemon started)
-in ns; a tick's MCAP `sequence` is its tick number.
+Crash safety, channels and timestamps: docs/design/recorder.md.
 """
 from __future__ import annotations
 

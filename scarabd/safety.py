@@ -2,24 +2,13 @@
 
 Each watch turns observations into `SafetyAction`s; the Supervisor (scarabd.lifecycle) carries
 them out and announces each one as a `safety` event (telemetry and a log line) with what it saw.
+Watches: temperature / load (reduce torque, then sit down, before the AX-12's own alarm
+shutdown), a servo lost or in alarm (walk on five legs or stop), lifted (stop and hold), stale
+bus data (safe stop). The overrun storm stop is in the control loop; the estimator fallback is
+the estimator's own guard. Per tick the watches do O(1) work with no allocation unless an
+action is returned.
 
-  * temperature / load: a servo at `temperature_reduce_c` (or pushing `load_limit` of its output
-    for `load_s`) gets a lower Torque Limit (less current, less heat); at `temperature_stop_c`
-    the robot sits down. Both are below the AX-12's own 70 C alarm shutdown, which would drop
-    the joint limp under load. The torque comes back once the servo is cool and unloaded.
-  * a servo lost (no answers) or in alarm shutdown: its leg is taken out of the gait and the
-    robot walks on five legs (`on_servo_lost = "five_legs"`), or it stops safely ("stop"). A
-    second failed leg always stops.
-  * lifted: with every leg on the ground (standing, a body phase), none carries weight (the
-    femur servos' position error, which the trunk's weight bends upward, vanishes) for
-    `lifted_s` -> stop the gait and hold; when the weight comes back for `landed_s` -> stand
-    again. Lifted mid-swing, the swinging legs find nothing, the frame ends, and it is seen then.
-  * stale bus data: a joint that still counts as answering but has not been read for `stale_s`
-    -> safe stop (the controller would be steering on old positions).
-The overrun storm stop is in the control loop (it counts deadlines); the estimator fallback is
-the estimator's own guard.
-
-Per tick the watches do O(1) work with no allocation unless an action is returned.
+Each watch's rule: docs/design/lifecycle.md ("The safety watches").
 """
 from __future__ import annotations
 

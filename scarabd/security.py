@@ -1,18 +1,12 @@
 """ZeroMQ CURVE for scarabd: key pairs, loading them safely, and who may connect.
 
-Keys are ZeroMQ certificates, the format of czmq and pyzmq's `zmq.auth` (ZPL text):
+Keys are ZeroMQ certificates (ZPL text, as czmq and pyzmq's `zmq.auth`): `NAME.key` public,
+`NAME.key_secret` secret (mode 0600); `scarabctl keygen DIR --name NAME` writes both. A ZAP
+handler rejects every client key not in `[security] authorized_clients`. Key files are parsed as
+text here (never evaluated or unpickled); a malformed file, a secret readable by other users or
+an empty client directory is a KeyFileError naming the file.
 
-    NAME.key         public certificate, shareable:   curve / public-key = "<40 Z85 chars>"
-    NAME.key_secret  secret certificate, mode 0600:   the public key plus secret-key = "..."
-
-`scarabctl keygen DIR --name NAME` writes both. The daemon loads its own secret certificate
-(`[security] server_secret_key`) and a directory of the public certificates of the clients it
-accepts (`[security] authorized_clients`, every `*.key` file in it). A ZAP handler
-(pyzmq's ThreadAuthenticator, so it answers even while the asyncio thread is busy) rejects every
-other client key; a rejected client sees nothing but a connection that never answers.
-
-Key files are parsed as text here (never evaluated or unpickled); a malformed file, a secret
-readable by other users or an empty client directory is a KeyFileError naming the file.
+Files, loading and the ZAP handler: docs/design/security.md.
 """
 from __future__ import annotations
 

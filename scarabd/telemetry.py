@@ -3,15 +3,10 @@
 The control thread never touches a socket (pyzmq sockets are not thread-safe, and a send must
 never delay a tick). Each tick it puts a `TickFrame` of plain, copied data into a single-slot
 `Mailbox` (latest wins, never blocks) and transitions into a bounded `EventQueue`; the asyncio
-side turns them into messages and publishes them.
+side turns them into msgpack messages on the topics tick, state, status and event. Within
+schema 1 keys are only added; readers ignore unknown keys.
 
-Every message is a msgpack map sent as `[topic, payload]` with "schema": "scarab-telemetry/1"
-and "type". Topics (none is a prefix of another, so SUB prefix filters stay exact):
-    tick    every control tick (100 Hz)            type "tick"
-    state   every `decimation`-th tick (10 Hz)     type "tick", the same message
-    status  once a second                          type "status" (also the `status` reply)
-    event   lifecycle changes, faults, deadman     type "event"
-Within schema 1 keys are only added; readers ignore unknown keys (reference 3.3).
+Topics and message shapes: docs/design/protocols.md ("Telemetry").
 """
 from __future__ import annotations
 

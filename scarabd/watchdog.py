@@ -1,19 +1,12 @@
 """When the daemon may tell systemd "I am alive": the pure health rule behind WATCHDOG=1.
 
 A free-running ping would keep a wedged robot controller "alive" forever, so the ping is tied
-to the control loop (reference 2.2: send WATCHDOG=1 only while the heartbeat is fresh). Every
-check (at half the watchdog interval, sd_watchdog_enabled(3)) compares the loop now with the
-loop at the previous check. The loop is healthy when all of these hold:
+to the control loop: each check compares the loop now with the loop at the previous check, and
+the loop is healthy when its heartbeat is fresh, there is no overrun storm and the bus is not
+stale. While unhealthy no ping goes out, so systemd restarts the daemon once WatchdogSec
+passes without one; a short hiccup costs one skipped ping and nothing else.
 
-* heartbeat fresh: the control thread finished a tick within `heartbeat_timeout_s`;
-* no overrun storm: since the previous check, at most `overrun_storm_fraction` of the
-  deadlines were skipped (a loop that misses most of its ticks is not controlling anything);
-* bus not stale: at least one servo was read within `stale_bus_s` (a dead USB adapter leaves
-  every joint's sample ageing). Unknown ages (no read this tick, e.g. in ERROR) count as fresh:
-  the error state is a held, operator-visible state, not a hang.
-
-While unhealthy no ping goes out, so systemd restarts the daemon once WatchdogSec passes
-without one (Restart=on-failure); a short hiccup costs one skipped ping and nothing else.
+The rule's three conditions: docs/design/daemon.md ("The systemd watchdog's health rule").
 """
 from __future__ import annotations
 

@@ -1,18 +1,13 @@
 """Byte-level emulation of a daisy chain of AX-12A servos speaking protocol 1.0.
 
 Pure: `AX12Chain.feed(bytes) -> bytes` returns what the chain puts on the wire; there is no
-I/O and no clock inside. Pass `now` (seconds, any epoch) to get timing: replies are then due at
-`now + turnaround + transmission time` (and late replies later still), collected with `poll`;
-timed fault events fire; EEPROM writes make a servo deaf for a while. Without `now` every
-reply comes back at once and a "late" reply comes out with the next call instead.
+I/O and no clock inside. Pass `now` (seconds, any epoch) to get timing: replies are then due
+later and collected with `poll`; without it every reply comes back at once. Firmware behaviour
+follows shared/reference/dynamixel-ax12.md; choices where the reference marks the real
+behaviour as unknown (†) are listed in UNDOCUMENTED. Parts: `hal.emulator.servo_backend`
+(physical state), `hal.emulator.firmware` (`EmulatedServo`), `hal.emulator.wire` (timing).
 
-Firmware behaviour follows shared/reference/dynamixel-ax12.md §1.4-1.5, §2 and §5. Choices
-where the reference marks the real behaviour as unknown (†) are listed in UNDOCUMENTED.
-
-The physical state of each servo (where it is, how hot, ...) comes from a `ServoBackend`
-(`hal.emulator.servo_backend`); each servo's firmware is an `EmulatedServo`
-(`hal.emulator.firmware`); the chain routes packets to them, injects faults and times the
-replies on the wire (`hal.emulator.wire`).
+Details: docs/design/emulator.md ("The bus").
 """
 from __future__ import annotations
 

@@ -1,21 +1,12 @@
 """The DESIGN section 5.3 effect vocabulary: leg modifications the world can apply.
 
 Spec strings are `EFFECT:SITE:P1[,P2]`, e.g. `payload:tibia:+0.031` or `backlash:LF.tibia:0.02`.
-SITE is a joint/link name (coxa | femur | tibia: that joint or link on every leg), `LEG.name`
-for one leg (`LF.tibia`), or `all` (every joint). Parameters are SI:
+SITE is a joint/link name (coxa | femur | tibia: on every leg), `LEG.name` for one leg, or
+`all`. Effects: payload, spring, backlash, coulomb_friction, viscous_friction, gain,
+torque_limit, delay, offset; parameters are SI. Everything here is pure: parsing, validation
+and description. The world applies effects.
 
-  payload           link   mass kg (negative = removed), position along the link from its
-                           proximal joint m (default: the link's centre of mass)
-  spring            joint  stiffness N*m/rad, rest angle rad (default 0)
-  backlash          joint  free play rad (total, between the motor and the link)
-  coulomb_friction  joint  N*m added to the joint's dry friction
-  viscous_friction  joint  N*m*s/rad added to the joint's damping
-  gain              joint  factor on the servo torque
-  torque_limit      joint  N*m cap on the servo torque
-  delay             all    s of command-to-motion transport delay
-  offset            joint  rad added to what the position sensor reads
-
-Everything here is pure: parsing, validation and description. The world applies effects.
+Each effect's parameters: docs/design/emulator.md ("Effects").
 """
 from __future__ import annotations
 

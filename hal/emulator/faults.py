@@ -1,25 +1,12 @@
 """Fault injection for the emulated AX-12 bus: a spec string, its parser and a seeded injector.
 
-Spec: comma-separated items, each `name`, `name=value` or `name=value@time` / `name@time`:
+Spec: comma-separated items, each `name`, `name=value` or `name=value@time` / `name@time`, e.g.
+`drop=0.01,corrupt=0.01,missing=7,late=0.005,echo,overload=5,brownout@2.0,idreset=3@1.5`.
+Reply faults (drop, corrupt, truncate, late, echo) take a probability; servo faults (missing,
+overload, overheat, undervolt, idreset) take IDs joined with '+'; `seed=N` makes a run
+reproducible. Times are seconds of bus time, the `now` the emulator's host passes in.
 
-    drop=P        a reply is not sent                         (P: probability per reply, 0..1)
-    corrupt=P     a reply's checksum is wrong
-    truncate=P    a reply is cut short
-    late=P        a reply is sent `late_by` seconds late, after the host has timed out
-    late_by=S     how late a late reply is (default 0.02 s: beyond any sane packet timeout)
-    echo[=P]      the instruction bytes are echoed back (like a half-duplex adapter without
-                  echo suppression); P = probability per feed, default 1
-    missing=ID    the servo does not answer nor execute anything (from `@time` on, default 0)
-    overload=ID   the servo latches the overload error bit (cleared when the host rewrites a
-    overheat=ID   non-zero Torque Limit, i.e. "the cause was fixed"); overheat likewise
-    undervolt=ID  the servo latches the input-voltage error bit (same clearing rule)
-    idreset=ID    the servo factory-resets: ID back to 1, EEPROM (incl. Return Delay) to defaults
-    brownout@T    every servo loses power at T: RAM to defaults, torque off, Lock cleared
-    seed=N        RNG seed (default 0) so a run is reproducible
-
-IDs may be joined with '+' (`missing=7+8`); items may repeat. Times are seconds of bus time,
-the `now` the host of the emulator passes in (the pty server: seconds since start).
-Example: `drop=0.01,corrupt=0.01,missing=7,late=0.005,truncate=0.01,echo,overload=5,overheat=9,brownout@2.0,idreset=3@1.5`
+Every item and its clearing rule: docs/design/emulator.md ("Faults").
 """
 from __future__ import annotations
 

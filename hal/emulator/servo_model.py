@@ -1,35 +1,14 @@
 """AX-12A firmware and motor emulation, vectorised over N servos, stepped at 1 kHz.
 
 The public arrays are the servo's control table (RAM area, reference dynamixel-ax12.md 2.2) and
-its readouts; a wire-level bus emulator writes and reads them directly. The firmware latches the
-control table into its working registers in `latch()` (the world calls it before every batch of
-physics steps, i.e. right after any host write), then `tick()` runs one 1 ms interrupt:
+its readouts; a wire-level bus emulator writes and reads them directly. `latch()` takes the
+control table into the working registers (before every batch of physics steps), `tick()` runs
+one 1 ms interrupt (potentiometer, compliance curve, DC motor line), `settle()` refreshes the
+readouts and runs the slow parts (thermal, overload, voltage, alarm shutdown) every 50 ms.
+Driven in the load's coordinates (joint angle, velocity, output torque), mapped to the shaft
+through a per-servo mount as the real servo is installed.
 
-  1. read the potentiometer: 10-bit quantised present position (ticks),
-  2. compliance curve (reference 2.3) on the integer error goal - present -> drive duty d,
-     capped by the Torque Limit, optionally limited by a speed regulator (Moving Speed != 0);
-     the curve is a per-servo lookup table over the 2047 possible errors, rebuilt on writes,
-  3. DC motor line (reference 2.4): tau = (k_t/R) (d V - k_e w); d = 0 in the dead band brakes
-     the motor (tau = -(k_t/R) k_e w); torque disabled -> tau = 0 (H-bridge open).
-
-`settle()` refreshes the readouts after every batch, and every SLOW_PERIOD (50 ms) runs the
-slow parts: thermal model, overload and voltage detection, the alarm shutdown (Torque Limit
-:= 0 for an alarm in the mask; it takes effect at the next latch()).
-
-Coordinates: the model is driven in the load's coordinates (joint angle q, velocity qd,
-output torque about the joint) and maps them to its own shaft through a per-servo mount,
-ticks = 512 + sign * (q + offset) / RAD_PER_TICK, exactly as the real servo is installed.
-
-Chosen numbers (no ROBOTIS data exists; see the module constants and MotorConstants):
-  * motor line from the SCARAB servo table: k_t/R = 1.5 N*m / 12 V = 0.125 N*m/V; k_e fitted
-    to 0.253 V*s/rad so that the actuator including the gear friction the world applies
-    (0.201 N*m*s/rad, 0.060 N*m) runs at the 6.18 rad/s no-load speed; k_t = 0.994 N*m/A
-    (torque_constant x gear ratio), R = 7.95 ohm.
-  * thermal: first order, winding-to-ambient 8 K/W, time constant 180 s, ambient 25 C.
-    A continuous stall at 11.1 V dissipates ~15 W and reaches 70 C in ~80 s; a servo loaded at
-    1/5 of stall (the ROBOTIS design load) settles ~6 K above ambient.
-  * overload: output saturated at the Torque Limit with |w| < 0.05 rad/s for more than 1 s.
-  * direction: a positive error (present clockwise of the goal) uses the CW margin/slope.
+The tick, the mount and the chosen numbers: docs/design/emulator.md ("The servo model").
 """
 from __future__ import annotations
 

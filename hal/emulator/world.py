@@ -3,18 +3,9 @@
 The MuJoCo model is generated from the `Robot` description (`build_mjcf`), never written by
 hand, so the simulated robot cannot drift from the configured one. Joint vectors are (18,) in
 the canonical order (leg_index * 3 + joint_index), radians in the DESIGN section 4 convention.
+Effects (DESIGN 5.3) are applied when the model is built.
 
-Physics per joint: the link masses and centres of mass of the description (thin-rod inertia);
-the servo's rotor inertia, gear damping and gear friction reflected through the gearbox as
-joint armature, damping and frictionloss; the servo torque through a motor actuator.
-Legs collide only with the terrain, the trunk only with the terrain.
-
-Effects (DESIGN 5.3) are applied when the model is built: payload -> link inertial, spring ->
-joint stiffness, coulomb/viscous friction -> frictionloss/damping, gain/torque_limit/delay/offset
--> servo model modifiers, backlash -> an extra "play" hinge between the motor and the link.
-The play hinge is limited to +-play/2, so MuJoCo's (implicit, stable) limit constraint is the
-stiff tooth contact, the motor side keeps the rotor inertia and gear friction, and the
-potentiometer reads the output shaft (motor + play) as on the real servo.
+Physics per joint and how each effect maps onto the model: docs/design/emulator.md ("The world").
 """
 from __future__ import annotations
 

@@ -1,24 +1,12 @@
 """Replaying a log through a contact estimator, and scoring its decisions against ground truth.
 
 `replay` drives a `ContactEstimator` exactly as the gait engine does (gait/contact.py): at row k
-it gets the goal in force during the last tick, set[k-1], and the position just read, meas[k].
-Each contiguous segment of the log is one swing: `start_swing` at its first row (optionally
-again every `restart_every` rows), `checking=True` from then on. The first row of a swing has
-no prediction (the estimator has only just been reset), so its expected position is the
-measurement and it is never flagged.
+it gets the goal in force during the last tick, set[k-1], and the position just read, meas[k];
+each contiguous segment of the log is one swing. `score` compares the per-row flags with the
+log's ground truth (evaluation only; the estimator never sees it): events, recall and latency,
+recall_within, sustained_recall, false alarms.
 
-`score` compares the per-row flags with the log's ground truth (evaluation only; the estimator
-never sees it):
-  events          runs of contact rows, runs less than `merge_gap` rows apart merged (a foot
-                  bouncing on touchdown is one event)
-  recall          events flagged at least once from their first row to `grace` rows past their
-                  last; `latency` = first such flag - first contact row (0 = at the first row
-                  that can show the contact, see lab/datasets.py for the alignment)
-  recall_within   events detected with latency <= `within` ticks (3, as `scarab walk`)
-  sustained_recall  the fraction of contact rows flagged: a detector that sees only the
-                  onset of a contact scores low here
-  false_alarms    flag runs that touch no event (nor its grace rows); false_alarm_rows counts
-                  their rows among the contact-free rows
+Swing handling and every score's definition: docs/design/contact-benchmark.md ("Replay and scoring").
 """
 from __future__ import annotations
 

@@ -2,27 +2,13 @@
 
 Described by a small TOML file (`lab/gap/plants/xl330-pendulum.toml` is the XL-330 of the
 Rhoban BAM pendulum bench); `load_bench_plant(path)` returns a `Plant` (lab/gap/plant.py).
+Physics: the servo model of BAM (Duclusaud et al., arXiv:2410.08650), all segments at once.
+The P gain `kp` comes from each segment's log header; the TOML's kp is the fallback. Nominal
+model = Coulomb + viscous friction (BAM's M1), calibrated on kt, R, armature, coulomb and
+viscous; effects at site `arm` (`delay` at `all`): DESIGN 5.3 plus `stribeck_friction` and
+`load_friction`.
 
-Physics (the servo model of BAM, Duclusaud et al., arXiv:2410.08650, written here from its
-equations), per integration step h = period / substeps, all segments at once:
-
-    duty   = clip(gain * kp * error_gain * (goal(t - delay) - y), -max_duty, max_duty)
-    tau_m  = clip(kt/R * vin * duty - kt^2/R * dq, -torque_limit, torque_limit)  # back-EMF line
-    tau_e  = -(m l + payload m*r) g sin(y - offset) - k_spring (y - offset - rest)
-    budget = coulomb + stribeck * exp(-(dq/v_s)^2) + mu_load * |tau_e - tau_m| + viscous * |dq|
-    net    = tau_m + tau_e;  tau_stop = I/h * dq + net   (the torque that would stop the arm)
-    net   -= sign(tau_stop) * min(|tau_stop|, budget)    (friction never reverses the motion)
-    dq    += net / I * h;  q += dq * h,   I = m l^2 + arm_mass l^2 / 3 + payload m r^2 + armature
-
-y, the measured (output-side) angle, is q shifted by half the backlash against the flank the
-motor pushes on: y = q - backlash/2 * tanh(tau_m / 0.01 N.m). The P-gain register `kp` comes from
-each segment's log header (`kp=` or `kp_by_time=`, written by lab/gap/bam.py), so logs at
-different gains share one plant; the TOML's kp is the fallback.
-
-Nominal model = Coulomb + viscous friction (BAM's M1); its parameters (kt, R, armature,
-coulomb, viscous) are the calibration. Effects at site `arm` (`delay` at `all`): the DESIGN 5.3
-vocabulary plus BAM's extended friction, `stribeck_friction` (extra static friction that fades
-with speed) and `load_friction` (friction proportional to the torque through the gearbox).
+The equations and the backlash: docs/design/bench-plant.md ("The plant").
 """
 from __future__ import annotations
 

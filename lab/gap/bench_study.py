@@ -3,23 +3,12 @@
     python -m lab.gap.bench_study RUN.json ... [--plant lab/gap/plants/xl330-pendulum.toml]
         [--held-kp 800] [--json PATH] [--plot PNG]
 
-`scarab gap` fits a candidate effect on part of TARGET and tests on the rest of TARGET; the
-question of arXiv:2410.08650 is different: fit the whole model (nominal parameters and the
-effect's) on runs at some P-gains and test on runs at a P-gain never seen, so a model that
-only curve-fits the training gains is found out. This module does that with the framework's
-pieces (Plant, ParamSpec/EffectSite, the framework's residual convention and gap definition):
+Unlike `scarab gap`, which fits and tests within one target, this fits the whole model
+(nominal and effect parameters) on runs at some P gains and tests on runs at a P gain never
+seen (the runs at `held_kp`), so a model that only curve-fits the training gains is found out.
+Models: nominal (BAM's M1), each effect alone, then a greedy combination.
 
-* every run becomes free-run segments of `window` seconds, each started from the measured
-  state (BAM's `reset_period`); the runs at `held_kp` are the test set, the rest the fit set;
-* model `nominal` is the plant as its TOML describes it with the Coulomb-viscous calibration
-  (BAM's M1) fitted; every other model adds one or more effects and fits them jointly with the
-  calibration, by bounded least squares from the best point of a coarse grid;
-* models: each effect alone, then a greedy combination (the best model so far plus each other
-  effect, kept while the selection RMSE drops by MIN_GAIN). By default the selection RMSE is
-  the test RMSE, as BAM compares validation errors across its models M1-M6: parameters are
-  never fitted on the test runs, only the choice among the few models looks at them.
-  `selection="inner"` takes it from an inner split of the fit runs instead (fit on the lower
-  gains, validate on the highest fit gain), so the test runs are used only for the final score.
+Segments, models and model selection: docs/design/bench-plant.md ("The study").
 """
 from __future__ import annotations
 

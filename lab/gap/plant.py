@@ -2,40 +2,12 @@
 
 A *plant* is a fast simulator of one logged mechanism (a SCARAB leg on its block, a servo on a
 bench) that the diagnosis replays open loop. Every plant implements `Plant`; the diagnosis
-knows nothing else about it. Contract (kept stable; changes stay backward compatible and are
-noted here):
+knows nothing else about it. `simulate(segments, calibration, effects)` returns, per segment,
+an (n, J) array of simulated measured positions (rad), free-run from the segment's measured
+start on the commanded positions only, deterministic and without modifying its inputs. The
+contract is kept stable; changes stay backward compatible and are noted in the design note.
 
-* `joints` name the log's `set_<joint>`/`meas_<joint>` columns, in the order of the arrays.
-* `period` is the log's sample period (s). Row k of a segment holds the goal sent in tick k and
-  the position read in tick k (scarab-log v1), so meas[k] responds to set[k-1].
-* `simulate(segments, calibration, effects)` returns, per segment, an (n, J) array of simulated
-  measured positions (rad). The replay is free-run: it starts from the segment's measured state
-  (row 0 of the result is meas[0]; a plant may also use meas[1] to start with the measured
-  velocity) and from then on sees only the commanded positions `set`, never `meas`.
-  It must be deterministic and must not modify its inputs. State the measured start does not
-  show (a motor's place inside its backlash) may be estimated from `before_set`/`before_meas`,
-  the log's rows before the segment (past only; added later, optional for plants).
-* `calibration` maps names of `calibration_params()` to values; a missing name means its
-  `start`. These are the nominal-model parameters that `--reference` calibrates on the lab log.
-* `effects` is a sequence of (EffectSite, values) pairs, values in the order of
-  `site.params`; an empty sequence is the plant as calibrated. Two pairs may name the same
-  effect at different sites. A plant that cannot model an EffectSite it did not offer raises
-  ValueError.
-* `effect_sites()` lists every DESIGN 5.3 effect at every site the plant can model; the
-  diagnosis fits each one in turn. Parameter bounds (lo, hi) must be physically plausible and
-  `start` must lie inside them; values are SI (DESIGN 5.3 units).
-
-Optional (looked up with getattr, so a plant may leave them out):
-* `check_log(log) -> list[str]`: warnings about a log this plant should not diagnose
-  confidently (e.g. the reference is from another leg); fatal problems raise ValueError.
-* `describe() -> str`: one line for the report.
-* `resolution: float`: the position sensor's quantum (rad); the diagnosis takes its rounding
-  noise (resolution^2 / 12) out of the gap. 0 or absent: none.
-* `simulate_many(segments, calibration, effect_sets) -> [set][segment]`: several effect sets in
-  one pass (a speed-up only; must equal calling `simulate` per set).
-* `simulate_pairs(segments, [(calibration, effects), ...])` (or the same under the name
-  `simulate_variants`): the same with a calibration per set (batched calibration fits).
-* `gravity_load(q) -> (n, J)` N*m: for the "gravity load" regimes of the localisation.
+The full contract, required and optional members: docs/design/gap-plant-contract.md.
 """
 from __future__ import annotations
 
