@@ -5,6 +5,7 @@ Threads:
              code touching the HAL and the controller.
     main     asyncio: the ZeroMQ ROUTER (scarabd.command_server) and PUB
              (scarabd.telemetry_publisher), logging, signals, the systemd watchdog.
+    adapt    a child process (estimator.adaptation_worker): the oe legs' online adaptation.
 Hand-offs: commands -> SimpleQueue inbox (applied at the next tick, answered through a
 future); ticks -> Mailbox (latest + a bounded backlog, so each tick is published); events ->
 bounded EventQueue.

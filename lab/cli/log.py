@@ -1,6 +1,11 @@
-"""`scarab log export FILE.mcap --csv OUT`: a telemetry recording -> scarab-log v1."""
+"""`scarab log`: logs from elsewhere into scarab-log v1.
+
+    scarab log export FILE.mcap --csv OUT        a telemetry recording of scarabctl record
+    scarab log import bam RUN.json ... -o OUT    Rhoban BAM pendulum-bench runs (lab.gap.bam)
+"""
 from __future__ import annotations
 
+import math
 import sys
 
 from scarabd.cliutil import Progress, UserError, check_output_path
@@ -26,10 +31,32 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def _cmd_import(args) -> int:
+    from lab.gap.bam import BamFormatError, convert
+
+    if args.period is not None and not (math.isfinite(args.period) and 0 < args.period <= 0.1):
+        raise UserError(f"--period must be in (0, 0.1] s, got {args.period}")
+    check_output_path(args.output)
+    try:
+        log = convert(args.runs, args.output, args.period)
+    except BamFormatError as exc:
+        raise UserError(str(exc)) from None
+    print(f"wrote {args.output}: {len(log)} samples of {len(args.runs)} run(s), "
+          f"{log.meta['torque_off_dropped']} torque-off samples dropped")
+    return 0
+
+
 def register(sub) -> None:
-    p = sub.add_parser("log", help="telemetry recordings: export MCAP to scarab-log v1")
+    p = sub.add_parser("log", help="logs into scarab-log v1: export a telemetry recording, import other benches")
     lsub = p.add_subparsers(dest="log_command", required=True, metavar="ACTION")
     e = lsub.add_parser("export", help="write a recording's ticks as scarab-log v1 CSV")
     e.add_argument("mcap", metavar="FILE.mcap", help="a recording made by scarabctl record")
     e.add_argument("--csv", required=True, metavar="OUT", help="the scarab-log v1 file to write")
     e.set_defaults(func=_cmd_export)
+    i = lsub.add_parser("import", help="convert logs recorded elsewhere to scarab-log v1")
+    i.add_argument("format", choices=["bam"], help="bam: Rhoban BAM pendulum runs (JSON, processed or raw)")
+    i.add_argument("runs", nargs="+", metavar="RUN", help="run files, recorded one after another")
+    i.add_argument("-o", "--output", required=True, metavar="OUT", help="the scarab-log v1 file to write")
+    i.add_argument("--period", type=float, default=None,
+                   help="resample onto this step in s (default: the runs' own dt; 0.005 for raw runs)")
+    i.set_defaults(func=_cmd_import)

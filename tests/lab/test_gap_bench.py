@@ -211,6 +211,23 @@ def test_converter_writes_a_scarab_log_and_drops_torque_off(tmp_path):
     np.testing.assert_allclose(log.meas[:30, 0], 0.9 * np.sin(np.arange(30) * 0.005))
 
 
+def test_scarab_log_import_bam_writes_the_same_log_as_the_converter(tmp_path, scarab, error_line):
+    """The user's command (`scarab log import bam`), no module path: same file, same errors."""
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(_bam_doc(kp=100, off_from=30)))
+    b.write_text(json.dumps(_bam_doc(kp=800)))
+    assert bam_main([str(a), str(b), "-o", str(tmp_path / "module.csv")]) == 0
+    assert scarab("log", "import", "bam", a, b, "-o", tmp_path / "cli.csv") == 0
+    assert (tmp_path / "cli.csv").read_text() == (tmp_path / "module.csv").read_text()
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    assert scarab("log", "import", "bam", bad, "-o", tmp_path / "bad.csv") == 2
+    assert "top level must be a JSON object" in error_line()
+    assert not (tmp_path / "bad.csv").exists()
+    assert scarab("log", "import", "bam", a, "--period", "0", "-o", tmp_path / "p.csv") == 2
+    assert "--period" in error_line()
+
+
 @pytest.mark.parametrize("content,message", [
     ("{\"kp\": 1", "malformed JSON"),
     ("[1, 2]", "top level must be a JSON object"),
