@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import multiprocessing
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,24 +123,12 @@ class AdaptationWorker:
             self.failed = f"adaptation worker gone: {exc}"
 
     def latest(self, key) -> LegAdaptationState | None:
-        """The newest state the child reported for `key` (reads every reply waiting)."""
-        conn = self._conn
-        if conn is not None:
-            try:
-                while conn.poll():
-                    k, state, consumed = conn.recv()
-                    self._latest[k] = state
-                    with self._lock:
-                        self._outstanding -= consumed
-            except (EOFError, OSError) as exc:
-                self.failed = f"adaptation worker gone: {exc}"
-                self._conn = None
+        """The newest state the child reported for `key`."""
+        self._drain()
         return self._latest.get(key)
 
     def wait_idle(self, timeout: float = 30.0) -> None:
         """Tests and offline use: wait until every submitted segment has an answer."""
-        import time
-
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and self.failed is None:
             with self._lock:
@@ -147,10 +136,25 @@ class AdaptationWorker:
             if idle:
                 return
             conn = self._conn
-            if conn is not None and conn.poll(0.05):
-                self.latest(None)
-            elif conn is None:
+            if conn is None:
                 time.sleep(0.02)
+            elif conn.poll(0.05):
+                self._drain()
+
+    def _drain(self) -> None:
+        """Read every reply waiting (never blocks)."""
+        conn = self._conn
+        if conn is None:
+            return
+        try:
+            while conn.poll():
+                key, state, consumed = conn.recv()
+                self._latest[key] = state
+                with self._lock:
+                    self._outstanding -= consumed
+        except (EOFError, OSError) as exc:
+            self.failed = f"adaptation worker gone: {exc}"
+            self._conn = None
 
     def _start(self) -> None:
         try:

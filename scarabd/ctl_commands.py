@@ -15,9 +15,9 @@ import msgpack
 import zmq
 
 from scarabd.client import WALK_RESEND_S, Client, CommandFailed, DaemonUnavailable
-from scarabd.ctl_format import format_message, format_status, json_safe
+from scarabd.ctl_format import format_message, format_status
 from scarabd.endpoints import ipc_path
-from scarabd.telemetry import TOPIC_STATE
+from scarabd.telemetry import TOPIC_STATE, json_safe
 
 
 def cmd_simple(client: Client, args) -> int:

@@ -63,15 +63,3 @@ def format_message(topic: str, m: dict) -> str:
         fields = " ".join(f"{k}={v}" for k, v in m.items() if k not in ("schema", "type", "t", "event"))
         return f"[{topic}] t {m.get('t', 0):9.2f}  {m.get('event')}  {fields}"
     return f"[{topic}] {m}"
-
-
-def json_safe(obj):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, bytes):
-        return obj.hex()
-    return obj

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import signal
 import sys
@@ -20,7 +19,7 @@ import time
 from pathlib import Path
 
 from scarabd.cliutil import UserError, check_output_path
-from scarabd.telemetry import SCHEMA, TOPIC_EVENT, TOPIC_STATE, TOPIC_STATUS, TOPIC_TICK, TOPICS
+from scarabd.telemetry import SCHEMA, TOPIC_EVENT, TOPIC_STATE, TOPIC_STATUS, TOPIC_TICK, TOPICS, json_safe
 
 DEFAULT_TOPICS = (TOPIC_TICK, TOPIC_STATUS, TOPIC_EVENT)  # `state` repeats every 10th tick
 RECORDER_CHANNEL = "/scarab/recorder"
@@ -128,19 +127,6 @@ def schema_document(topic_schema: dict, title: str) -> bytes:
 
 
 # --- pure parts -------------------------------------------------------------------------------
-
-
-def json_safe(obj):
-    """msgpack-decoded telemetry -> JSON-encodable data (NaN/inf -> null, bytes -> hex)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, bytes):
-        return obj.hex()
-    return obj
 
 
 def encode_json(msg: dict) -> bytes:

@@ -10,6 +10,7 @@ Topics and message shapes: docs/design/protocols.md ("Telemetry").
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -226,3 +227,16 @@ def distribution(samples_ns) -> dict:
     p50, p99, p999 = np.percentile(us, (50, 99, 99.9))
     return {"n": int(us.size), "mean": float(us.mean()), "p50": float(p50), "p99": float(p99),
             "p999": float(p999), "max": float(us.max())}
+
+
+def json_safe(obj):
+    """msgpack-decoded telemetry -> JSON-encodable data (NaN/inf -> null, bytes -> hex)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, bytes):
+        return obj.hex()
+    return obj

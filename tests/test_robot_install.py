@@ -5,6 +5,7 @@ matplotlib, scikit-learn and scipy absent; the lab's `scarab` says in one line w
 """
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -66,7 +67,6 @@ def test_the_daemon_stands_and_sits_on_the_mock_without_mujoco(robot_venv, tmp_p
         def state() -> str:
             r = _run(robot_venv, "scarabctl", *ends, "status", "--json")
             assert r.returncode == 0, r.stderr
-            import json
             return json.loads(r.stdout)["robot"]["state"]
 
         def wait_state(want: str) -> None:

@@ -5,7 +5,6 @@
 """
 from __future__ import annotations
 
-import math
 import sys
 
 from scarabd.cliutil import Progress, UserError, check_output_path
@@ -32,17 +31,12 @@ def _cmd_export(args) -> int:
 
 
 def _cmd_import(args) -> int:
-    from lab.gap.bam import BamFormatError, convert
+    from lab.gap.bam import BamFormatError, import_runs
 
-    if args.period is not None and not (math.isfinite(args.period) and 0 < args.period <= 0.1):
-        raise UserError(f"--period must be in (0, 0.1] s, got {args.period}")
-    check_output_path(args.output)
     try:
-        log = convert(args.runs, args.output, args.period)
+        print(import_runs(args.runs, args.output, args.period))
     except BamFormatError as exc:
         raise UserError(str(exc)) from None
-    print(f"wrote {args.output}: {len(log)} samples of {len(args.runs)} run(s), "
-          f"{log.meta['torque_off_dropped']} torque-off samples dropped")
     return 0
 
 

@@ -193,8 +193,22 @@ def convert(paths: Sequence[str | Path], out: str | Path, period: float | None =
     return log
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def import_runs(runs: Sequence[str | Path], output: str | Path, period: float | None = None) -> str:
+    """Check the arguments, write `runs` into `output`; returns the one-line summary. Raises
+    UserError (a bad period, an unwritable output) or BamFormatError (a bad run), no file left."""
     from scarabd.cliutil import UserError, check_output_path
+
+    if period is not None and not (math.isfinite(period) and 0 < period <= 0.1):
+        raise UserError(f"--period must be in (0, 0.1] s, got {period}")
+    check_output_path(output)
+    log = convert(runs, output, period)
+    return (f"wrote {output}: {len(log)} samples of {len(runs)} run(s), "
+            f"{log.meta['torque_off_dropped']} torque-off samples dropped")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m lab.gap.bam`; users have `scarab log import bam` (lab.cli.log), the same job."""
+    from scarabd.cliutil import UserError
 
     ap = argparse.ArgumentParser(prog="python -m lab.gap.bam",
                                  description="Convert Rhoban BAM pendulum runs (JSON) to one scarab-log v1 CSV.")
@@ -204,15 +218,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="resample every run onto this step (s); default: the runs' own dt, 0.005 for raw runs")
     args = ap.parse_args(argv)
     try:
-        if args.period is not None and not (math.isfinite(args.period) and 0 < args.period <= 0.1):
-            raise UserError(f"--period must be in (0, 0.1] s, got {args.period}")
-        check_output_path(args.output)
-        log = convert(args.runs, args.output, args.period)
+        print(import_runs(args.runs, args.output, args.period))
     except (UserError, BamFormatError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {args.output}: {len(log)} samples of {len(args.runs)} run(s), "
-          f"{log.meta['torque_off_dropped']} torque-off samples dropped")
     return 0
 
 

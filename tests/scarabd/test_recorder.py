@@ -17,7 +17,8 @@ import pytest
 from lab.logio import read_log
 from gait.robot import LEG_NAMES
 from lab.mcap_export import compact_tick, export_log, read_recording, ticks_to_rows
-from scarabd.recorder import McapRecording, TickSequence, json_safe
+from scarabd.recorder import McapRecording, TickSequence
+from scarabd.telemetry import json_safe
 
 from conftest import VENV_BIN
 
