@@ -21,11 +21,12 @@ demo: $(STAMP)
 walk: $(STAMP)
 	$(VENV)/bin/scarab walk --terrain rough --gait tripod --distance 1.0 --seed 1
 
+# -n auto: one pytest-xdist worker per core; loadfile keeps a file's module fixtures on one worker
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
 
 fast-test: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n auto --dist loadfile -m "not slow"
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -6,14 +6,16 @@ next swing start (`latest`): the per-tick decision does no adaptation work at al
 keeps one `SwingReplayAdaptation` per (estimator, leg), as the in-tick version does, so the
 accepted models are the same ones; they only arrive when the child is done, not by a fixed tick.
 
-One child per daemon process, started on a helper thread at the first submit (a throwaway
-estimator starts none; spawning never costs a tick). If the child is gone, legs keep the last
-parameters they were given and `failed` says why. Messages are our own objects between our
+One child per daemon process, started on a helper thread by `start()` (the daemon, at
+start-up) or at the first submit (a throwaway estimator starts none; spawning never costs a
+tick). A leg's setup goes over once, with its first segment; later swings send the segment
+alone. If the child is gone, legs keep the last parameters they were given and `failed` says why. Messages are our own objects between our
 own processes (pickled by multiprocessing); no user file goes through here.
 """
 from __future__ import annotations
 
 import multiprocessing
+import select
 import threading
 import time
 from dataclasses import dataclass
@@ -68,9 +70,10 @@ def _child(conn) -> None:
             while True:
                 if msg is None:
                     return
-                key, setup, seg = msg
+                key, setup, seg = msg  # setup: with a key's first segment only, else None
                 if key in pending:
                     dropped[key] = dropped.get(key, 0) + 1
+                    setup = setup if setup is not None else pending[key][0]
                 consumed = pending[key][2] + 1 if key in pending else 1
                 pending[key] = (setup, seg, consumed)
                 if not conn.poll():
@@ -101,26 +104,41 @@ class AdaptationWorker:
         self._proc = None
         self._starting = False
         self._queue: list = []  # submitted before the child was up
+        self._setup_sent: set = set()  # keys whose setup the child has (or is queued to get)
+        self._poller = None  # select.poll on the pipe: a cheap "is a reply waiting?"
         self._latest: dict = {}
         self._outstanding = 0  # segments sent that the child has not answered yet
         self.failed: str | None = None
+
+    def start(self) -> None:
+        """Spawn the child now, off this thread (the daemon at start-up, so the spawn and the
+        child's imports do not fall into the first walk); idempotent."""
+        with self._lock:
+            self._start_locked()
 
     def submit(self, key, setup: AdaptationSetup, seg: FreeSegment) -> None:
         with self._lock:
             if self.failed is not None:
                 return
+            first = key not in self._setup_sent
+            self._setup_sent.add(key)
             if self._conn is None:
-                self._queue = [m for m in self._queue if m[0] != key] + [(key, setup, seg)]
-                if not self._starting:
-                    self._starting = True
-                    threading.Thread(target=self._start, name="scarabd-adapt-start", daemon=True).start()
+                queued = next((m for m in self._queue if m[0] == key), None)
+                setup_kept = setup if first or queued is None else queued[1]
+                self._queue = [m for m in self._queue if m[0] != key] + [(key, setup_kept, seg)]
+                self._start_locked()
                 return
             conn = self._conn
             self._outstanding += 1
         try:
-            conn.send((key, setup, seg))
+            conn.send((key, setup if first else None, seg))
         except (BrokenPipeError, OSError) as exc:
             self.failed = f"adaptation worker gone: {exc}"
+
+    def _start_locked(self) -> None:
+        if self._conn is None and not self._starting and self.failed is None:
+            self._starting = True
+            threading.Thread(target=self._start, name="scarabd-adapt-start", daemon=True).start()
 
     def latest(self, key) -> LegAdaptationState | None:
         """The newest state the child reported for `key`."""
@@ -143,11 +161,11 @@ class AdaptationWorker:
 
     def _drain(self) -> None:
         """Read every reply waiting (never blocks)."""
-        conn = self._conn
+        conn, poller = self._conn, self._poller
         if conn is None:
             return
         try:
-            while conn.poll():
+            while poller.poll(0):  # conn.poll() builds a selector per call: 14 us here
                 key, state, consumed = conn.recv()
                 self._latest[key] = state
                 with self._lock:
@@ -163,6 +181,8 @@ class AdaptationWorker:
             proc = ctx.Process(target=_child, args=(child,), name="scarabd-adapt", daemon=True)
             proc.start()
             child.close()
+            poller = select.poll()
+            poller.register(parent.fileno(), select.POLLIN)
         except Exception as exc:  # no process can be started: legs keep the trained model
             with self._lock:
                 self.failed = f"adaptation worker not started: {type(exc).__name__}: {exc}"
@@ -173,7 +193,7 @@ class AdaptationWorker:
                 parent.send(msg)
             self._outstanding += len(self._queue)
             self._queue = []
-            self._proc, self._conn, self._starting = proc, parent, False
+            self._proc, self._poller, self._conn, self._starting = proc, poller, parent, False
 
     def close(self) -> None:
         conn, proc = self._conn, self._proc
@@ -194,9 +214,17 @@ _shared_lock = threading.Lock()
 
 
 def shared_worker() -> AdaptationWorker:
-    """The process's one adaptation worker (the child starts at its first submit)."""
+    """The process's one adaptation worker (its child starts at `start()` or the first submit)."""
     global _shared
     with _shared_lock:
         if _shared is None:
             _shared = AdaptationWorker()
         return _shared
+
+
+def start_shared_worker() -> None:
+    """Spawn the shared worker's child now if an estimator of this process uses it."""
+    with _shared_lock:
+        worker = _shared
+    if worker is not None:
+        worker.start()

@@ -77,58 +77,65 @@ class LegDynamics:
         return cls(robot.coxa.length, robot.femur.length, robot.tibia.length,
                    tuple(l.com for l in links), tuple(l.mass for l in links), rods, g)
 
-    def terms(self, q, qd, m=_SCALAR):
+    def terms(self, q, qd, m=_SCALAR, inertia=None):
         """(Dcc, Dff, Dft, Dtt, hc, hf, ht, Gf, Gt): the non-zero entries of D(q), of the
-        centrifugal/Coriolis torques h = C(q, qd) qd and of G(q). Scalars or arrays."""
+        centrifugal/Coriolis torques h = C(q, qd) qd and of G(q). Scalars or arrays.
+
+        `inertia` (i_c, i_f, i_t) adds each link's own inertia about its centre (a rod whose
+        mass a payload changed, say); without it the links are thin rods of their mass and
+        length when `rods` is set, else point masses. Each subexpression is computed once,
+        and sin/cos of the femur and tibia angles serve both the points and the rods."""
         c, f, t = q
         vc, vf, vt = qd
         (mc, mf, mt), (acc, acf, act) = self.mass, self.com
-        af, g = self.a_f, self.g
+        a_c, af, g = self.a_c, self.a_f, self.g
         sf, cf = m.sin(f), m.cos(f)
         s_ = f + t
         ss, cs = m.sin(s_), m.cos(s_)
         vc2 = vc * vc
-        # femur centre: rho = a_c + acf cf, z = acf sf
-        rho2 = self.a_c + acf * cf
-        r2f, z2f = -acf * sf, acf * cf
-        r2ff, z2ff = -acf * cf, -acf * sf
-        # tibia centre: rho = a_c + af cf + act ss, z = af sf - act cs
-        rho3 = self.a_c + af * cf + act * ss
+        # femur centre: rho = a_c + acf cf, z = acf sf; by f: (r2f, z2f), twice: (-z2f, r2f)
+        z2f = acf * cf
+        r2f = -acf * sf
+        rho2 = a_c + z2f
+        # tibia centre: rho = a_c + af cf + act ss, z = af sf - act cs; by t: (r3t, z3t),
+        # twice by t or by f and t: (-z3t, r3t); by f: (r3f, z3f), twice: (r3ff, r3f)
+        afc = af * cf
         r3t, z3t = act * cs, act * ss
-        r3f, z3f = -af * sf + r3t, af * cf + z3t
-        r3ff, z3ff = -af * cf - act * ss, -af * sf + act * cs
-        r3ft = r3tt = -act * ss
-        z3ft = z3tt = act * cs
+        rho3 = a_c + afc + z3t
+        r3f, z3f = -af * sf + r3t, afc + z3t
+        r3ff, r3tt = -afc - z3t, -z3t
 
-        dcc = mc * acc * acc + mf * rho2 * rho2 + mt * rho3 * rho3
+        mf_rho2, mt_rho3 = mf * rho2, mt * rho3
+        dcc = mc * acc * acc + mf_rho2 * rho2 + mt_rho3 * rho3
         dff = mf * (r2f * r2f + z2f * z2f) + mt * (r3f * r3f + z3f * z3f)
         dft = mt * (r3f * r3t + z3f * z3t)
         dtt = mt * (r3t * r3t + z3t * z3t)
         # velocity-product accelerations of the centres (second derivatives times qd qd)
-        r2v, z2v = r2ff * vf * vf, z2ff * vf * vf
-        r3v = r3ff * vf * vf + 2 * r3ft * vf * vt + r3tt * vt * vt
-        z3v = z3ff * vf * vf + 2 * z3ft * vf * vt + z3tt * vt * vt
-        hc = 2 * vc * (mf * rho2 * (r2f * vf) + mt * rho3 * (r3f * vf + r3t * vt))
+        r2f_vf, r3f_vf, r3t_vt = r2f * vf, r3f * vf, r3t * vt
+        r2v, z2v = -z2f * vf * vf, r2f_vf * vf
+        r3v = r3ff * vf * vf + 2 * r3tt * vf * vt + r3tt * vt * vt
+        z3v = r3f_vf * vf + 2 * r3t * vf * vt + r3t_vt * vt
+        hc = 2 * vc * (mf_rho2 * r2f_vf + mt_rho3 * (r3f_vf + r3t_vt))
         a2 = r2v - rho2 * vc2  # radial acceleration of the femur centre (velocity part)
         a3 = r3v - rho3 * vc2
         hf = mf * (a2 * r2f + z2v * z2f) + mt * (a3 * r3f + z3v * z3f)
         ht = mt * (a3 * r3t + z3v * z3t)
         gf = g * (mf * z2f + mt * z3f)
         gt = g * mt * z3t
-        if self.rods:
-            # thin rods about their centres: KE = 1/2 I0 (phi_dot^2 + vc^2 cos^2 phi), phi the
+        if inertia is None and self.rods:
+            inertia = (mc * a_c**2 / 12, mf * af * af / 12, mt * self.a_t**2 / 12)
+        if inertia is not None:
+            # rods about their centres: KE = 1/2 I0 (phi_dot^2 + vc^2 cos^2 phi), phi the
             # link's elevation (femur: f; tibia: f + t - pi/2, so cos phi = ss, sin phi = -cs)
-            i_c = mc * self.a_c**2 / 12
-            i_f = mf * af * af / 12
-            i_t = mt * self.a_t**2 / 12
+            i_c, i_f, i_t = inertia
             dcc = dcc + i_c + i_f * cf * cf + i_t * ss * ss
             dff = dff + i_f + i_t
             dft = dft + i_t
             dtt = dtt + i_t
-            wf, wt = vf, vf + vt
-            hc = hc - 2 * i_f * sf * cf * wf * vc + 2 * i_t * cs * ss * wt * vc
-            hf = hf + i_f * vc2 * sf * cf - i_t * vc2 * cs * ss
-            ht = ht - i_t * vc2 * cs * ss
+            tibia_c = i_t * vc2 * cs * ss
+            hc = hc - 2 * i_f * sf * cf * vf * vc + 2 * i_t * cs * ss * (vf + vt) * vc
+            hf = hf + i_f * vc2 * sf * cf - tibia_c
+            ht = ht - tibia_c
         return dcc, dff, dft, dtt, hc, hf, ht, gf, gt
 
     def inverse(self, q, qd, qdd) -> np.ndarray:

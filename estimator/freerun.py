@@ -182,6 +182,21 @@ class LegModel:
             out.append((w[j], es, ef, grav[j], math.tanh(w[j] / W_FRIC), th[j], 1.0))
         return out
 
+    def free_velocities(self, th, w, u) -> list[float]:
+        """`velocities(regressors(th, w, u))`, to the bit, without building the regressor rows:
+        the estimator's per-tick step."""
+        s = math.sin(th[1] + th[2])
+        grav = (0.0, -(self.fn * math.cos(th[1]) + self.tf * s), -self.tf * s)
+        out = []
+        for j in range(3):
+            p, wj, tj = self.rows[j], w[j], th[j]
+            e = u[j] - tj
+            es = E_SMALL if e > E_SMALL else (-E_SMALL if e < -E_SMALL else e)
+            ef = E_FULL if e > E_FULL else (-E_FULL if e < -E_FULL else e)
+            out.append(p[0] * wj + p[1] * es + p[2] * ef + p[3] * grav[j] + p[4] * math.tanh(wj / W_FRIC)
+                       + p[5] * tj + p[6])
+        return out
+
     def velocities(self, phis) -> list[float]:
         out = []
         for p, f in zip(self.rows, phis):

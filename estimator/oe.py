@@ -12,6 +12,8 @@ docs/design/oe-estimator.md, docs/design/online-adaptation.md.
 from __future__ import annotations
 
 import itertools
+import pickle
+from array import array
 from pathlib import Path
 
 import numpy as np
@@ -33,10 +35,12 @@ LIFT_OFF_TICKS = 25  # swing ticks before the first re-anchor: the foot is still
 
 
 class _LegState:
-    """One swinging leg, in plain floats: the free run's state and the decision's CUSUM."""
+    """One swinging leg, in plain floats: the free run's state and the decision's CUSUM. The
+    swing's record for adaptation is kept in flat float arrays (three values per tick), so a
+    tick adds no object for the garbage collector to trace."""
 
     __slots__ = ("th", "w", "last_measured", "cusum", "push_cusum", "ticks", "checking",
-                 "goals", "meas", "anchor", "descent", "detected")
+                 "goals", "meas", "anchor", "descent", "detected", "handed_over")
 
     def __init__(self, measured: list[float]):
         self.th = list(measured)
@@ -47,14 +51,21 @@ class _LegState:
         self.ticks = 0
         self.checking = False
         # the swing's record for adaptation (from the lift-off re-anchor on)
-        self.goals: list | None = None
-        self.meas: list | None = None
+        self.goals: array | None = None
+        self.meas: array | None = None
         self.anchor: tuple | None = None
         self.descent: int | None = None
         self.detected: int | None = None
+        self.handed_over = False  # its free segment went to the adaptation worker
 
-    def free_segment(self) -> FreeSegment | None:
-        """The part of this swing known to be free of contact (`freerun_adapt`), or None."""
+    @property
+    def recorded(self) -> int:
+        """Ticks in the record."""
+        return len(self.goals) // 3
+
+    def free_end(self) -> int | None:
+        """How many of the recorded ticks are known to be free of contact (`freerun_adapt`), or
+        None when none is."""
         if self.goals is None:
             return None
         if self.detected is not None:
@@ -64,10 +75,63 @@ class _LegState:
         else:
             return None  # never checked (an open-loop swing): where it touched down is unknown
         end = min(end, MAX_SAMPLES)
-        if end <= 0:
+        return end if end > 0 else None
+
+    def free_segment(self) -> FreeSegment | None:
+        """The part of this swing known to be free of contact, or None."""
+        end = self.free_end()
+        if end is None:
             return None
+        return _segment(self.goals[: 3 * end].tobytes(), self.meas[: 3 * end].tobytes(), *self._rest(end))
+
+    def free_payload(self) -> "_SegmentPayload | None":
+        """`free_segment` for the adaptation worker: it pickles as two float buffers."""
+        end = self.free_end()
+        if end is None:
+            return None
+        return _SegmentPayload(self.goals[: 3 * end].tobytes(), self.meas[: 3 * end].tobytes(), *self._rest(end))
+
+    def _rest(self, end: int) -> tuple:
         d = self.descent if self.descent is not None and 0 < self.descent < end else None
-        return FreeSegment(tuple(self.goals[:end]), tuple(self.meas[:end]), self.anchor[0], self.anchor[1], d)
+        return self.anchor[0], self.anchor[1], d
+
+
+def _rows(buffer: bytes) -> tuple:
+    """Flat float bytes -> a tuple of (x, y, z) per tick."""
+    a = array("d")
+    a.frombytes(buffer)
+    return tuple(zip(a[0::3], a[1::3], a[2::3]))
+
+
+def _segment(goals: bytes, meas: bytes, anchor_th: tuple, anchor_w: tuple, descent: int | None) -> FreeSegment:
+    return FreeSegment(_rows(goals), _rows(meas), anchor_th, anchor_w, descent)
+
+
+class _SegmentPayload:
+    """A FreeSegment handed to the adaptation worker, unpickled there as one (`_segment`). The
+    hand-over pickles on the control thread: two float buffers cost a tenth of the segment's
+    few hundred small tuples."""
+
+    __slots__ = ("args",)
+
+    def __init__(self, *args):
+        self.args = args
+
+    def __reduce__(self):
+        return _segment, self.args
+
+
+class _Prepickled:
+    """An object pickled once, when made: the worker's setup of a leg is the same at every swing,
+    so each hand-over copies its bytes instead of pickling its arrays again."""
+
+    __slots__ = ("blob",)
+
+    def __init__(self, obj):
+        self.blob = pickle.dumps(obj)
+
+    def __reduce__(self):
+        return pickle.loads, (self.blob,)
 
 
 class FreeRunModel:
@@ -149,9 +213,9 @@ class FreeRunEstimator:
         self._worker = worker
         self._key = next(_ESTIMATOR_IDS)
         self._installed: dict[int, LegAdaptationState] = {}  # the worker's state each leg runs on
-        self._setup = None if worker is None else AdaptationSetup(
+        self._setup = None if worker is None else _Prepickled(AdaptationSetup(
             model.params, (model.grav.femur_near, model.grav.tibia_far), model.psi_rms, cal.drift,
-            cal.cusum_h, cal.r_max, cal.checked, (lever.femur, lever.tibia))
+            cal.cusum_h, cal.r_max, cal.checked, (lever.femur, lever.tibia)))
 
     def _model(self, leg: int) -> LegModel:
         m = self._models.get(leg)
@@ -205,10 +269,20 @@ class FreeRunEstimator:
             if self._push_checked:
                 self._push[leg] = push
 
-    def _start_swing_offloaded(self, leg: int, seg: FreeSegment | None) -> None:
+    def _hand_over(self, leg: int, st: _LegState) -> None:
+        """The swing's free segment to the adaptation worker, once: at the detection (then it is
+        complete; the legs of a frame land at different ticks, so their hand-overs spread over
+        them) or, if nothing was detected, at the next swing start."""
+        if not st.handed_over:
+            st.handed_over = True
+            seg = st.free_payload()
+            if seg is not None:
+                self._worker.submit((self._key, leg), self._setup, seg)
+
+    def _start_swing_offloaded(self, leg: int, prev: _LegState | None) -> None:
         key = (self._key, leg)
-        if seg is not None:
-            self._worker.submit(key, self._setup, seg)
+        if prev is not None:
+            self._hand_over(leg, prev)
         state = self._worker.latest(key)
         if state is not None and state is not self._installed.get(leg):
             model = LegModel(self.model.params, self.model.grav)
@@ -220,11 +294,11 @@ class FreeRunEstimator:
     def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
         if self.adapt:
             prev = self._legs.get(leg)
-            seg = prev.free_segment() if prev is not None else None
             if self._worker is not None:
-                self._start_swing_offloaded(leg, seg)
+                self._start_swing_offloaded(leg, prev)
             else:
                 ad = self.adaptation(leg)
+                seg = prev.free_segment() if prev is not None else None
                 if seg is not None:
                     ad.submit(seg)
                 self._models[leg] = ad.accepted  # a swing runs on one model from start to end
@@ -247,21 +321,17 @@ class FreeRunEstimator:
             # derivative (10-bit, noisy) enters the free run.
             st.th = list(st.last_measured)
             if self.adapt and st.ticks == LIFT_OFF_TICKS:
-                st.goals, st.meas, st.anchor = [], [], (tuple(st.th), tuple(st.w))
+                st.goals, st.meas, st.anchor = array("d"), array("d"), (tuple(st.th), tuple(st.w))
             if checking and not st.checking and st.goals is not None:
-                st.descent = len(st.goals)
+                st.descent = st.recorded
         st.checking = checking
-        if st.goals is not None and st.detected is None and len(st.goals) <= MAX_SAMPLES + MARGIN:
-            st.goals.append(u)
-            st.meas.append(y)
-        th, w = st.th, st.w
-        phis = model.regressors(th, w, u)
-        v = model.velocities(phis)
-        r = [0.0, 0.0, 0.0]
-        for j in range(3):
-            w[j] = v[j]
-            th[j] += v[j]
-            r[j] = th[j] - y[j]
+        if st.goals is not None and st.detected is None and len(st.goals) <= 3 * (MAX_SAMPLES + MARGIN):
+            st.goals.extend(u)
+            st.meas.extend(y)
+        th = st.th
+        v = st.w = model.free_velocities(th, st.w, u)
+        th = st.th = [th[0] + v[0], th[1] + v[1], th[2] + v[2]]
+        r = [th[0] - y[0], th[1] - y[1], th[2] - y[2]]
         st.ticks += 1
         st.last_measured = y
         contact = False
@@ -283,7 +353,9 @@ class FreeRunEstimator:
                 if c > push[1] or p > push[2]:
                     contact = True
             if contact and st.goals is not None and st.detected is None:
-                st.detected = len(st.goals) - 1
+                st.detected = st.recorded - 1
+                if self._worker is not None and self.adapt:
+                    self._hand_over(leg, st)
         if self.adapt:
             ad = self._adapt.get(leg)
             if ad is not None and ad.busy:

@@ -8,14 +8,15 @@ error statistics, a CUSUM, ...
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
 
-@dataclass(frozen=True)
-class Estimate:
+class Estimate(NamedTuple):
+    """One leg's answer at one tick (immutable; a named tuple: each swinging leg makes one per
+    tick, and a frozen dataclass costs three times as much to build)."""
+
     expected: np.ndarray  # (3,) expected joint positions of a free leg, rad
     error: np.ndarray  # (3,) expected - measured, rad
     contact: bool

@@ -76,6 +76,8 @@ class Controller:
         self.swing_count = 0
         self._motion: FeetMove | None = None
         self._body: BodyPhase | None = None
+        self._ahead = None  # the plans of the next frame's swings, in progress (_plans_ahead)
+        self._levelling: tuple | None = None  # what the next body phase levels on (_begin_body)
         self._stop_requested = False
         self.odometry = LegOdometry()
         self.disabled_leg: int | None = None  # a leg out of the gait (safety: a failed servo)
@@ -125,7 +127,12 @@ class Controller:
 
     def _feet_of(self, joints: np.ndarray) -> np.ndarray:
         """(6, 3) body-frame feet of 18 joint angles (forward kinematics of each leg)."""
-        return np.array([st.kin.fk_body(joints[st.joints]) for st in self.steppers])
+        return np.array(self._feet_rows(joints))
+
+    def _feet_rows(self, joints: np.ndarray) -> list[tuple[float, float, float]]:
+        """`_feet_of` as rows of 3 floats."""
+        q = joints.tolist()
+        return [k.foot_body(*q[3 * i : 3 * i + 3]) for i, k in enumerate(self.kin)]
 
     # --- commands (validated here; the daemon maps CommandRejected to an error reply) ------
     def stand(self) -> None:
@@ -255,7 +262,7 @@ class Controller:
             self._set_leg_states(LegState.STANCE)
             return
         self.phase = FramePhase.SWING
-        strides = self.cycle_strides(self.velocity)
+        strides = self.strides.cycle_stride_rows(self.velocity, self.settings)
         adaptive = self.settings.mode is GaitMode.ADAPTIVE
         for st in self.steppers:
             st.end_swing()
@@ -277,19 +284,34 @@ class Controller:
         path = st.take_planned(self.settings, adaptive, start, target)
         return self._plan(start, target, adaptive) if path is None else path
 
-    def _plan_ahead(self, k: int) -> None:
-        """Body tick k plans one swing of the next frame: planning all of them in the frame's
-        first tick would make that tick the controller's slowest by far."""
-        if self._stop_requested or self._pending is not None:
-            return  # the next frame is not a plain continuation: it plans for itself
-        legs = self.settings.gait.swinging(self.frame + 1)
-        if not 1 <= k <= len(legs):
-            return
-        leg = legs[k - 1]
+    def _plans_ahead(self):
+        """Generator: the next frame's swings, planned during this body phase a piece at a
+        time (`StridePlanner.plan_steps`), one piece per body tick that neither levels nor
+        refits the odometry, the pieces as many as fill those ticks: planning a frame's swings
+        in its first tick would make that tick the controller's slowest by far. A frame that is
+        not a plain continuation (a stop or a change pending) plans for itself; so does one
+        whose plan is not ready or no longer the one wanted."""
         adaptive = self.settings.mode is GaitMode.ADAPTIVE
-        foot = self._body.transform.apply(self._body.start, 1.0)[leg]  # where this phase leaves it
-        target = self.strides.target(leg, self.cycle_strides(self.velocity))
-        self.steppers[leg].planned = (self.settings, adaptive, foot, target, self._plan(foot, target, adaptive))
+        strides = self.strides.cycle_stride_rows(self.velocity, self.settings)
+        legs = self.settings.gait.swinging(self.frame + 1)
+        free = sum(1 for k in range(3, self._body.ticks + 1) if k % ODOMETRY_EVERY != ODOMETRY_EVERY // 2)
+        pieces = max(1, free // max(1, len(legs)))
+        for leg in legs:
+            foot = self._body.final_foot(leg)  # where this phase leaves it
+            target = self.strides.target(leg, strides)
+            path = yield from self.strides.plan_steps(self.settings.shape, foot, target, adaptive, pieces)
+            self.steppers[leg].planned = (self.settings, adaptive, foot, target, path)
+            yield
+
+    def _plan_ahead(self) -> None:
+        """One piece of the plans ahead (`_plans_ahead`)."""
+        if self._stop_requested or self._pending is not None:
+            self._ahead = None
+        if self._ahead is not None:
+            try:
+                next(self._ahead)
+            except StopIteration:
+                self._ahead = None
 
     def _step_swing(self) -> None:
         adaptive = self.settings.mode is GaitMode.ADAPTIVE
@@ -304,31 +326,42 @@ class Controller:
             self._begin_body()
 
     def _begin_body(self) -> None:
-        measured_feet = self._feet_of(self.measured)
-        self._landing = measured_feet  # odometry: next tick (_update_odometry_after_landing)
+        """The last swinging foot is down: the body phase begins. What it levels on and how far
+        it moves are taken now; the levelling itself is computed in the phase's first tick and
+        the odometry of the landing in its second, so that this tick, which already ends a
+        swing, does neither."""
+        measured_feet = self._feet_rows(self.measured)
+        self._landing = measured_feet  # odometry: _update_odometry_after_landing
         self._landed = [st.index for st in self._swinging if st.held_reason != "final"]
         for st in self._swinging:
-            self.feet[st.index] = st.kin.fk_body(st.held)
+            self.feet[st.index] = st.kin.foot_body(*st.held.tolist())
         adaptive = self.settings.mode is GaitMode.ADAPTIVE
         footholds = measured_feet if adaptive else None
-        if footholds is not None and self.disabled_leg is not None:
-            footholds = np.delete(footholds, self.disabled_leg, axis=0)  # the tucked foot is no foothold
+        if footholds is not None and self.disabled_leg is not None:  # the tucked foot is no foothold
+            footholds = [p for k, p in enumerate(footholds) if k != self.disabled_leg]
         tf = self.frame_duration()
         v = self.velocity
-        transform = body_step(
-            footholds, stand_height=self.g.stand_height, max_tilt=self.g.max_level_tilt,
-            max_lift=self.g.search_depth, displacement=np.array([v.vx, v.vy]) * tf,
-            yaw=v.yaw_rate * tf,
-        )
-        ticks = max(1, round(self.g.body_duration / DT))
-        self._body = BodyPhase(transform, self.feet.copy(), ticks)
+        self._levelling = (footholds, self.feet.copy(), (v.vx * tf, v.vy * tf), v.yaw_rate * tf)
+        self._body, self._ahead = None, None
         self.phase = FramePhase.BODY
         for st in self.steppers:
             st.state, st.contact = LegState.STANCE, False
 
+    def _plan_body(self) -> BodyPhase:
+        """The body phase of the landing's footholds and motion (`_begin_body`); the plans ahead
+        of the next frame's swings start with it."""
+        footholds, start, displacement, yaw = self._levelling
+        self._levelling = None
+        transform = body_step(
+            footholds, stand_height=self.g.stand_height, max_tilt=self.g.max_level_tilt,
+            max_lift=self.g.search_depth, displacement=displacement, yaw=yaw,
+        )
+        self._ahead = self._plans_ahead()
+        return BodyPhase(transform, start, max(1, round(self.g.body_duration / DT)))
+
     def _update_odometry_after_landing(self) -> None:
-        """The pose at the instant the feet landed, one tick late: the landing tick already
-        levels the body, and the odometry (an SVD) would make it the slowest tick."""
+        """The pose at the instant the feet landed, in the body phase's second tick (the first
+        levels the body)."""
         feet, self._landing = self._landing, None
         self.odometry.update(feet)
         for leg in self._landed:  # a foot that found nothing stays out until it lands again
@@ -337,18 +370,22 @@ class Controller:
             self.odometry.correct_up(plane_normal(fit_plane(feet)), UP_CORRECTION_GAIN)
 
     def _step_body(self) -> None:
-        if self._landing is not None:
-            self._update_odometry_after_landing()
+        if self._body is None:
+            self._body = self._plan_body()
         body = self._body
         body.tick += 1
         k = body.tick
-        self._plan_ahead(k - 1)  # tick 1 updates the odometry: plan from tick 2
-        if k % ODOMETRY_EVERY == ODOMETRY_EVERY // 2:  # body ticks 5, 15, 25: clear of the plans
-            self.odometry.update(self._feet_of(self.measured))
-        self.feet = body.feet()
-        self.goals = self._ik_all(self.feet)
+        if self._landing is not None and (k >= 2 or body.done):
+            self._update_odometry_after_landing()
+        elif k % ODOMETRY_EVERY == ODOMETRY_EVERY // 2:  # body ticks 5, 15, 25
+            self.odometry.update(self._feet_rows(self.measured))
+        elif k > 2:  # tick 1 levels, tick 2 updates the odometry after the landing
+            self._plan_ahead()
+        rows = body.feet_rows()
+        self.feet = np.array(rows)
+        self.goals = ik_nearest_all(self.kin, rows)
         if body.done:
-            self._body = None
+            self._body, self._ahead = None, None
             self.frame += 1
             self._begin_frame()
 
@@ -384,7 +421,7 @@ class Controller:
             st.end_swing()
             st.planned, st.contact = None, False
         self._swinging = ()
-        self._body = None
+        self._body, self._ahead, self._levelling = None, None, None
         self.phase = FramePhase.SWING
         # Where the goals hold the feet: stand() / sit() move on from there.
         self.feet = self._feet_of(self.goals)
@@ -407,30 +444,34 @@ class Controller:
 
     # --- introspection -----------------------------------------------------------------------
     def snapshot(self) -> dict:
-        """Plain-data view of the controller state for telemetry (no numpy objects)."""
+        """Plain-data view of the controller state for telemetry (no numpy objects). Built every
+        tick: enum values are read as `_value_` (the `value` property costs more than the
+        dict entries)."""
+        legs = {}
+        for st in self.steppers:
+            est = st.estimate
+            legs[LEG_NAMES[st.index]] = {
+                "state": st.state._value_,
+                "contact": bool(st.contact),
+                "expected": None if est is None else est.expected.tolist(),
+                "error": None if est is None else est.error.tolist(),
+            }
+        settings, v, estimator = self.settings, self.velocity, self.estimator
         return {
             "tick": self.tick,
-            "state": self.state.value,
-            "gait": self.settings.gait.name,
-            "mode": self.settings.mode.value,
-            "swing": self.settings.shape.value,
-            "phase": self.phase.value,
+            "state": self.state._value_,
+            "gait": settings.gait.name,
+            "mode": settings.mode._value_,
+            "swing": settings.shape._value_,
+            "phase": self.phase._value_,
             "frame": self.frame,
-            "velocity": [self.velocity.vx, self.velocity.vy, self.velocity.yaw_rate],
-            "legs": {
-                LEG_NAMES[st.index]: {
-                    "state": st.state.value,
-                    "contact": bool(st.contact),
-                    "expected": None if st.estimate is None else st.estimate.expected.tolist(),
-                    "error": None if st.estimate is None else st.estimate.error.tolist(),
-                }
-                for st in self.steppers
-            },
+            "velocity": [v.vx, v.vy, v.yaw_rate],
+            "legs": legs,
             "goals": self.goals.tolist(),
             "measured": self.measured.tolist(),
-            "estimator": getattr(self.estimator, "name", type(self.estimator).__name__),
+            "estimator": getattr(estimator, "name", type(estimator).__name__),
             # per-leg active / fallback / shadow, from an estimator that reports it (hot swap)
-            "estimator_detail": self.estimator.telemetry() if hasattr(self.estimator, "telemetry") else None,
+            "estimator_detail": estimator.telemetry() if hasattr(estimator, "telemetry") else None,
             "swings": self.swing_count,
             "disabled_leg": None if self.disabled_leg is None else LEG_NAMES[self.disabled_leg],
         }

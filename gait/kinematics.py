@@ -52,6 +52,10 @@ class LegKinematics:
         c, s = math.cos(self.yaw), math.sin(self.yaw)
         object.__setattr__(self, "_frame", (c, s, *map(float, self.mount)))
         object.__setattr__(self, "_limits", tuple(zip(map(float, self.lower), map(float, self.upper))))
+        a_f, a_t = self.a_f, self.a_t
+        # the reachable annulus around the femur joint, and the law of cosines' constants
+        object.__setattr__(self, "_ik", (abs(a_t - a_f) * 1.0001, (a_f + a_t) * 0.9999, a_f * a_f, a_t * a_t,
+                                         2.0 * a_f * a_t))
 
     # --- forward -----------------------------------------------------------------------
     def fk(self, q) -> np.ndarray:
@@ -62,7 +66,15 @@ class LegKinematics:
         return np.array([rho * math.cos(tc), rho * math.sin(tc), z])
 
     def fk_body(self, q) -> np.ndarray:
-        return self.leg_to_body(self.fk(q))
+        return np.array(self.foot_body(float(q[0]), float(q[1]), float(q[2])))
+
+    def foot_body(self, tc: float, tf: float, tt: float) -> tuple[float, float, float]:
+        """`fk_body` in plain floats, the control tick's forward kinematics."""
+        rho = self.a_c + self.a_f * math.cos(tf) + self.a_t * math.sin(tf + tt)
+        z = self.a_f * math.sin(tf) - self.a_t * math.cos(tf + tt)
+        x, y = rho * math.cos(tc), rho * math.sin(tc)
+        c, s, mx, my, mz = self._frame
+        return (c * x - s * y + mx, s * x + c * y + my, z + mz)
 
     # --- inverse -----------------------------------------------------------------------
     def ik(self, p) -> np.ndarray:
@@ -110,29 +122,32 @@ class LegKinematics:
         return np.array(self.nearest_angles(float(p[0]), float(p[1]), float(p[2])))
 
     def nearest_angles(self, x: float, y: float, z: float) -> tuple[float, float, float]:
-        """`ik_nearest` in plain floats (leg frame), the control tick's IK."""
+        """`ik_nearest` in plain floats (leg frame), the control tick's IK (clamps written as
+        conditionals: min/max calls cost more than the trigonometry here)."""
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             raise UnreachableError(f"{self.name}: target {x, y, z} is not finite")
         a_c, a_f, a_t = self.a_c, self.a_f, self.a_t
+        d_min, d_max, ff, tt2, ft2 = self._ik
         rho = math.hypot(x, y)
         tc = math.atan2(y, x) if rho > 1e-6 else 0.0
         r = rho - a_c
         d = math.hypot(r, z)
-        d_min = abs(a_t - a_f) * 1.0001
-        d_max = (a_f + a_t) * 0.9999
         if d < 1e-9:
             r, z, d = d_min, 0.0, d_min
-        k = min(max(d, d_min), d_max) / d
+        k = (d_max if d > d_max else (d_min if d < d_min else d)) / d
         # Off the coxa axis; a target pulled within 1 mm of it may leave the annulus again,
         # so the knee angle is clipped too.
-        r = max(a_c + r * k, 1e-3) - a_c
+        r = a_c + r * k
+        r = (r if r > 1e-3 else 1e-3) - a_c
         z *= k
-        s = min(max((r * r + z * z - a_f * a_f - a_t * a_t) / (2.0 * a_f * a_t), -1.0), 1.0)
+        s = (r * r + z * z - ff - tt2) / ft2
+        s = 1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)
         tt = math.asin(s)
         tf = math.atan2(z, r) - math.atan2(-a_t * math.cos(tt), a_f + a_t * s)
         tf = (tf + math.pi) % (2 * math.pi) - math.pi
         (lc, uc), (lf, uf), (lt, ut) = self._limits
-        return min(max(tc, lc), uc), min(max(tf, lf), uf), min(max(tt, lt), ut)
+        return (uc if tc > uc else (lc if tc < lc else tc), uf if tf > uf else (lf if tf < lf else tf),
+                ut if tt > ut else (lt if tt < lt else tt))
 
     def ik_body(self, p_body) -> np.ndarray:
         return self.ik(self.body_to_leg(p_body))
@@ -163,12 +178,13 @@ class LegKinematics:
         return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
 
 
-def ik_nearest_all(legs: tuple[LegKinematics, ...], feet_body: np.ndarray) -> np.ndarray:
-    """(n, 3) body-frame foot targets -> (3n,) joint angles, `ik_nearest_body` of each leg:
-    a stance tick's 18 joints in one array (plain floats inside; six numpy round trips
-    cost more than the solves)."""
+def ik_nearest_all(legs: tuple[LegKinematics, ...], feet_body) -> np.ndarray:
+    """(n, 3) body-frame foot targets (an array or rows of 3 floats) -> (3n,) joint angles,
+    `ik_nearest_body` of each leg: a stance tick's 18 joints in one array (plain floats inside;
+    six numpy round trips cost more than the solves)."""
     out = []
-    for k, (x, y, z) in zip(legs, feet_body.tolist()):
+    rows = feet_body.tolist() if isinstance(feet_body, np.ndarray) else feet_body
+    for k, (x, y, z) in zip(legs, rows):
         out += k.nearest_angles_body(x, y, z)
     return np.array(out)
 

@@ -7,7 +7,7 @@ section 3.3). As OpenSHC's LegStepper, one object per leg carries all of that le
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
@@ -63,11 +63,10 @@ class LegStepper:
     estimate: Estimate | None = None  # the estimator's answer at the last swing tick
     contact: bool = False
     planned: tuple | None = None  # (settings, adaptive, start, target, path) planned ahead
+    joints: slice = field(init=False, repr=False)  # this leg's three joints in an 18-joint array
 
-    @property
-    def joints(self) -> slice:
-        """This leg's three joints in an 18-joint array."""
-        return leg_joints(self.index)
+    def __post_init__(self):
+        self.joints = leg_joints(self.index)
 
     def begin_swing(self, path: SwingPath, tick: int, estimator: ContactEstimator,
                     measured: np.ndarray, goals: np.ndarray) -> None:
@@ -91,8 +90,8 @@ class LegStepper:
         if ahead is None:
             return None
         a_settings, was_adaptive, a_start, a_target, path = ahead
-        if (a_settings == settings and was_adaptive == adaptive and np.array_equal(a_start, start)
-                and np.array_equal(a_target, target)):
+        if (a_settings == settings and was_adaptive == adaptive and a_start.tolist() == start.tolist()
+                and a_target.tolist() == target.tolist()):
             return path
         return None
 
@@ -101,21 +100,25 @@ class LegStepper:
         """One swing tick: check contact (adaptive, descending), then hold or command the next
         sample into `goals`. Returns the swing's record on the tick the leg stops."""
         sw, j = self.swing, self.joints
+        path = sw.path
         q = measured[j]
-        checking = adaptive and sw.index >= 0 and bool(sw.path.descending[sw.index])
+        checking = adaptive and sw.index >= 0 and path.checks[sw.index]
         est = estimator.update(self.index, goals[j].copy(), q, checking)
         self.estimate = est
-        self.contact = bool(checking and est.contact)
+        self.contact = checking and bool(est.contact)
         if self.contact:
             return self._hold(q.copy(), "contact", tick, goals)
         sw.index += 1
-        if sw.index >= len(sw.path):
+        i = sw.index
+        checks = path.checks
+        if i >= len(checks):
             return self._hold(goals[j].copy(), "final" if adaptive else "open_loop", tick, goals)
-        if sw.path.descending[sw.index]:
+        if checks[i]:
             self.state = LegState.SWING_DOWN
             if sw.descend_tick < 0:
                 sw.descend_tick = tick
-        goals[j] = self.kin.ik_nearest_body(sw.path.points[sw.index])
+        f, k = path.flat, 3 * i
+        goals[j] = self.kin.nearest_angles_body(f[k], f[k + 1], f[k + 2])
         return None
 
     def _hold(self, q: np.ndarray, reason: str, tick: int, goals: np.ndarray) -> SwingRecord:

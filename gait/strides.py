@@ -13,7 +13,7 @@ import numpy as np
 
 from gait.modes import GaitSettings, Velocity
 from gait.robot import GaitDefaults
-from gait.trajectory import SwingPath, SwingShape, plan_swing
+from gait.trajectory import SwingPath, SwingShape, plan_swing, plan_swing_steps
 
 DT = 0.01  # s, the control tick
 
@@ -25,6 +25,7 @@ class StridePlanner:
     def __init__(self, g: GaitDefaults, neutral: np.ndarray):
         self.g = g
         self.neutral = neutral
+        self._neutral_rows = np.asarray(neutral, dtype=float).tolist()
         self._nominal_ticks: dict[SwingShape, int] = {}
 
     def plan(self, shape: SwingShape, start: np.ndarray, target: np.ndarray, adaptive: bool) -> SwingPath:
@@ -36,11 +37,22 @@ class StridePlanner:
             ramp=g.swing_ramp,
         )
 
-    def target(self, leg: int, strides: np.ndarray) -> np.ndarray:
-        """The foothold of `leg`'s swing: neutral plus half its cycle travel `strides[leg]`."""
-        target = self.neutral[leg].copy()
-        target[:2] += strides[leg] / 2.0
-        return target
+    def plan_steps(self, shape: SwingShape, start: np.ndarray, target: np.ndarray, adaptive: bool, pieces: int):
+        """Generator: `plan` in `pieces` pieces (`plan_swing_steps`); the SwingPath is its
+        return value."""
+        g = self.g
+        return plan_swing_steps(
+            shape, start, target, step=g.swing_step, height=g.swing_height,
+            depth=g.search_depth if adaptive else 0.0, circumradius=g.triangle_circumradius,
+            ramp=g.swing_ramp, pieces=pieces,
+        )
+
+    def target(self, leg: int, strides) -> np.ndarray:
+        """The foothold of `leg`'s swing: neutral plus half its cycle travel `strides[leg]`
+        ((6, 2) as `cycle_strides` gives, or its rows)."""
+        x, y, z = self._neutral_rows[leg]
+        sx, sy = strides[leg]
+        return np.array((x + sx / 2.0, y + sy / 2.0, z))
 
     def frame_duration(self, shape: SwingShape) -> float:
         """Nominal duration of one gait frame on flat ground, s."""
@@ -57,15 +69,15 @@ class StridePlanner:
 
     def cycle_strides(self, v: Velocity, settings: GaitSettings) -> np.ndarray:
         """(6, 2) foot travel per gait cycle in the body frame at velocity v."""
+        return np.array(self.cycle_stride_rows(v, settings))
+
+    def cycle_stride_rows(self, v: Velocity, settings: GaitSettings) -> list[tuple[float, float]]:
+        """`cycle_strides` as rows of 2 floats (the control tick's form)."""
         n = len(settings.gait.frames)
         tf = self.frame_duration(settings.shape)
-        neutral = self.neutral
+        w = v.yaw_rate
         # Velocity of a ground point under each foot relative to the body: v + w x p.
-        vel = np.column_stack([
-            v.vx - v.yaw_rate * neutral[:, 1],
-            v.vy + v.yaw_rate * neutral[:, 0],
-        ])
-        return vel * tf * n
+        return [((v.vx - w * y) * tf * n, (v.vy + w * x) * tf * n) for x, y, _ in self._neutral_rows]
 
     def clamp_velocity(self, v: Velocity, settings: GaitSettings) -> Velocity:
         """Scale the command so that no foot travels more than max_stride per cycle."""

@@ -36,7 +36,9 @@ def check(cfg: DaemonConfig) -> list[str]:
     done = [f"robot {cfg.robot_description or 'SCARAB (packaged)'}: {len(robot.legs)} legs, "
             f"buses {', '.join(b.name for b in robot.buses)}"]
     build_estimator(cfg.estimator, robot)  # reads and validates the model file, if any
-    done.append(f"estimator {cfg.estimator}")
+    policy = cfg.guard_policy()
+    done.append(f"estimator {cfg.estimator} (guard: {policy.k} of {policy.n} updates over "
+                f"{policy.budget_ns / 1e3:g} us, or one over {policy.hard_ns / 1e3:g} us, fall back)")
     if cfg.hal == "dynamixel":
         ports = dict(cfg.ports or {b.name: b.port for b in robot.buses})
         unknown = set(ports) - {b.name for b in robot.buses}

@@ -3,7 +3,8 @@
 Requests go over a DEALER socket with the lazy-pirate pattern: wait `timeout` for the reply,
 resend the *same* (client, seq) up to `retries` times (the daemon answers a retry from its
 cache, so nothing runs twice), then raise DaemonUnavailable. An error reply raises
-CommandFailed with the daemon's code and message.
+CommandFailed with the daemon's code and message. What is known without waiting (no socket
+file, nothing listening on it, no permission) is raised at once, before any request.
 """
 from __future__ import annotations
 
@@ -15,9 +16,12 @@ import msgpack
 import zmq
 
 from scarabd import commands as proto
-from scarabd.endpoints import ipc_path
+from scarabd.endpoints import ipc_problem
 
 WALK_RESEND_S = 0.1  # walk refreshes: 5 per default 0.5 s deadman
+NO_REPLY_HINT = ("is it running? (a daemon with [security] keys answers only CURVE clients: "
+                 "--server-key/--client-key or $SCARABD_SERVER_KEY/$SCARABD_CLIENT_KEY)")
+CURVE_NO_REPLY_HINT = "is it running, and is this client's key authorized?"
 
 
 class DaemonUnavailable(Exception):
@@ -43,9 +47,9 @@ class Client:
 
     def _socket(self):
         if self.sock is None:
-            path = ipc_path(self.endpoint)
-            if path is not None and not path.exists():
-                raise DaemonUnavailable(f"scarabd is not running (no socket at {path})")
+            problem = ipc_problem(self.endpoint)
+            if problem is not None:
+                raise DaemonUnavailable(problem)
             self.sock = self.ctx.socket(zmq.DEALER)
             self.sock.linger = 0
             # A DEALER with no live peer blocks in send (after a refused CURVE handshake it has
@@ -84,7 +88,7 @@ class Client:
                     return reply.get("result") or {}
                 err = reply.get("error") or {}
                 raise CommandFailed(str(err.get("code")), str(err.get("message")))
-        hint = "is it running?" if self.curve is None else "is it running, and is this client's key authorized?"
+        hint = NO_REPLY_HINT if self.curve is None else CURVE_NO_REPLY_HINT
         raise DaemonUnavailable(
             f"no reply from scarabd at {self.endpoint} ({self.retries} tries, {self.timeout_ms} ms each); {hint}"
         )

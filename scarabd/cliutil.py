@@ -1,6 +1,8 @@
-"""Shared command-line plumbing: one-line errors with exit 2, atomic outputs, progress."""
+"""Shared command-line plumbing: one-line errors with exit 2, atomic outputs, progress, help
+that states defaults."""
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -11,6 +13,36 @@ from pathlib import Path
 
 class UserError(Exception):
     """A mistake in the user's input: reported as one line on stderr, exit status 2."""
+
+
+class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """--help that gives every option's default: "(default: X)" is appended to an option that
+    takes a value, unless its help already says what the default is (the word "default") or
+    the default is None (then the help says what leaving it out means). Flags get none: off.
+    Descriptions and epilogs keep their line breaks."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (not action.option_strings or action.nargs == 0 or "default" in text
+                or action.default in (None, [], ()) or action.default is argparse.SUPPRESS):
+            return text
+        return text + " (default: %(default)s)"
+
+
+class DefaultsArgumentParser(argparse.ArgumentParser):
+    """An ArgumentParser whose --help, and its subcommands' (add_subparsers makes them of the
+    parser's own class), gives the defaults (DefaultsHelpFormatter)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", DefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def add_argument(self, *args, **kwargs):
+        action = super().add_argument(*args, **kwargs)
+        if action.help is None and action.option_strings and action.nargs != 0 \
+                and action.default not in (None, [], (), argparse.SUPPRESS):
+            action.help = "default: %(default)s"  # argparse shows no help line for an option without help
+        return action
 
 
 def check_output_path(path: str | Path | None) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from dataclasses import replace
 from typing import Callable
 
 import zmq
@@ -37,7 +38,8 @@ def open_router(actx: zmq.asyncio.Context) -> zmq.asyncio.Socket:
 
 class CommandServer:
     def __init__(self, router: zmq.asyncio.Socket, rules: Rules, loop, sup, robot, counters: dict,
-                 status: Callable[[], dict], request_stop: Callable[[], None], log):
+                 status: Callable[[], dict], request_stop: Callable[[], None], log,
+                 guard_policy: GuardPolicy = GuardPolicy()):
         self.router = router
         self.rules = rules
         self.loop = loop  # the control loop (scarabd.loop.ControlLoop): submit() is its inbox
@@ -47,6 +49,7 @@ class CommandServer:
         self.status = status
         self.request_stop = request_stop  # the `shutdown` command
         self.log = log
+        self.guard_policy = guard_policy  # the config's budget: an `estimator load` without --budget-us gets it
         self.cache = ReplyCache()
         self.inflight: dict[tuple[str, int], asyncio.Task] = {}
 
@@ -131,7 +134,8 @@ class CommandServer:
         out = {"leg_indices": parse_legs(args.get("legs", "all"))}
         if cmd in ("estimator", "estimator_load"):
             spec = args["name"] if cmd == "estimator" else file_spec(args["file"], args["kind"])
-            policy = GuardPolicy.from_budget_us(args["budget_us"])
+            policy = self.guard_policy if args.get("budget_us") is None else \
+                replace(self.guard_policy, budget_ns=int(args["budget_us"] * 1000))
             out.update(name=spec, policy=policy,
                        estimator=GuardedEstimator(build_estimator(spec, self.robot), policy))
         return out

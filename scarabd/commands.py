@@ -81,7 +81,8 @@ NUMBER, NAME = "number", "name"
 REQUIRED = object()
 
 # legs: "all" or "LF,RM"; slot: active | shadow; budget_us: the guard's CPU budget per leg update
-ESTIMATOR_TARGET = (("legs", NAME, "all"), ("slot", NAME, "active"), ("budget_us", NUMBER, 300.0))
+# (absent: the daemon's configured `[estimator] budget_us`)
+ESTIMATOR_TARGET = (("legs", NAME, "all"), ("slot", NAME, "active"), ("budget_us", NUMBER, None))
 ESTIMATOR_SLOTS = ("active", "shadow")
 
 COMMANDS: dict[str, tuple[tuple[str, str, Any], ...]] = {
@@ -232,7 +233,7 @@ def _check_values(cmd: str, args: dict, rules: Rules, seq: int) -> None:
     if cmd in ("estimator", "estimator_load"):
         if args["slot"] not in ESTIMATOR_SLOTS:
             raise CommandError(Code.BAD_ARGS, f"{cmd}.slot: expected active or shadow, got {_describe(args['slot'])}", seq)
-        if not 10.0 <= args["budget_us"] <= 2000.0:
+        if args["budget_us"] is not None and not 10.0 <= args["budget_us"] <= 2000.0:
             raise CommandError(Code.OUT_OF_RANGE, f"{cmd}.budget_us={args['budget_us']:g} is outside 10-2000 us", seq)
 
 

@@ -24,6 +24,10 @@ from scarabd.endpoints import (EndpointError, check_endpoint, default_command_en
 HAL_KINDS = ("emulator", "mock", "dynamixel")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 LOG_FORMATS = ("auto", "json", "console")
+# Estimator guard, us of CPU per leg update: the budget's range is `estimator load --budget-us`'s
+# (scarabd.commands); a hard limit over half the 10 ms tick would let one update cost deadlines.
+BUDGET_US = (10.0, 2000.0)
+HARD_LIMIT_US = (10.0, 5000.0)
 
 
 class ConfigError(ValueError):
@@ -79,11 +83,22 @@ class DaemonConfig:
     safety_load_limit: float = 0.9
     safety_load_s: float = 2.0
     safety_lifted_s: float = 0.2
+    safety_landed_s: float = 0.3
     safety_stale_s: float = 0.5
+    safety_supported: float = 0.5
+    safety_flipped_support: float = -0.5
+    safety_tilt_limit_rad: float = 0.6
+    safety_belly_clearance_m: float = 0.005
+    safety_flipped_s: float = 0.3
+    safety_tilted_s: float = 0.5
+    safety_flipped_torque: float = 0.5
     gait: str = "tripod"
     mode: str = "adaptive"
     swing: str = "triangle"
     estimator: str = "recommended"
+    # estimator.guarded.GuardPolicy: CPU per leg update before the leg falls back to threshold
+    estimator_budget_us: float = 300.0  # k=3 of a leg's last n=20 updates over it
+    estimator_hard_limit_us: float = 2000.0  # one update over it
     fifo: bool | None = None  # None = try, degrade with a warning if refused
     rt_priority: int = 45  # below the kernel's threaded IRQs at 50 (reference 2.1)
     rt_cpu: int | None = None
@@ -113,7 +128,17 @@ class DaemonConfig:
             on_servo_lost=self.safety_on_servo_lost, temperature_reduce_c=self.safety_temperature_reduce_c,
             temperature_stop_c=self.safety_temperature_stop_c, reduced_torque=self.safety_reduced_torque,
             load_limit=self.safety_load_limit, load_s=self.safety_load_s, lifted_s=self.safety_lifted_s,
-            stale_s=self.safety_stale_s)
+            landed_s=self.safety_landed_s, stale_s=self.safety_stale_s, supported=self.safety_supported,
+            flipped_support=self.safety_flipped_support, tilt_limit_rad=self.safety_tilt_limit_rad,
+            belly_clearance_m=self.safety_belly_clearance_m, flipped_s=self.safety_flipped_s,
+            tilted_s=self.safety_tilted_s, flipped_torque=self.safety_flipped_torque)
+
+    def guard_policy(self):
+        """The estimator guard's policy for the daemon's estimators (ValueError if impossible)."""
+        from estimator.guarded import GuardPolicy
+
+        return GuardPolicy(budget_ns=round(self.estimator_budget_us * 1000),
+                           hard_ns=round(self.estimator_hard_limit_us * 1000))
 
     def check(self) -> "DaemonConfig":
         """Cross-field checks that apply after command-line overrides too."""
@@ -121,6 +146,10 @@ class DaemonConfig:
             self.safety_config().check()
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
+        if self.estimator_budget_us > self.estimator_hard_limit_us:
+            raise ConfigError(f"estimator: the budget ({self.estimator_budget_us:g} us: [estimator] budget_us or "
+                              f"--estimator-budget-us) exceeds hard_limit_us ({self.estimator_hard_limit_us:g} us); "
+                              "one update over the hard limit falls back at once, so the budget must not be above it")
         try:
             check_endpoint(self.command_endpoint, allow_remote=self.allow_remote, what="command endpoint")
             check_endpoint(self.telemetry_endpoint, allow_remote=self.allow_remote, what="telemetry endpoint")
@@ -238,13 +267,25 @@ _KEYS: dict[str, dict[str, tuple[str, Callable, Callable]]] = {
         "load_s": ("safety_load_s", _number(0.1, 60.0), float),
         "lifted_s": ("safety_lifted_s", _number(0.05, 5.0), float),
         "stale_s": ("safety_stale_s", _number(0.05, 10.0), float),
+        "landed_s": ("safety_landed_s", _number(0.05, 5.0), float),
+        "supported": ("safety_supported", _number(0.1, 1.5), float),
+        "flipped_support": ("safety_flipped_support", _number(-2.0, -0.1), float),
+        "tilt_limit_rad": ("safety_tilt_limit_rad", _number(0.1, 1.5), float),
+        "belly_clearance_m": ("safety_belly_clearance_m", _number(0.0, 0.05), float),
+        "flipped_s": ("safety_flipped_s", _number(0.05, 5.0), float),
+        "tilted_s": ("safety_tilted_s", _number(0.05, 10.0), float),
+        "flipped_torque": ("safety_flipped_torque", _number(0.1, 1.0), float),
     },
     "gait": {
         "gait": ("gait", _choice(GAIT_NAMES), str),
         "mode": ("mode", _choice([m.value for m in GaitMode]), str),
         "swing": ("swing", _choice([s.value for s in SwingShape]), str),
     },
-    "estimator": {"name": ("estimator", _estimator, str)},
+    "estimator": {
+        "name": ("estimator", _estimator, str),
+        "budget_us": ("estimator_budget_us", _number(*BUDGET_US), float),
+        "hard_limit_us": ("estimator_hard_limit_us", _number(*HARD_LIMIT_US), float),
+    },
     "realtime": {
         "fifo": ("fifo", _fifo, lambda v: None if v == "auto" else v),
         "priority": ("rt_priority", _integer(1, 98), int),

@@ -15,43 +15,101 @@ import os
 import signal
 import sys
 
+from scarabd.cliutil import DefaultsHelpFormatter
 from scarabd.client import Client, CommandFailed, DaemonUnavailable
 from scarabd.ctl_commands import (ESTIMATOR_ACTIONS, cmd_estimator, cmd_inject, cmd_keygen, cmd_named,
                                   cmd_record, cmd_simple, cmd_status, cmd_telemetry, cmd_walk)
-from scarabd.endpoints import default_command_endpoint, default_telemetry_endpoint
+from scarabd.endpoints import (COMMAND_SOCKET, ENV_COMMAND, ENV_TELEMETRY, TELEMETRY_SOCKET, client_endpoints,
+                               search_dirs)
 from scarabd.telemetry import TOPICS, TOPIC_STATE
 from scarabd.teleop import cmd_teleop
 
 __all__ = ["Client", "CommandFailed", "DaemonUnavailable", "main", "parse_args"]
 
 
-def parse_args(argv):
-    p = build_parser()
+CONNECTION_DEFAULTS = {"command_endpoint": None, "telemetry_endpoint": None, "timeout": 0.5, "retries": 3,
+                       "server_key": None, "client_key": None}
+NO_DAEMON_COMMANDS = ("keygen",)  # subcommands that never talk to the daemon
+
+
+def parse_args(argv, env=None):
+    p = build_parser(env)
     args = p.parse_args(argv)
-    args.command_endpoint = args.command_endpoint or os.environ.get("SCARABD_COMMAND") or default_command_endpoint()
-    args.telemetry = args.telemetry_endpoint or os.environ.get("SCARABD_TELEMETRY") or default_telemetry_endpoint()
+    args.endpoints = client_endpoints(args.command_endpoint, args.telemetry_endpoint, env)
+    args.command_endpoint, args.telemetry = args.endpoints.command, args.endpoints.telemetry
     _check(p, args)
     return args
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="scarabctl", description="Command and watch scarabd")
-    p.add_argument("--command-endpoint", "-c", default=None, metavar="ADDR",
-                   help=f"daemon ROUTER address (default {default_command_endpoint()})")
-    p.add_argument("--telemetry-endpoint", "-t", default=None, metavar="ADDR",
-                   help=f"daemon PUB address (default {default_telemetry_endpoint()})")
-    p.add_argument("--timeout", type=float, default=0.5, metavar="S", help="reply timeout per try (default 0.5)")
-    p.add_argument("--retries", type=int, default=3, metavar="N", help="tries before giving up (default 3)")
-    p.add_argument("--server-key", metavar="FILE", default=None,
-                   help="the daemon's public certificate (server.key): talk CURVE (env SCARABD_SERVER_KEY)")
-    p.add_argument("--client-key", metavar="FILE", default=None,
-                   help="this client's secret certificate (NAME.key_secret, mode 0600) (env SCARABD_CLIENT_KEY)")
-    _add_subcommands(p.add_subparsers(dest="command", required=True, metavar="COMMAND"))
+def _epilog(env) -> str:
+    places = ", then ".join(str(d) for d in search_dirs(env))
+    now = client_endpoints(env=env)
+    return (
+        "environment:\n"
+        f"  {ENV_COMMAND:<20}the command endpoint when -c is not given\n"
+        f"  {ENV_TELEMETRY:<20}the telemetry endpoint when -t is not given\n"
+        f"  {'SCARABD_SERVER_KEY':<20}--server-key when not given\n"
+        f"  {'SCARABD_CLIENT_KEY':<20}--client-key when not given\n"
+        f"without -c/-t or those, the endpoints are {COMMAND_SOCKET} and {TELEMETRY_SOCKET} in the first of\n"
+        f"{places} (the systemd service's) that holds {COMMAND_SOCKET}, else in the first;\n"
+        f"now: {now.command}, {now.telemetry}\n"
+        "The options above the subcommands also go after any of them (scarabctl record ... --server-key K).\n"
+        "exit status: 0 done, 1 the daemon is not answering or refused, 2 usage error, 130 interrupted")
+
+
+def _connection_options(p: argparse.ArgumentParser, env, defaults: bool) -> None:
+    """The options that say how to reach the daemon. Before the subcommand they carry the
+    defaults; after it (defaults=False) they are SUPPRESSed unless given, so they override the
+    ones before only when present: one meaning in both places."""
+    now = client_endpoints(env=env)
+    where = " or ".join(str(d) for d in search_dirs(env))
+
+    def d(name):
+        return CONNECTION_DEFAULTS[name] if defaults else argparse.SUPPRESS
+
+    p.add_argument("--command-endpoint", "-c", default=d("command_endpoint"), metavar="ADDR",
+                   help=f"daemon ROUTER address (default: ${ENV_COMMAND}, else {COMMAND_SOCKET} in {where}, "
+                        f"the first that has one: now {now.command})")
+    p.add_argument("--telemetry-endpoint", "-t", default=d("telemetry_endpoint"), metavar="ADDR",
+                   help=f"daemon PUB address (default: ${ENV_TELEMETRY}, else {TELEMETRY_SOCKET} next to the "
+                        f"command socket: now {now.telemetry})")
+    p.add_argument("--timeout", type=float, default=d("timeout"), metavar="S",
+                   help=f"reply timeout per try (default: {CONNECTION_DEFAULTS['timeout']:g})")
+    p.add_argument("--retries", type=int, default=d("retries"), metavar="N",
+                   help=f"tries before giving up (default: {CONNECTION_DEFAULTS['retries']})")
+    p.add_argument("--server-key", metavar="FILE", default=d("server_key"),
+                   help="the daemon's public certificate (server.key): talk CURVE "
+                        "(default: $SCARABD_SERVER_KEY, else no CURVE)")
+    p.add_argument("--client-key", metavar="FILE", default=d("client_key"),
+                   help="this client's secret certificate (NAME.key_secret, mode 0600) "
+                        "(default: $SCARABD_CLIENT_KEY, else no CURVE)")
+
+
+def build_parser(env=None) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="scarabctl", description="Command and watch scarabd",
+                                epilog=_epilog(env), formatter_class=DefaultsHelpFormatter)
+    _connection_options(p, env, defaults=True)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_subcommands(_Subcommands(sub, env))
     return p
 
 
-def _add_subcommands(sub) -> None:
-    s = sub.add_parser("status", help="lifecycle, robot state, pose, loop statistics")
+class _Subcommands:
+    """add_parser with the defaults formatter and, but for keygen, the connection options."""
+
+    def __init__(self, sub, env):
+        self.sub, self.env = sub, env
+
+    def add_parser(self, name: str, help: str) -> argparse.ArgumentParser:
+        sp = self.sub.add_parser(name, help=help, description=help, formatter_class=DefaultsHelpFormatter)
+        if name not in NO_DAEMON_COMMANDS:
+            _connection_options(sp.add_argument_group("connection (also before the subcommand)"),
+                                self.env, defaults=False)
+        return sp
+
+
+def _add_subcommands(sub: _Subcommands) -> None:
+    s = sub.add_parser("status", help="lifecycle, robot state, per-leg estimators, pose, loop statistics")
     s.add_argument("--json", action="store_true", help="print the status as JSON")
     for name, text in (("stand", "stand up (turns torque on)"), ("sit", "sit down and turn torque off"),
                        ("stop", "stop walking (feet down, stand)"), ("reset", "leave the error state"),
@@ -65,13 +123,13 @@ def _add_subcommands(sub) -> None:
     sub.add_parser("teleop", help="drive with the keyboard")
     t = sub.add_parser("telemetry", help="print telemetry messages")
     t.add_argument("--topic", action="append", choices=TOPICS, help=f"topic (repeatable; default {TOPIC_STATE})")
-    t.add_argument("--count", type=int, default=None, metavar="N", help="stop after N messages")
+    t.add_argument("--count", type=int, default=None, metavar="N", help="stop after N messages (default: never)")
     t.add_argument("--json", action="store_true", help="one JSON object per line")
     t.add_argument("--wait", type=float, default=5.0, metavar="S", help="give up after S s without a message")
     rec = sub.add_parser("record", help="record telemetry to an MCAP file (a separate recorder process)")
     rec.add_argument("--mcap", required=True, metavar="FILE", help="output file (Foxglove, PlotJuggler, scarab log export)")
     rec.add_argument("--topics", nargs="+", choices=TOPICS, default=None, metavar="TOPIC",
-                     help=f"of {', '.join(TOPICS)} (default tick status event)")
+                     help=f"of {', '.join(TOPICS)} (default: tick status event)")
     rec.add_argument("--duration", type=float, default=None, metavar="S", help="seconds (default: until Ctrl-C)")
     rec.add_argument("--force", action="store_true", help="overwrite an existing FILE")
     for name, meta in (("gait", "tripod|wave|pentapod"), ("mode", "adaptive|regular")):
@@ -80,22 +138,29 @@ def _add_subcommands(sub) -> None:
     e = sub.add_parser("estimator", help="select (KIND[:MODEL]) or load FILE, in shadow, promote, drop-shadow, rearm")
     e.add_argument("name", metavar="NAME", help="KIND[:MODEL], or load, promote, drop-shadow, rearm")
     e.add_argument("file", nargs="?", metavar="FILE", help="with load: the model file")
-    e.add_argument("--kind", default="auto", help="with load: the model's kind (default: read from the file)")
+    e.add_argument("--kind", default="auto", help="with load: the model's kind (default: auto, read from the file)")
     e.add_argument("--leg", action="append", metavar="LEG", help="only this leg (repeatable; default all)")
     e.add_argument("--shadow", action="store_true", help="run it beside the active one, in telemetry only, until promote")
-    e.add_argument("--budget-us", type=float, default=300.0, metavar="US",
-                   help="CPU per leg update before the guard falls back to threshold (default 300)")
-    f = sub.add_parser("inject", help="inject a fault (daemon started with --fault-injection only)")
-    f.add_argument("fault", metavar="FAULT", help="e.g. stall_loop; `status` lists what the daemon knows")
-    f.add_argument("--target", default="all", help="what the fault applies to (a leg, LF.femur, ...)")
+    e.add_argument("--budget-us", type=float, default=None, metavar="US",
+                   help="CPU per leg update before the guard falls back to threshold "
+                        "(default: the daemon's for loads, 300)")
+    f = sub.add_parser("inject", help="inject a fault, or end them with `inject clear` "
+                                      "(daemon started with --fault-injection only)")
+    f.add_argument("fault", metavar="FAULT", help="e.g. stall_loop, estimator_raise, clear; `status --json` lists "
+                                                  "what the daemon knows under \"faults\"")
+    f.add_argument("--target", default="all", help="what the fault applies to (a leg, LF.femur, shadow, ...)")
     f.add_argument("--value", type=float, default=0.0, help="the fault's magnitude (seconds, degrees C, ...)")
     k = sub.add_parser("keygen", help="write a CURVE key pair NAME.key (public) and NAME.key_secret (0600)")
-    k.add_argument("directory", metavar="DIR", help="where to write the two files (must exist)")
-    k.add_argument("--name", default="client", help="file name stem (default client; the daemon's: server)")
+    k.add_argument("directory", metavar="DIR", help="where to write the two files (made, mode 0700, if missing)")
+    k.add_argument("--name", default="client", help="file name stem (the daemon's: server)")
 
 
 def _check(p: argparse.ArgumentParser, args) -> None:
     """What argparse cannot check alone; a violation exits 2 with the usage line (p.error)."""
+    if not args.timeout > 0:
+        p.error("--timeout must be > 0 s")
+    if args.retries < 1:
+        p.error("--retries must be >= 1")
     if args.command == "walk" and args.duration is not None and not 0 < args.duration <= 3600:
         p.error("--duration must be in (0, 3600] s")
     if args.command == "telemetry" and args.count is not None and args.count < 1:
@@ -137,6 +202,10 @@ def main(argv=None) -> int:
     except KeyFileError as exc:
         print(f"scarabctl: {exc}", file=sys.stderr)
         return 2
+    missing = args.endpoints.not_running("telemetry" if args.command in ("telemetry", "record") else "command")
+    if missing is not None:  # no address given, and no daemon in any place looked in
+        print(f"scarabctl: {missing}", file=sys.stderr)
+        return 1
     # SIGTERM ends a walk like Ctrl-C does: through the `finally` that sends stop.
     signal.signal(signal.SIGTERM, _interrupt)
     client = Client(args.command_endpoint, args.timeout, args.retries, curve=args.curve)

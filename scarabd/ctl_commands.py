@@ -14,9 +14,10 @@ import time
 import msgpack
 import zmq
 
-from scarabd.client import WALK_RESEND_S, Client, CommandFailed, DaemonUnavailable
+from scarabd.client import CURVE_NO_REPLY_HINT, NO_REPLY_HINT, WALK_RESEND_S, Client, CommandFailed, DaemonUnavailable
 from scarabd.ctl_format import format_message, format_status
-from scarabd.endpoints import ipc_path
+from scarabd.endpoints import ipc_problem
+from scarabd.fault_injection import CLEAR
 from scarabd.telemetry import TOPIC_STATE, json_safe
 
 
@@ -59,8 +60,15 @@ def cmd_estimator(client: Client, args) -> int:
     if args.name == "rearm":
         r = client.call("estimator_rearm", legs=legs)
         print(f"estimator rearm: ok  re-armed {','.join(r.get('rearmed') or []) or 'none (no leg in fallback)'}")
+        injected = r.get("injected") or {}
+        if injected:  # stderr: a warning, the command itself did what it says
+            faults = ", ".join(f"{leg} {fault}" for leg, fault in injected.items())
+            print(f"scarabctl: still injected ({faults}): those legs fall back again at their next update; "
+                  f"`scarabctl inject clear` ends the faults, then rearm", file=sys.stderr)
         return 0
-    target = {"legs": legs, "slot": slot, "budget_us": args.budget_us}
+    target = {"legs": legs, "slot": slot}
+    if args.budget_us is not None:  # else the daemon's default applies
+        target["budget_us"] = args.budget_us
     if args.name == "load":
         r = client.call("estimator_load", file=os.path.abspath(args.file), kind=args.kind, **target)
     else:
@@ -72,6 +80,10 @@ def cmd_estimator(client: Client, args) -> int:
 
 def cmd_inject(client: Client, args) -> int:
     result = client.call("inject", fault=args.fault, target=args.target, value=args.value)
+    if args.fault == CLEAR:
+        cleared = result.get("cleared") or []
+        print("inject clear: ok  " + ("; ".join(cleared) if cleared else f"no fault injected on {args.target}"))
+        return 0
     extra = {k: v for k, v in result.items() if k not in ("fault", "lifecycle", "robot")}
     print(f"inject {args.fault}: ok  {json.dumps(json_safe(extra))}")
     return 0
@@ -109,9 +121,9 @@ def cmd_walk(client: Client, args) -> int:
 
 
 def cmd_telemetry(args) -> int:
-    path = ipc_path(args.telemetry)
-    if path is not None and not path.exists():
-        raise DaemonUnavailable(f"scarabd is not running (no socket at {path})")
+    problem = ipc_problem(args.telemetry)
+    if problem is not None:
+        raise DaemonUnavailable(problem)
     ctx = zmq.Context.instance()
     sub = ctx.socket(zmq.SUB)
     sub.linger = 0
@@ -127,7 +139,8 @@ def cmd_telemetry(args) -> int:
     try:
         while args.count is None or n < args.count:
             if not sub.poll(int(args.wait * 1000)):
-                raise DaemonUnavailable(f"no telemetry from {args.telemetry} within {args.wait:g} s; is scarabd running?")
+                hint = NO_REPLY_HINT if args.curve is None else CURVE_NO_REPLY_HINT
+                raise DaemonUnavailable(f"no telemetry from {args.telemetry} within {args.wait:g} s; {hint}")
             frames = sub.recv_multipart()
             if len(frames) != 2:
                 continue
@@ -171,8 +184,12 @@ def cmd_record(args) -> int:
 
 
 def cmd_keygen(args) -> int:
-    from scarabd.security import generate_keypair
+    from scarabd.security import check_key_name, generate_keypair, make_key_directory
 
-    public, secret = generate_keypair(args.directory, args.name)
+    directory = os.path.expanduser(args.directory)  # also when the shell did not ('~/...' quoted)
+    check_key_name(args.name)  # before a directory is made for nothing
+    if make_key_directory(directory):
+        print(f"created {directory} (mode 0700)")
+    public, secret = generate_keypair(directory, args.name)
     print(f"wrote {public} (public: give it to the other side) and {secret} (secret, mode 0600: keep it)")
     return 0

@@ -26,6 +26,8 @@ def format_status(s: dict) -> str:
         f"command  vx {_f(v[0])} m/s  vy {_f(v[1])} m/s  yaw {_f(v[2])} rad/s  "
         f"deadman {_f(cmd.get('deadman_s'), '.2f')} s  deadman stops {cmd.get('deadman_stops')}",
     ]
+    lines += safety_lines(s.get("safety") or {})
+    lines += estimator_lines(s.get("estimator") or {})
     if pose:
         p = pose["position"]
         lines.append(f"pose     x {_f(p[0])} y {_f(p[1])} z {_f(p[2])} m  yaw {_f(math.degrees(pose['yaw']), '+.1f')} deg  ({pose['source']})")
@@ -37,6 +39,53 @@ def format_status(s: dict) -> str:
         f"fifo {'yes' if rt.get('fifo') else 'no (' + str(rt.get('reason')) + ')'}"
     )
     return "\n".join(lines)
+
+
+def safety_lines(safety: dict) -> list[str]:
+    """One line when a safety layer is in effect (the trunk off its feet, a leg tucked up,
+    servos on reduced torque); none for a robot on its feet with nothing reduced."""
+    parts = []
+    if safety.get("trunk") not in (None, "upright"):
+        parts.append(f"trunk {safety['trunk']}")
+    if safety.get("disabled_leg"):
+        parts.append(f"leg {safety['disabled_leg']} tucked up")
+    if safety.get("reduced"):
+        parts.append(f"reduced torque on {', '.join(safety['reduced'])}")
+    return [f"safety   {'; '.join(parts)}"] if parts else []
+
+
+def estimator_lines(est: dict) -> list[str]:
+    """One line per leg that is not running its model (a fallback: since when, why) or whose
+    model carries an injected fault, then the way back, and one line for a shadow; none when
+    every leg runs its model unharmed."""
+    lines = []
+    legs = est.get("legs") or {}
+    for name, leg in legs.items():
+        fb, injected = leg.get("fallback"), leg.get("injected")
+        if fb is None and injected is None:
+            continue
+        text = f"estimator {name}  {leg.get('estimator')}"
+        if fb is not None:
+            since = "" if fb.get("since_t") is None else \
+                f" since t {fb['since_t']:.2f} s ({fb.get('for_s') or 0:.1f} s ago)"
+            text += f", fallback from {leg.get('model')}{since}: {fb.get('reason')}"
+            if fb.get("rearmed"):
+                text += f"  (re-armed: back on {leg.get('model')} at its next swing)"
+        if injected is not None:
+            text += f"  [fault {injected} injected]"
+        lines.append(text)
+    if lines:
+        down = [n for n, leg in legs.items() if leg.get("fallback") and not leg["fallback"].get("rearmed")]
+        ways = []
+        if any(leg.get("injected") for leg in legs.values()):
+            ways.append("end injected faults: scarabctl inject clear")
+        if down:
+            ways.append("retry the model: scarabctl estimator rearm")
+        if ways:
+            lines.append("estimator " + "; ".join(ways))
+    if est.get("shadow"):
+        lines.append(f"shadow   {est['shadow']} on {','.join(est.get('shadow_legs') or [])}")
+    return lines
 
 
 def format_tick(m: dict) -> str:

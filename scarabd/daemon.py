@@ -24,6 +24,7 @@ import time
 import zmq
 import zmq.asyncio
 
+from estimator.adaptation_worker import start_shared_worker
 from gait.controller import Controller, GaitMode, Velocity
 from gait.patterns import GAIT_NAMES
 from gait.robot import load_robot
@@ -35,7 +36,7 @@ from scarabd import watchdog as wd
 from scarabd.command_server import CommandServer, open_router
 from scarabd.commands import Limits, Rules
 from scarabd.config import DaemonConfig, build_estimator, estimator_kind
-from scarabd.endpoints import ipc_path, prepare_ipc
+from scarabd.endpoints import SocketFile, ipc_path, prepare_ipc
 from scarabd.estimator_slots import EstimatorSlots
 from scarabd.event_log import EventLog
 from scarabd.fault_injection import FaultContext, apply_fault, fault_names
@@ -104,6 +105,7 @@ class Daemon:
         self.watchdog_interval_s: float | None = None
         self.telemetry: TelemetryPublisher | None = None
         self.commands: CommandServer | None = None
+        self.socket_files: list[SocketFile] = []  # ipc files bound here, removed at exit
 
     @property
     def latest(self) -> tel.TickFrame | None:
@@ -128,7 +130,7 @@ class Daemon:
         def make_controller() -> Controller:
             # Hot swap and the guarded fallback (scarabd.estimator_slots); events resolved late,
             # as self.events is made after the probe controller.
-            slots = EstimatorSlots(build_estimator(cfg.estimator, robot),
+            slots = EstimatorSlots(build_estimator(cfg.estimator, robot), cfg.guard_policy(),
                                    emit=lambda name, **fields: self.events.post(name, **fields))
             ctl = Controller(robot, slots, gait=cfg.gait, mode=cfg.mode, swing=cfg.swing)
             ctl.max_speed()  # plans and caches the nominal swing now, not in the first walk tick
@@ -176,6 +178,8 @@ class Daemon:
                 sock.bind(address)
             except zmq.ZMQError as exc:
                 raise HalError(f"cannot bind {address}: {exc}") from None
+            if (bound := SocketFile.bound(address)) is not None:
+                self.socket_files.append(bound)
 
     def _start(self) -> int | None:
         """Keys, the probe for another daemon, the world, the endpoints; an exit code on failure."""
@@ -193,6 +197,7 @@ class Daemon:
             if hasattr(self, "hal"):
                 self.hal.close()
             self._stop_authenticator()
+            self._remove_socket_files()
             return 1
         except ValueError as exc:  # the robot description or estimator named by the config
             print(f"scarabd: {exc}", file=sys.stderr)
@@ -201,7 +206,7 @@ class Daemon:
         self.telemetry = TelemetryPublisher(self.pub, self.loop.mailbox, self.events, self.counters, self.t0_ns,
                                             cfg.telemetry_decimation, self.status, events)
         self.commands = CommandServer(self.router, self.rules, self.loop, self.sup, self.robot, self.counters,
-                                      self.status, self._stop.set, self.log)
+                                      self.status, self._stop.set, self.log, guard_policy=cfg.guard_policy())
         return None
 
     # --- run ----------------------------------------------------------------------------------
@@ -217,6 +222,7 @@ class Daemon:
             except (ValueError, RuntimeError):  # not the main thread (in-process benches)
                 pass
         sys.setswitchinterval(cfg.switch_interval)
+        start_shared_worker()  # the adaptation child's spawn and imports now, not in the first walk
         # Everything allocated so far is permanent: keep it out of every later collection. Done
         # before the control thread starts, as a full pass holds the GIL (docs/design/daemon.md).
         gc.collect()
@@ -290,6 +296,14 @@ class Daemon:
         self.pub.close(linger=EXIT_LINGER_MS)
         self._stop_authenticator()
         self.zctx.term()
+        self._remove_socket_files()
+
+    def _remove_socket_files(self) -> None:
+        """libzmq leaves ipc files behind; a file left would make the next client wait for a
+        reply instead of hearing "not running" at once. Only the files this run bound go."""
+        for f in self.socket_files:
+            f.remove()
+        self.socket_files = []
 
     # --- health -------------------------------------------------------------------------------
     async def _watch_loop(self) -> None:

@@ -7,35 +7,69 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import sys
 from dataclasses import replace
 
-from scarabd.config import ConfigError, DaemonConfig, load_config, parse_port
+from scarabd.config import (BUDGET_US, HAL_KINDS, LOG_FORMATS, LOG_LEVELS, ConfigError, DaemonConfig, load_config,
+                            parse_port)
 from scarabd.daemon import Daemon
 from scarabd.logging_setup import configure_logging
 
 
+def _default(key: str, value) -> str:
+    """'(default: [section] key of the config, else VALUE)': options override the file."""
+    return f"(default: {key} from --config, else {value})"
+
+
 def parse_args(argv):
-    p = argparse.ArgumentParser(prog="scarabd", description="SCARAB controller daemon")
-    p.add_argument("--config", metavar="FILE", help="TOML configuration (default: built-in defaults)")
-    p.add_argument("--hal", choices=("mock", "emulator", "dynamixel"), help="servo backend (default: emulator)")
+    return build_parser().parse_args(argv)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = DaemonConfig()
+    p = argparse.ArgumentParser(
+        prog="scarabd", description="SCARAB controller daemon",
+        epilog="Options override the --config file's keys; every key and its default: docs/design/config.md. "
+               "Exit status: 0 clean stop, 1 start-up failed or unhealthy, 2 bad configuration.")
+    p.add_argument("--config", metavar="FILE", help="TOML configuration (default: none: the built-in defaults)")
+    p.add_argument("--hal", choices=HAL_KINDS, help="servo backend " + _default("[hal] kind", d.hal))
     p.add_argument("--port", action="append", default=[], metavar="BUS=PATH",
-                   help="serial device of a bus for --hal dynamixel (default: the robot description's)")
-    p.add_argument("--terrain", help="emulator world terrain: flat, steps, rough")
-    p.add_argument("--command-endpoint", metavar="ADDR", help="ROUTER address (ipc:// or loopback tcp://)")
-    p.add_argument("--telemetry-endpoint", metavar="ADDR", help="PUB address (ipc:// or loopback tcp://)")
-    p.add_argument("--allow-remote", action="store_true", help="allow binding non-loopback addresses")
-    p.add_argument("--deadman", type=float, metavar="S", help="walk command timeout, s (default 0.5)")
+                   help="serial device of a bus for --hal dynamixel, repeatable "
+                        + _default("[hal] ports", "the robot description's"))
+    p.add_argument("--terrain", help="emulator world terrain: flat, steps, rough " + _default("[hal] terrain", d.terrain))
+    p.add_argument("--command-endpoint", metavar="ADDR", help="ROUTER address (ipc:// or loopback tcp://) "
+                   + _default("[endpoints] command", d.command_endpoint))
+    p.add_argument("--telemetry-endpoint", metavar="ADDR", help="PUB address (ipc:// or loopback tcp://) "
+                   + _default("[endpoints] telemetry", d.telemetry_endpoint))
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow binding non-loopback addresses (they also need CURVE keys) "
+                        + _default("[endpoints] allow_remote", "off"))
+    p.add_argument("--deadman", type=float, metavar="S",
+                   help="walk command timeout, s " + _default("[safety] deadman_timeout_s", d.deadman_timeout))
+    p.add_argument("--estimator-budget-us", type=float, metavar="US",
+                   help="CPU per leg estimator update; 3 of a leg's last 20 over it fall that leg back to "
+                        f"threshold ({BUDGET_US[0]:g}-{BUDGET_US[1]:g}) "
+                        + _default("[estimator] budget_us", f"{d.estimator_budget_us:g}"))
     p.add_argument("--fifo", choices=("auto", "on", "off"),
-                   help="SCHED_FIFO for the control thread: auto = try and degrade, on = required")
+                   help="SCHED_FIFO for the control thread: auto = try and degrade, on = required "
+                        + _default("[realtime] fifo", "auto"))
     p.add_argument("--fault-injection", action="store_true",
-                   help="accept `inject` commands (tests, soak runs, drills; never on by default)")
-    p.add_argument("--log-format", choices=("auto", "json", "console"))
-    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+                   help="accept `inject` commands (tests, soak runs, drills) "
+                        + _default("[testing] fault_injection", "off"))
+    p.add_argument("--log-format", choices=LOG_FORMATS, help="log lines: json, console (coloured), auto = console on a terminal "
+                        + _default("[log] format", d.log_format))
+    p.add_argument("--log-level", choices=LOG_LEVELS, help="the least severe level logged " + _default("[log] level", d.log_level))
     p.add_argument("--check-config", action="store_true",
                    help="validate the configuration, robot, estimator, keys and serial ports, then exit "
                         "0 (usable) or 2 (not), opening nothing")
-    return p.parse_args(argv)
+    return p
+
+
+def _in_range(option: str, value: float, lo: float, hi: float, unit: str) -> float:
+    if not (math.isfinite(value) and lo <= value <= hi):
+        raise ConfigError(f"{option}: expected {lo:g}-{hi:g} {unit}, got {value:g}")
+    return value
 
 
 def config_from_args(args) -> DaemonConfig:
@@ -53,9 +87,10 @@ def config_from_args(args) -> DaemonConfig:
     if args.port:
         overrides["ports"] = tuple(sorted(parse_port(p) for p in args.port))
     if args.deadman is not None:
-        if not 0.05 <= args.deadman <= 10.0:
-            raise ConfigError(f"--deadman: expected 0.05-10 s, got {args.deadman}")
-        overrides["deadman_timeout"] = args.deadman
+        overrides["deadman_timeout"] = _in_range("--deadman", args.deadman, 0.05, 10.0, "s")
+    if args.estimator_budget_us is not None:
+        overrides["estimator_budget_us"] = _in_range("--estimator-budget-us", args.estimator_budget_us,
+                                                     *BUDGET_US, "us per leg update")
     if args.fifo is not None:
         overrides["fifo"] = {"auto": None, "on": True, "off": False}[args.fifo]
     return replace(cfg, **overrides).check()

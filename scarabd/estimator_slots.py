@@ -5,13 +5,16 @@ guarded active estimator (`estimator.guarded`) and optionally a guarded shadow t
 same calls on the same inputs; the shadow's estimates go to telemetry only and never decide.
 Commands (load, promote, rearm) change the slots between ticks with a few list assignments:
 the models are built and validated off the control thread beforehand. A shadow failure drops
-the whole shadow; an active failure falls that leg back to the threshold estimator. Pure
-except `file_spec`, which reads a model file's metadata and is called off the loop.
+the whole shadow; an active failure falls that leg back to the threshold estimator, and the
+slots remember when (their clock, monotonic ns) and why, so that `name`, the telemetry and
+`leg_report` say what actually decides each leg. Pure except `file_spec`, which reads a model
+file's metadata and is called off the loop.
 
 Each command's effect: docs/design/estimator-guard.md ("The slots").
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -22,6 +25,26 @@ from gait.contact import ContactEstimator, Estimate
 from gait.robot import LEG_NAMES
 
 SLOTS = ("active", "shadow")
+
+# Why a guard fell back, as one word: its reason text is for people, these are for programs.
+# Matched against estimator.guarded's reason texts (tests/scarabd/test_status_estimators.py
+# drives the real guard, so a reworded reason fails there, not silently here).
+CAUSES = ("budget", "hard_limit", "raised", "non_finite", "malformed", "other")
+
+
+def fallback_cause(reason: str) -> str:
+    """The guard's reason for a fallback -> one of CAUSES."""
+    if "exceeded the" in reason and "budget" in reason:
+        return "budget"
+    if "hard limit" in reason:
+        return "hard_limit"
+    if reason.startswith(("raised", "start_swing raised")):
+        return "raised"
+    if "non-finite" in reason:
+        return "non_finite"
+    if "malformed" in reason:
+        return "malformed"
+    return "other"
 
 
 def parse_legs(text: str) -> tuple[int, ...]:
@@ -72,8 +95,9 @@ class EstimatorSlots:
     """Active and shadow estimators per leg (module doc); itself a ContactEstimator."""
 
     def __init__(self, initial: ContactEstimator, policy: GuardPolicy = GuardPolicy(),
-                 emit: Callable[..., None] | None = None):
+                 emit: Callable[..., None] | None = None, clock: Callable[[], int] = time.monotonic_ns):
         self.emit = emit or (lambda name, **fields: None)
+        self._clock = clock  # when a leg fell back (read only then, never per tick)
         n = len(LEG_NAMES)
         guard = self._guard(initial, policy)
         self.active: list[GuardedEstimator] = [guard] * n
@@ -82,12 +106,15 @@ class EstimatorSlots:
         # legs whose estimator was installed mid-swing and has not seen a swing start yet
         self._fresh = [False] * n
         self._shadow_fresh = [False] * n
+        self._since: list[int | None] = [None] * n  # clock() when each active leg fell back
+        self._rearmed = [False] * n  # re-armed, back on its model at its next swing start
         self._static: dict | None = None  # telemetry parts that change only with the slots
 
     # --- the ContactEstimator protocol --------------------------------------------------------
     @property
     def name(self) -> str:
-        return compact_name([g.name for g in self.active])
+        """What decides contact now, per leg: the model, or `threshold` on a leg in fallback."""
+        return self._static_parts()["name"]
 
     def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
         self._fresh[leg] = False
@@ -95,6 +122,8 @@ class EstimatorSlots:
         was_down = active.reasons[leg] is not None
         active.start_swing(leg, measured, goal)
         if was_down and active.reasons[leg] is None:  # a re-arm took effect
+            self._since[leg] = None
+            self._rearmed[leg] = False
             self._changed()
         self.shadow_estimates[leg] = None
         shadow = self.shadow[leg]
@@ -133,6 +162,8 @@ class EstimatorSlots:
             fresh[leg] = True
             if slot == "shadow":
                 self.shadow_estimates[leg] = None
+            else:
+                self._since[leg], self._rearmed[leg] = None, False
         self._changed()
         names = [LEG_NAMES[k] for k in legs]
         self.emit("estimator_loaded", slot=slot, estimator=guard.name, legs=names)
@@ -147,6 +178,7 @@ class EstimatorSlots:
         for leg in legs:
             self.active[leg] = self.shadow[leg]
             self._fresh[leg] = self._shadow_fresh[leg]
+            self._since[leg], self._rearmed[leg] = None, False
         self._clear_shadow()
         names = [LEG_NAMES[k] for k in legs]
         self.emit("estimator_promoted", estimator=name, legs=names, active=self.name)
@@ -161,11 +193,17 @@ class EstimatorSlots:
         return {"dropped": name, "active": self.name}
 
     def rearm(self, legs: Sequence[int]) -> dict:
-        """Legs in fallback retry their model from their next swing start."""
-        armed = [LEG_NAMES[k] for k in legs if self.active[k].rearm(k)]
-        if armed:
-            self.emit("estimator_rearmed", legs=armed)
-        return {"rearmed": armed, "active": self.name}
+        """Legs in fallback retry their model from their next swing start. "injected" names
+        the re-armed legs whose model still carries an injected fault: they will fall back
+        again (`inject clear` ends the fault; scarabd.faults_estimator)."""
+        armed = [k for k in legs if self.active[k].rearm(k)]
+        for k in armed:
+            self._rearmed[k] = True
+        names = [LEG_NAMES[k] for k in armed]
+        if names:
+            self.emit("estimator_rearmed", legs=names)
+        injected = {LEG_NAMES[k]: f for k in armed if (f := self._injected(self.active[k], k)) is not None}
+        return {"rearmed": names, "active": self.name, "injected": injected}
 
     # --- introspection -------------------------------------------------------------------------------
     @property
@@ -175,22 +213,36 @@ class EstimatorSlots:
     def fallback_reasons(self) -> list[str | None]:
         return [g.reasons[k] for k, g in enumerate(self.active)]
 
+    def leg_report(self) -> dict[str, dict]:
+        """Per leg, what decides its contact and why: {"estimator": the one deciding now,
+        "model": the active slot's (what a re-arm retries), "budget_us", "hard_limit_us": its
+        guard's, "fallback": None or {"cause" (CAUSES), "reason", "since_ns" (this object's
+        clock; None if it fell back before it came here), "rearmed" (back on the model at its
+        next swing)}, "injected": the fault injected into its model, or None}. Read off the
+        control thread: each field is one read, a report taken during a tick may mix two."""
+        out = {}
+        for k, g in enumerate(self.active):
+            reason = g.reasons[k]
+            fallback = None if reason is None else {
+                "cause": fallback_cause(reason), "reason": reason, "since_ns": self._since[k],
+                "rearmed": self._rearmed[k]}
+            out[LEG_NAMES[k]] = {
+                "estimator": g.fallback.name if reason is not None else g.name, "model": g.name,
+                "budget_us": g.policy.budget_ns / 1e3, "hard_limit_us": g.policy.hard_ns / 1e3,
+                "fallback": fallback, "injected": self._injected(g, k)}
+        return out
+
     def update_cost(self) -> dict:
         """Per leg, the CPU its active estimator's updates took ({count, p50_us, p99_us,
         max_us}, or None before its first update); read off the control thread."""
         return {LEG_NAMES[k]: g.cost.summary(k) for k, g in enumerate(self.active)}
 
     def telemetry(self) -> dict:
-        """Plain data for the tick message: {"name", "active", "fallback", "shadow"}. The parts
-        that only commands and fallbacks change are built once per change, not per tick."""
-        static = self._static
-        if static is None:
-            static = self._static = {
-                "name": self.name,
-                "active": {LEG_NAMES[k]: g.name for k, g in enumerate(self.active)},
-                "fallback": dict(zip(LEG_NAMES, self.fallback_reasons())),
-                "shadow_name": self.shadow_name,
-            }
+        """Plain data for the tick message: {"name", "active", "model", "fallback", "shadow"}:
+        per leg the estimator deciding now ("active": `threshold` on a leg in fallback), the
+        active slot's model, and why the leg fell back (None: it did not). The parts that only
+        commands and fallbacks change are built once per change, not per tick."""
+        static = self._static_parts()
         shadow = None
         if static["shadow_name"] is not None:
             legs = {}
@@ -200,10 +252,31 @@ class EstimatorSlots:
                     "name": s.name, "expected": None if e is None else e[0],
                     "error": None if e is None else e[1], "contact": None if e is None else e[2]}
             shadow = {"name": static["shadow_name"], "legs": legs}
-        return {"name": static["name"], "active": static["active"], "fallback": static["fallback"],
-                "shadow": shadow}
+        return {"name": static["name"], "active": static["active"], "model": static["model"],
+                "fallback": static["fallback"], "shadow": shadow}
 
     # --- internals -----------------------------------------------------------------------------------
+    def _static_parts(self) -> dict:
+        static = self._static
+        if static is None:
+            reasons = self.fallback_reasons()
+            deciding = [g.name if r is None else g.fallback.name for g, r in zip(self.active, reasons)]
+            static = self._static = {
+                "name": compact_name(deciding),
+                "active": dict(zip(LEG_NAMES, deciding)),
+                "model": {LEG_NAMES[k]: g.name for k, g in enumerate(self.active)},
+                "fallback": dict(zip(LEG_NAMES, reasons)),
+                "shadow_name": self.shadow_name,
+            }
+        return static
+
+    @staticmethod
+    def _injected(guard: GuardedEstimator, leg: int) -> str | None:
+        """The fault injected into the guard's model on `leg` (an estimator that carries one
+        answers `injected_fault(leg)`: scarabd.faults_estimator), else None."""
+        probe = getattr(guard.inner, "injected_fault", None)
+        return probe(leg) if probe is not None else None
+
     def _guard(self, estimator: ContactEstimator, policy: GuardPolicy) -> GuardedEstimator:
         if isinstance(estimator, GuardedEstimator):
             estimator.on_fallback = self._failed
@@ -214,8 +287,11 @@ class EstimatorSlots:
         if self.shadow[leg] is guard:
             self.drop_shadow(reason=f"{LEG_NAMES[leg]}: {reason}")
             return
+        if self.active[leg] is guard:
+            self._since[leg], self._rearmed[leg] = self._clock(), False
         self._changed()
-        self.emit("estimator_fallback", leg=LEG_NAMES[leg], estimator=guard.name, reason=reason, to="threshold")
+        self.emit("estimator_fallback", leg=LEG_NAMES[leg], estimator=guard.name, reason=reason,
+                  cause=fallback_cause(reason), to=guard.fallback.name)
 
     def _clear_shadow(self) -> None:
         n = len(LEG_NAMES)

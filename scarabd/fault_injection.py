@@ -8,6 +8,11 @@ controller and the world without locks; it must return quickly unless stalling i
 Handlers register themselves with `@fault(name, help)`. Modules defining more faults are listed
 in FAULT_MODULES and imported by `fault_names()` / `apply_fault()`, so this file stays the one
 place that knows the mechanism, and each safety layer keeps its own faults next to its code.
+
+A fault lasts until it is ended: `inject clear --target T` (T: all, or what the faults took as
+target) asks every module's `@clears` function to end its faults on T, and replies what ended.
+Nothing else ends a fault: re-arming an estimator retries the still-broken model, as it would
+on the robot, so a drill can show both the relapse and, after `clear`, the recovery.
 """
 from __future__ import annotations
 
@@ -30,13 +35,26 @@ class FaultContext:
 
 
 FaultHandler = Callable[[FaultContext, dict], dict]
+# target -> what it ended (one line each, maybe none), or None: not a target of its faults
+FaultClearer = Callable[[FaultContext, str], list[str] | None]
 _FAULTS: dict[str, tuple[FaultHandler, str]] = {}
+_CLEARERS: list[tuple[FaultClearer, str]] = []  # (clearer, the targets it takes, for errors)
 _loaded = False
+CLEAR = "clear"
 
 
 def fault(name: str, help: str):
     def register(fn: FaultHandler) -> FaultHandler:
         _FAULTS[name] = (fn, help)
+        return fn
+    return register
+
+
+def clears(targets: str):
+    """Register how a module ends its faults (module doc); `targets` says, for the error a
+    target nobody takes gets, what it takes besides `all` (which ends every one of them)."""
+    def register(fn: FaultClearer) -> FaultClearer:
+        _CLEARERS.append((fn, targets))
         return fn
     return register
 
@@ -68,6 +86,21 @@ def apply_fault(ctx: FaultContext, args: dict) -> dict:
         raise ValueError(f"unknown fault {args['fault']!r}; faults: {', '.join(sorted(_FAULTS))}")
     result = entry[0](ctx, args) or {}
     return {"fault": args["fault"], **result}
+
+
+@fault(CLEAR, "end the injected faults on --target (default all; a leg, shadow, LEG.JOINT, ...)")
+def _clear(ctx: FaultContext, args: dict) -> dict:
+    target = args["target"]
+    ended, understood = [], False
+    for clearer, _ in _CLEARERS:
+        done = clearer(ctx, target)
+        if done is not None:
+            understood = True
+            ended += done
+    if not understood:
+        takes = "; ".join(targets for _, targets in _CLEARERS)
+        raise ValueError(f"clear: no fault takes --target {target!r}; targets: all; {takes}")
+    return {"target": target, "cleared": ended}
 
 
 @fault("stall_loop", "block the control thread for `value` seconds (at most 5): watchdog and overrun drills")

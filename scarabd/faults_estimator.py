@@ -1,7 +1,10 @@
 """Estimator faults for `inject` (scarabd --fault-injection): drills of the guarded fallback.
 
 Each fault wraps the estimator now in the chosen slot of the target legs so that its updates
-misbehave from the next call on, until that estimator is replaced (the wrapper is part of it):
+misbehave from the next call on, until `inject clear` (same targets; `all` clears both slots)
+unwraps it or the estimator is replaced. A re-arm alone retries the wrapped model, which falls
+back again; after `clear`, the leg stays on the threshold until re-armed, like after any
+fallback:
 
     estimator_raise  every update raises
     estimator_nan    every update returns NaN
@@ -20,7 +23,7 @@ import numpy as np
 from gait.contact import Estimate
 from gait.robot import LEG_NAMES
 from scarabd.estimator_slots import EstimatorSlots, parse_legs
-from scarabd.fault_injection import FaultContext, fault
+from scarabd.fault_injection import FaultContext, clears, fault
 
 MAX_SLOW_S = 0.005
 DEFAULT_SLOW_S = 0.001
@@ -37,6 +40,17 @@ class FaultyEstimator:
         self.inner, self.mode, self.slow_ns = inner, mode, int(slow_s * 1e9)
         self.legs = frozenset(legs)  # the others pass through (a guard may serve several legs)
         self.name = getattr(inner, "name", type(inner).__name__)
+
+    @property
+    def fault(self) -> str:
+        return f"estimator_{self.mode}"
+
+    def injected_fault(self, leg: int) -> str | None:
+        """The fault this leg's updates suffer (the outermost, when faults are stacked)."""
+        if leg in self.legs:
+            return self.fault
+        probe = getattr(self.inner, "injected_fault", None)
+        return probe(leg) if probe is not None else None
 
     def start_swing(self, leg, measured, goal):
         self.inner.start_swing(leg, measured, goal)
@@ -75,6 +89,51 @@ def _wrap(ctx: FaultContext, args: dict, mode: str, slow_s: float = 0.0) -> dict
     for g in guards.values():
         g.inner = FaultyEstimator(g.inner, mode, legs, slow_s)
     return {"slot": slot, "legs": [LEG_NAMES[k] for k in legs], "tick": ctx.loop.tick}
+
+
+def _unwrap(estimator, legs: frozenset, ended: list[tuple[str, frozenset]]):
+    """`estimator` without the faults on `legs` in its chain of FaultyEstimators; each fault
+    removed goes into `ended` as (fault, the legs it had there)."""
+    if not isinstance(estimator, FaultyEstimator):
+        return estimator
+    estimator.inner = _unwrap(estimator.inner, legs, ended)
+    hit = estimator.legs & legs
+    if not hit:
+        return estimator
+    ended.append((estimator.fault, hit))
+    estimator.legs -= hit
+    return estimator if estimator.legs else estimator.inner
+
+
+def _names(legs) -> str:
+    return ",".join(LEG_NAMES[k] for k in sorted(legs))
+
+
+@clears("estimator faults: a leg or legs (LF, LF,RM), shadow, shadow.LF")
+def _clear_estimator_faults(ctx: FaultContext, target: str) -> list[str] | None:
+    every = tuple(range(len(LEG_NAMES)))
+    if target == "all":
+        targets = (("active", every), ("shadow", every))
+    else:
+        try:
+            targets = (_target(target),)
+        except ValueError:  # not a leg (LF.femur is a servo: another module's target)
+            return None
+    slots = ctx.supervisor.ctl.estimator
+    if not isinstance(slots, EstimatorSlots):
+        return []
+    lines = []
+    for slot, legs in targets:
+        table = slots.active if slot == "active" else slots.shadow
+        for g in {id(table[k]): table[k] for k in legs if table[k] is not None}.values():
+            ended: list[tuple[str, frozenset]] = []
+            g.inner = _unwrap(g.inner, frozenset(legs), ended)
+            lines += [f"{name} on {_names(hit)} ({slot})" for name, hit in ended]
+    report = slots.leg_report()
+    down = [leg for leg, r in report.items() if r["fallback"] is not None and not r["fallback"]["rearmed"]]
+    if lines and down:
+        lines.append(f"{','.join(down)} stay on threshold until `scarabctl estimator rearm`")
+    return lines
 
 
 @fault("estimator_raise", "make the estimator of `target` (all, LF, shadow, shadow.LF) raise on every update")

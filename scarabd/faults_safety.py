@@ -3,8 +3,11 @@
     inject servo_overheat --target LF.femur --value 68   the servo's temperature jumps to 68 C
                                                          (it then cools with the thermal model)
     inject servo_dead --target RM.tibia                  the servo goes limp and stops answering
-    inject lift --value 0.1                              the trunk is picked up 0.1 m and held
-                                                         there (value 0: let go, it drops back)
+                                                         (until `inject clear --target RM.tibia`)
+    inject lift --value 0.1                              a hand picks the trunk up 0.1 m and
+                                                         holds it there (value 0: sets it down)
+    inject flip                                          the robot is turned over where it is:
+                                                         onto its back, or back onto its feet
 
 They act on the world behind `--hal emulator` (hal.emulator.realtime_hal.WorldRealtimeHAL); on other
 HALs they are refused with a clear error. Registered with scarabd.fault_injection via
@@ -12,7 +15,8 @@ FAULT_MODULES; they run on the control thread at a tick boundary.
 """
 from __future__ import annotations
 
-from scarabd.fault_injection import FaultContext, fault
+from scarabd.fault_injection import FaultContext, clears, fault
+from gait.robot import N_JOINTS, joint_name
 from scarabd.safety import AX12_SHUTDOWN_C, parse_joint
 
 MAX_LIFT_M = 0.5
@@ -50,7 +54,24 @@ def _servo_dead(ctx: FaultContext, args: dict) -> dict:
     return {"joint": args["target"]}
 
 
-@fault("lift", "pick the robot up by --value m (0-0.5) and hold it in the air; 0 lets it go")
+@clears("servos: LEG.JOINT (servo_dead)")
+def _clear_dead_servos(ctx: FaultContext, target: str) -> list[str] | None:
+    """A dead servo answers again; the daemon finds it (`servo_found`) and `stand` is accepted."""
+    if target == "all":
+        if ctx.hal is None or ctx.hal.kind != "emulator":
+            return []
+        joints = range(N_JOINTS)  # revive() is False for a servo that was not dead
+    else:
+        try:
+            joints = [parse_joint(target)]
+        except ValueError:
+            return None  # not a servo: another module's target
+        _world_hal(ctx, "clear")
+    return [f"servo_dead on {joint_name(j)} (answers again; stand once servo_found is announced)"
+            for j in joints if ctx.hal.revive(j)]
+
+
+@fault("lift", "pick the robot up by --value m (0-0.5) and hold it in the air; 0 sets it down")
 def _lift(ctx: FaultContext, args: dict) -> dict:
     world = _world_hal(ctx, "lift").world
     height = float(args["value"])
@@ -58,5 +79,12 @@ def _lift(ctx: FaultContext, args: dict) -> dict:
         raise ValueError(f"lift: --value is the lift in m, expected 0-{MAX_LIFT_M:g}, got {height:g}")
     force = world.lift(height)
     if height == 0.0:
-        return {"lifted_m": 0.0}
-    return {"lifted_m": height, "force_n": round(force, 3)}
+        return {"lifted_m": 0.0, "ctl_tick": ctx.supervisor.ctl.tick}
+    return {"lifted_m": height, "force_n": round(force, 3), "ctl_tick": ctx.supervisor.ctl.tick}
+
+
+@fault("flip", "turn the robot over where it is: onto its back, or (flipped) back onto its feet")
+def _flip(ctx: FaultContext, args: dict) -> dict:
+    world = _world_hal(ctx, "flip").world
+    world.flip()
+    return {"upside_down": bool(world.trunk_rotation()[2, 2] < 0.0), "ctl_tick": ctx.supervisor.ctl.tick}

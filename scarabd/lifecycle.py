@@ -8,6 +8,10 @@
 
 After a restart the daemon comes up INACTIVE: walking always needs an explicit `stand`
 (reference 2.3). Torque is only ever turned off from a seated pose, never while standing.
+While ACTIVE the safety watches (scarabd.safety) may hold the robot where it is, lifted or
+flipped (then at a reduced Torque Limit): `stand` and `walk` wait until its feet carry it
+again, and it stands up by itself when they do; tilted past the limit it stops walking until
+it is level (docs/design/trunk-safety.md).
 
 `Supervisor` is owned by the control thread. Its only side effects go through the injected
 `torque` callable and the `emit` event sink, so it is stepped in tests without a thread.
@@ -20,10 +24,11 @@ from typing import Any, Callable
 import numpy as np
 
 from estimator.guarded import GuardPolicy
-from gait.controller import CommandRejected, Controller, LegState, RobotState
+from gait.controller import CommandRejected, Controller, FramePhase, LegState, RobotState
 from gait.robot import joint_name
 from scarabd.safety import FEMUR, SafetyConfig, SafetyWatch
 from scarabd.estimator_slots import EstimatorSlots, parse_legs
+from scarabd.trunk_state import TrunkSensor
 
 
 class Lifecycle(str, Enum):
@@ -70,7 +75,11 @@ class Supervisor:
         self.safety_config = SafetyConfig()
         self.safety = SafetyWatch(self.safety_config)
         self.limit_torque: Callable[[int, float], bool] | None = None
-        self.watch_lifted = True  # off for a HAL whose legs carry no weight (ideal mirror servos)
+        self.torque_fraction = np.ones(18)  # of each servo's Torque Limit, as applied by limit_torque
+        # The lifted and trunk watches: off for a HAL whose legs carry no weight (ideal mirror servos).
+        self.watch_lifted = True
+        self.trunk_sensor = TrunkSensor(self.ctl.robot)
+        self._on_ground = [False] * 6  # per tick: the legs the trunk sensor sums
         self._failed_joints: frozenset[int] = frozenset()  # lost while active: stand waits for them
         # What the temperature/load watch sees, filled by the HAL (health_into) or the loop's health poller.
         self.health_temperature = np.full(18, np.nan)
@@ -170,9 +179,17 @@ class Supervisor:
                 names = ", ".join(joint_name(j) for j in lost)
                 raise CommandRejected(f"servo {names} lost: not standing up until it answers again")
             self.safety.rearm()  # a new stand: the stop-once decisions apply again
+            self._restore_torque()  # a flipped robot's soft hold ends with the torque
             self._torque(True)
             self._enter(Lifecycle.ACTIVE, reason="stand")
+        else:
+            self._refuse_off_its_feet("stand")
         self.ctl.stand()
+
+    def _refuse_off_its_feet(self, cmd: str) -> None:
+        refusal = self.safety.refusal(cmd)
+        if refusal is not None:
+            raise CommandRejected(refusal)
 
     def _cmd_sit(self, args, rx_ns):
         self._require(Lifecycle.INACTIVE, Lifecycle.ACTIVE, Lifecycle.STOPPING)
@@ -182,6 +199,7 @@ class Supervisor:
         if self.state is Lifecycle.INACTIVE:
             raise CommandRejected("cannot walk while inactive (seated, torque off); stand up first")
         self._require(Lifecycle.ACTIVE)
+        self._refuse_off_its_feet("walk")
         v = self.ctl.walk(args["vx"], args["vy"], args["yaw_rate"])
         self._walk_expires_ns = rx_ns + self.deadman_ns
         self.last_walk_rx_ns = rx_ns
@@ -319,7 +337,8 @@ class Supervisor:
 
     # --- safety watches (scarabd.safety) ----------------------------------------------------------
     def watch(self, sample) -> None:
-        """Per tick, before the controller steps: stale data and the lifted robot. O(1)."""
+        """Per tick, before the controller steps: stale data, the lifted robot and the trunk's
+        state. O(1)."""
         if self.state is not Lifecycle.ACTIVE:
             return
         safety, ctl = self.safety, self.ctl
@@ -331,23 +350,32 @@ class Supervisor:
         if actions:
             self._act(actions)
             return
-        if self.watch_lifted and ctl.state in _LIFT_WATCHED:
-            bend, n = 0.0, 0
-            goals, measured, states = ctl.goals, sample.position, ctl.leg_states
-            for k in range(6):
-                if states[k] in _ON_GROUND:
-                    # measured - goal: the trunk's weight bends the femur tip up
-                    i = 3 * k + FEMUR
-                    bend += float(measured[i]) - float(goals[i])
-                    n += 1
-            # Only with every active leg down (standing, a body phase, holding): a swinging leg
-            # that brushes a bump before its contact check carries weight unseen.
-            if n == (6 if ctl.disabled_leg is None else 5):
-                actions = safety.on_stance(bend, n)
-                if actions:
-                    self._act(actions)
-        else:
+        robot_state = ctl.state
+        if not (self.watch_lifted and robot_state in _LIFT_WATCHED):
             safety.reset_stance()
+            return
+        bend, n = 0.0, 0
+        goals, measured, states, on_ground = ctl.goals, sample.position, ctl.leg_states, self._on_ground
+        for k in range(6):
+            down = on_ground[k] = states[k] in _ON_GROUND
+            if down:
+                # measured - goal: the trunk's weight bends the femur tip up
+                i = 3 * k + FEMUR
+                bend += float(measured[i]) - float(goals[i])
+                n += 1
+        # Only with every active leg down (standing, a body phase, holding): a swinging leg
+        # that brushes a bump before its contact check carries weight unseen.
+        if n == (6 if ctl.disabled_leg is None else 5):
+            actions = safety.on_stance(bend, n)
+            if actions:
+                self._act(actions)
+                return
+        # The trunk, while the legs on the ground hold still: a body phase moves their goals,
+        # and the servos' lag behind moving goals bends them as a load would.
+        if n >= 3 and (robot_state is not RobotState.WALKING or ctl.phase is FramePhase.SWING):
+            actions = safety.on_trunk(self.trunk_sensor.read(measured, goals, on_ground))
+            if actions:
+                self._act(actions)
 
     def check_health(self, dt: float) -> None:
         """The temperature/load watch on the health arrays as they are now: filled in place by
@@ -360,8 +388,12 @@ class Supervisor:
             fields = dict(a.fields)
             if a.kind in ("reduce_torque", "restore_torque"):
                 fraction = self.safety_config.reduced_torque if a.kind == "reduce_torque" else 1.0
-                fields["applied"] = bool(self.limit_torque(a.joint, fraction)) if self.limit_torque else False
-            self._emit("safety", action=a.kind, **fields)
+                if self.safety.flipped:
+                    fraction = min(fraction, self.safety_config.flipped_torque)
+                fields["applied"] = self._set_torque_fraction(a.joint, fraction)
+            elif a.kind == "flipped":
+                fields["applied"] = self._soften_hold(self.safety_config.flipped_torque)
+            self._emit("safety", action=a.kind, ctl_tick=self.ctl.tick, **fields)
             if a.kind == "sit_down":
                 self.begin_stop(f"{fields['reason']}: {fields['joint']}")
             elif a.kind == "safe_stop":
@@ -371,10 +403,43 @@ class Supervisor:
                     self.ctl.disable_leg(a.leg)
                 except CommandRejected as exc:
                     self.begin_stop(str(exc))
-            elif a.kind == "lifted":
+            elif a.kind in ("lifted", "flipped"):
                 self.ctl.hold()
-            elif a.kind == "landed":
+            elif a.kind == "tilted":  # on its feet: put them all down and stand, rather than freeze mid-step
+                self._walk_expires_ns = None
+                self.ctl.stop()
+            elif a.kind == "on_belly":
+                self.begin_stop("on its belly: no foot reaches below the trunk")
+            elif a.kind in ("landed", "level", "righted"):
+                self._restore_torque()
                 self.ctl.release()
+
+    # --- torque limits (the HAL's limit_torque; the trunk sensor reads bends through them) ----
+    def _set_torque_fraction(self, joint: int, fraction: float) -> bool:
+        applied = bool(self.limit_torque(joint, fraction)) if self.limit_torque else False
+        if applied:
+            self.torque_fraction[joint] = fraction
+            self.trunk_sensor.set_torque_fraction(joint, fraction)
+        return applied
+
+    def _soften_hold(self, fraction: float) -> bool:
+        """Every answering servo at most `fraction` of its Torque Limit: a flipped robot is held
+        where it lies, softly, so a hand turning it over meets yielding legs and no servo pushes
+        against the ground at full current; it still reads its load, to see when it is righted.
+        -> whether the HAL applied it."""
+        applied = False
+        for j in range(18):
+            if j not in self.lost_joints and self.torque_fraction[j] > fraction:
+                applied |= self._set_torque_fraction(j, fraction)
+        return applied
+
+    def _restore_torque(self) -> None:
+        """Each servo back to its own fraction: the configured reduction if hot, else all of it."""
+        reduced = self.safety.reduced
+        for j in range(18):
+            target = self.safety_config.reduced_torque if reduced[j] else 1.0
+            if self.torque_fraction[j] != target and j not in self.lost_joints:
+                self._set_torque_fraction(j, target)
 
     def safety_state(self) -> dict:
         return self.safety.snapshot()

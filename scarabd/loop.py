@@ -342,13 +342,21 @@ class ControlLoop:
             period=period, late=late, overruns=st.overruns, skipped=st.skipped,
             read=ends[_READ] - now, control=ends[_CONTROL] - ends[_READ], write=ends[_WRITE] - ends[_CONTROL],
             world=ends[_WORLD] - ends[_WRITE], cpu=self._cpu_ns, fifo=bool(self.rt and self.rt.fifo))
-        got = sample is not None
-        self.mailbox.put(TickFrame(
-            seq=self.tick, t_ns=now, tick=self.tick, lifecycle=sup.state.value, torque=sup.torque_on,
-            snapshot=ctl.snapshot(), measured=(sample.position if got else ctl.measured).tolist(),
-            hal_time=float(sample.t) if got else None, pose=pose, command=sup.command_state(now),
-            loop=timing, age=sample.age.tolist() if got else None, ok=sample.ok.tolist() if got else None,
-            safety=sup.safety_state(),
-            lost=sup.lost_joints if got else None,  # a frozenset: never mutated, safe to hand over
-        ))
+        self.mailbox.put(tick_frame(self.tick, now, sup, sample, pose, timing))
         return timing
+
+
+def tick_frame(tick: int, now: int, sup: Supervisor, sample, pose, timing: LoopTiming) -> TickFrame:
+    """The frame a tick posts: plain data copied from the supervisor, its controller and the
+    HAL's sample (None without one), so the reader owns it. One function, so that `scarab bench
+    controller` times what the loop builds."""
+    ctl = sup.ctl
+    got = sample is not None
+    return TickFrame(
+        seq=tick, t_ns=now, tick=tick, lifecycle=sup.state.value, torque=sup.torque_on,
+        snapshot=ctl.snapshot(), measured=(sample.position if got else ctl.measured).tolist(),
+        hal_time=float(sample.t) if got else None, pose=pose, command=sup.command_state(now),
+        loop=timing, age=sample.age.tolist() if got else None, ok=sample.ok.tolist() if got else None,
+        safety=sup.safety_state(),
+        lost=sup.lost_joints if got else None,  # a frozenset: never mutated, safe to hand over
+    )

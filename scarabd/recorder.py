@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from scarabd.cliutil import UserError, check_output_path
+from scarabd.client import CURVE_NO_REPLY_HINT, NO_REPLY_HINT
 from scarabd.telemetry import SCHEMA, TOPIC_EVENT, TOPIC_STATE, TOPIC_STATUS, TOPIC_TICK, TOPICS, json_safe
 
 DEFAULT_TOPICS = (TOPIC_TICK, TOPIC_STATUS, TOPIC_EVENT)  # `state` repeats every 10th tick
@@ -315,8 +316,8 @@ def record(endpoint: str, path: Path, topics, *, duration: float | None = None, 
     reason = "duration"
     try:
         if not sub.poll(int(wait * 1000)):
-            hint = "is scarabd running?" if curve is None else "is scarabd running, and is this client's key authorized?"
-            print(f"scarabd-recorder: no telemetry from {endpoint} within {wait:g} s; {hint}", file=out)
+            hint = NO_REPLY_HINT if curve is None else CURVE_NO_REPLY_HINT
+            print(f"scarabd-recorder: no telemetry from {endpoint} within {wait:g} s; scarabd {hint}", file=out)
             return 1
         # Only now, with telemetry flowing, is an old file replaced.
         recorder = TelemetryRecorder(McapRecording(path, topics, flush_interval=flush_interval, overwrite=overwrite))
@@ -366,12 +367,19 @@ def parse_topics(text: str) -> tuple[str, ...]:
 
 
 def parse_args(argv):
-    from scarabd.endpoints import default_telemetry_endpoint
+    return build_parser().parse_args(argv)
 
-    p = argparse.ArgumentParser(prog="scarabd-recorder", description="Record scarabd telemetry to MCAP")
+
+def build_parser() -> argparse.ArgumentParser:
+    from scarabd.cliutil import DefaultsHelpFormatter
+    from scarabd.endpoints import client_endpoints
+
+    p = argparse.ArgumentParser(prog="scarabd-recorder", description="Record scarabd telemetry to MCAP",
+                                formatter_class=DefaultsHelpFormatter)
     p.add_argument("--mcap", required=True, metavar="FILE", help="output file (must not exist unless --force)")
     p.add_argument("--telemetry", default=None, metavar="ADDR",
-                   help=f"daemon PUB address (default {default_telemetry_endpoint()})")
+                   help=f"daemon PUB address (default: $SCARABD_TELEMETRY, else found as scarabctl finds it: "
+                        f"now {client_endpoints().telemetry})")
     p.add_argument("--topics", default=",".join(DEFAULT_TOPICS), metavar="LIST",
                    help=f"comma-separated, of {', '.join(TOPICS)} (default {','.join(DEFAULT_TOPICS)})")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="seconds (default: until Ctrl-C)")
@@ -380,15 +388,15 @@ def parse_args(argv):
                    help="close and fsync a chunk at least this often (what a crash can lose)")
     p.add_argument("--force", action="store_true", help="overwrite an existing FILE")
     p.add_argument("--server-key", metavar="FILE", default=None,
-                   help="CURVE: the daemon's public key file (or $SCARABD_SERVER_KEY)")
+                   help="CURVE: the daemon's public key file (default: $SCARABD_SERVER_KEY, else no CURVE)")
     p.add_argument("--client-key", metavar="FILE", default=None,
-                   help="CURVE: this client's secret key file (or $SCARABD_CLIENT_KEY)")
-    return p.parse_args(argv)
+                   help="CURVE: this client's secret key file (default: $SCARABD_CLIENT_KEY, else no CURVE)")
+    return p
 
 
 
 def main(argv=None) -> int:
-    from scarabd.endpoints import default_telemetry_endpoint
+    from scarabd.endpoints import client_endpoints
     from scarabd.security import client_curve
 
     args = parse_args(argv)
@@ -411,7 +419,7 @@ def main(argv=None) -> int:
     except (UserError, ValueError) as exc:  # ValueError: KeyFileError
         print(f"scarabd-recorder: {exc}", file=sys.stderr)
         return 2
-    endpoint = args.telemetry or os.environ.get("SCARABD_TELEMETRY") or default_telemetry_endpoint()
+    endpoint = client_endpoints(telemetry=args.telemetry).telemetry
     try:
         return record(endpoint, path, topics, duration=args.duration, wait=args.wait,
                       flush_interval=args.flush_interval, overwrite=args.force, stop=stop, curve=curve)

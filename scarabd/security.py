@@ -68,11 +68,32 @@ def _write_new(path: Path, text: str, mode: int) -> None:
         os.close(fd)
 
 
+def check_key_name(name: str) -> None:
+    """KeyFileError unless `name` is a plain file name stem."""
+    if not name or "/" in name or name.startswith(".") or not all(c.isalnum() or c in "-_." for c in name):
+        raise KeyFileError(f"key name {name!r}: use letters, digits, '-', '_' or '.' (a file name, no path)")
+
+
+def make_key_directory(directory: str | Path) -> bool:
+    """Create a missing key directory (parents as `mkdir -p` would, the directory itself 0700:
+    it holds secrets); True if it was created. KeyFileError if it cannot be."""
+    directory = Path(directory)
+    if directory.is_dir():
+        return False
+    if directory.exists():
+        raise KeyFileError(f"{directory}: not a directory")
+    try:
+        directory.mkdir(mode=0o700, parents=True)
+        directory.chmod(0o700)  # whatever the umask took away or left
+    except OSError as exc:
+        raise KeyFileError(f"{directory}: cannot create the key directory: {exc.strerror}") from None
+    return True
+
+
 def generate_keypair(directory: str | Path, name: str) -> tuple[Path, Path]:
     """Write NAME.key (0644) and NAME.key_secret (0600) into `directory`; returns their paths.
     Raises KeyFileError if the name is not a plain file name or a file already exists."""
-    if not name or "/" in name or name.startswith(".") or not all(c.isalnum() or c in "-_." for c in name):
-        raise KeyFileError(f"key name {name!r}: use letters, digits, '-', '_' or '.' (a file name, no path)")
+    check_key_name(name)
     directory = Path(directory)
     if not directory.is_dir():
         raise KeyFileError(f"{directory}: not a directory")

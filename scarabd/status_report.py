@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 from gait.patterns import GAIT_NAMES
 from scarabd import telemetry as tel
 from scarabd.config import estimator_names
-from scarabd.estimator_slots import EstimatorSlots
+from scarabd.estimator_slots import EstimatorSlots, compact_name
 
 if TYPE_CHECKING:
     from scarabd.daemon import Daemon
@@ -25,7 +25,10 @@ def status_report(d: Daemon) -> dict:
     """The status dict (schema `tel.SCHEMA`, type "status")."""
     f, loop, sup = d.latest, d.loop, d.sup
     now = time.monotonic_ns()
+    estimator = _estimator(f, sup, d.t0_ns, now)
     robot = _robot(f, sup)
+    if robot is not None and estimator is not None:
+        robot["estimator"] = estimator["name"]  # live, as below: a fallback changes it between frames
     return {
         "schema": tel.SCHEMA,
         "type": "status",
@@ -38,7 +41,8 @@ def status_report(d: Daemon) -> dict:
         "error": sup.error,
         "shutting_down": d.stopping,
         "robot": robot,
-        "estimator": tel.estimator_status(f.snapshot) if f is not None else None,
+        "safety": sup.safety_state(),
+        "estimator": estimator,
         "estimator_update_us": _update_cost(sup),
         # live, as the robot state: a status just after `walk` shows the walk it answered
         "command": sup.command_state(now) if f is not None else None,
@@ -60,10 +64,41 @@ def status_report(d: Daemon) -> dict:
     }
 
 
+def _slots(sup) -> EstimatorSlots | None:
+    slots = sup.ctl.estimator if sup.ctl is not None else None
+    return slots if isinstance(slots, EstimatorSlots) else None
+
+
 def _update_cost(sup) -> dict | None:
     """CPU per estimator update of each leg since its model was installed (the guard's clock)."""
-    slots = sup.ctl.estimator if sup.ctl is not None else None
-    return slots.update_cost() if isinstance(slots, EstimatorSlots) else None
+    slots = _slots(sup)
+    return slots.update_cost() if slots is not None else None
+
+
+def _estimator(f: tel.TickFrame | None, sup, t0_ns: int, now_ns: int) -> dict | None:
+    """The tick's estimator map (tel.estimator_status) with the per-leg parts read live: "name"
+    and "active" (what decides each leg now: `threshold` in fallback), "model" (the active
+    slot's), "fallback" (reason or None), and "legs" (EstimatorSlots.leg_report, "since_ns"
+    turned into "since_t" on this status's t axis and "for_s")."""
+    if f is None:
+        return None
+    out = tel.estimator_status(f.snapshot)
+    slots = _slots(sup)
+    if out is None or slots is None:
+        return out
+    legs = slots.leg_report()
+    for leg in legs.values():
+        fb = leg["fallback"]
+        if fb is not None:
+            since = fb.pop("since_ns")
+            fb["since_t"] = None if since is None else (since - t0_ns) / 1e9
+            fb["for_s"] = None if since is None else max(0, now_ns - since) / 1e9
+    deciding = [leg["estimator"] for leg in legs.values()]
+    return {**out, "name": compact_name(deciding), "active": dict(zip(legs, deciding)),
+            "model": {name: leg["model"] for name, leg in legs.items()},
+            "fallback": {name: None if leg["fallback"] is None else leg["fallback"]["reason"]
+                         for name, leg in legs.items()},
+            "legs": legs}
 
 
 def _robot(f: tel.TickFrame | None, sup) -> dict | None:

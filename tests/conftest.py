@@ -25,6 +25,14 @@ def _world_available() -> bool:
 DAEMON_HAL = "emulator" if _world_available() else "mock"
 
 
+def pytest_collection_modifyitems(items):
+    """Files with slow tests run first: under pytest-xdist (`--dist loadfile`, one file per
+    worker at a time) the long simulations start at once and the many short files fill the
+    other worker, instead of one long file starting last and running alone."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)  # stable: file order kept within each
+
+
 class DaemonProcess:
     """A running scarabd and the ways to talk to it."""
 

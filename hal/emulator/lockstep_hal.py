@@ -55,6 +55,15 @@ class WorldLockstepHAL(HAL):
         self.dead[joint] = True
         self.world.servos.torque_enable[joint] = 0
 
+    def revive(self, joint: int) -> bool:
+        """A drill's end: the dead servo answers again from the next read, limp until the next
+        torque-on (as a servo whose power came back). False if it was not dead."""
+        if not self.dead[joint]:
+            return False
+        self.dead[joint] = False
+        self._age[joint] = 0
+        return True
+
     def limit_torque(self, joint: int, fraction: float) -> bool:
         """Torque Limit of one servo := fraction of the robot description's; False if it is dead."""
         if self.dead[joint]:

@@ -58,6 +58,9 @@ class WorldRealtimeHAL(HAL):
         """Drill: the servo of `joint` goes limp and never answers again."""
         self.lockstep.kill(joint)
 
+    def revive(self, joint: int) -> bool:
+        return self.lockstep.revive(joint)
+
     def pose(self) -> TrunkPose:
         w = self.world
         x, y, z = (float(v) for v in w.trunk_position())

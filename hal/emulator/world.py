@@ -29,6 +29,8 @@ PLAY_SOLREF = "0.004 1"  # stiff tooth contact at the ends of the backlash
 PLAY_DAMPING = 1e-4  # N*m*s/rad, keeps the free link from ringing numerically
 N_JOINTS = len(LEG_NAMES) * len(JOINT_NAMES)
 PHYSICS_TIMESTEP = 0.001  # s; the servo firmware runs every physics step (1 kHz)
+HAND_SOLREF = "0.02 1"  # the drills' hand (World.lift): a 20 ms, critically damped grip
+TURN_OVER_HEIGHT = 0.5  # m: World.flip turns the robot over this far above where it lay
 
 
 # --- effects gathered per joint / link -------------------------------------------------------
@@ -139,6 +141,9 @@ def build_mjcf(robot: Robot, terrain: Terrain, block: bool, mods: Modifications,
         sensors.append(f'<contact name="{leg.name}_contact" subtree1="{leg.name}_coxa" num="1" data="found"/>')
     sensors.append('<contact name="trunk_contact" body1="trunk" num="1" data="found"/>')
     tendon_xml = f"<tendon>{''.join(tendons)}</tendon>" if tendons else ""
+    # The drills' hand (World.lift): a weld of the trunk to the world, off until a lift grips.
+    hand_xml = "" if block else (f'<equality><weld name="hand" body1="world" body2="trunk" active="false" '
+                                 f'solref="{HAND_SOLREF}"/></equality>')
 
     return f"""<mujoco model="{robot.name}">
   <compiler angle="radian" autolimits="true" inertiafromgeom="false"/>
@@ -160,6 +165,7 @@ def build_mjcf(robot: Robot, terrain: Terrain, block: bool, mods: Modifications,
     </body>
   </worldbody>
   {tendon_xml}
+  {hand_xml}
   <actuator>{''.join(actuators)}</actuator>
   <sensor>{''.join(sensors)}</sensor>
 </mujoco>
@@ -281,6 +287,7 @@ class World:
         self._sensors = d.sensordata[: len(LEG_NAMES) + 1]
         self._trunk = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "trunk")
         self._feet = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{leg}_foot") for leg in LEG_NAMES])
+        self._hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "hand")  # -1 on the block
         contiguous = not self._has_play.any() and np.array_equal(self._qadr, self._qadr[0] + np.arange(N_JOINTS))
         if contiguous:
             # Views into mjData: the servo model reads the state with no copy at all.
@@ -363,19 +370,83 @@ class World:
         servos.settle(n * self.timestep, q, qd)
 
     def lift(self, height: float) -> float:
-        """Drill: pick the trunk up by `height` m, at rest, and hold it there with an upward
-        force carrying the whole robot's weight (legs hanging) until `lift(0)` lets it go.
-        Returns the holding force, N (0 when let go)."""
+        """Drill: a hand grips the trunk, picks it up `height` m at rest and holds it there, at
+        the attitude it had, legs hanging free; `lift(0)` sets it down (lowered until it touches
+        the ground, then let go). The grip holds position and attitude, stiff and damped, as a
+        hand does: a force under the trunk's centre alone would balance the robot on a point
+        below its centre of mass and let it topple. Returns the weight the hand carries, N (0
+        when set down)."""
         m, d = self.model, self.data
-        d.xfrc_applied[self._trunk, :] = 0.0
+        if self._hand < 0:
+            raise ValueError("lift: the trunk is fixed on the bench block")
         if height == 0.0:
+            if d.eq_active[self._hand]:
+                self._set_down()
             return 0.0
         d.qpos[2] += height
-        d.qvel[:6] = 0.0
+        self._grip()
+        return float(np.sum(m.body_mass)) * -float(m.opt.gravity[2])
+
+    def flip(self) -> None:
+        """Drill: pick the robot up, turn it over (half a turn about its x axis) and set it
+        down where it was: on its back if it stood, the right way up if it lay on its back.
+        The joints keep their angles; a hand holding it lets go."""
+        d = self.data
+        if self._hand < 0:
+            raise ValueError("flip: the trunk is fixed on the bench block")
+        half_turn = np.array([0.0, 1.0, 0.0, 0.0])  # about the body x axis
+        turned = np.zeros(4)
+        mujoco.mju_mulQuat(turned, d.qpos[3:7].copy(), half_turn)
+        d.qpos[3:7] = turned
+        d.qpos[2] += TURN_OVER_HEIGHT
+        self._grip()
+        self._set_down()
+
+    def _grip(self) -> None:
+        """The hand takes the trunk where it is now, at rest."""
+        m, d = self.model, self.data
+        d.qvel[:] = 0.0
         mujoco.mj_forward(m, d)
-        weight = float(np.sum(m.body_mass)) * -float(m.opt.gravity[2])
-        d.xfrc_applied[self._trunk, 2] = weight
-        return weight
+        m.eq_data[self._hand, 3:6] = d.qpos[0:3]  # the trunk's pose relative to the world
+        m.eq_data[self._hand, 6:10] = d.qpos[3:7]
+        d.eq_active[self._hand] = True
+        self._refresh_state()
+
+    def _set_down(self, step: float = 0.01, resolution: float = 1e-4) -> None:
+        """Lower the held trunk until the robot touches the ground (found in `step`s, then to
+        `resolution`), at rest, and let go; with no ground down to TURN_OVER_HEIGHT below
+        z = 0 (off a Rough field), it is let go where it is."""
+        m, d = self.model, self.data
+        top = float(d.qpos[2])
+        low, high = 0.0, None  # descents known clear / touching
+        while high is None and low < top + TURN_OVER_HEIGHT:
+            d.qpos[2] = top - (low + step)
+            mujoco.mj_forward(m, d)
+            if self._penetrating():
+                high = low + step
+            else:
+                low += step
+        if high is None:
+            low = 0.0
+        else:
+            while high - low > resolution:
+                mid = 0.5 * (low + high)
+                d.qpos[2] = top - mid
+                mujoco.mj_forward(m, d)
+                if self._penetrating():
+                    high = mid
+                else:
+                    low = mid
+        d.qpos[2] = top - low
+        d.qvel[:] = 0.0
+        d.eq_active[self._hand] = False
+        mujoco.mj_forward(m, d)
+        self._refresh_state()
+
+    def _penetrating(self) -> bool:
+        """Some part of the robot is inside the ground (its geoms collide with nothing else)."""
+        d = self.data
+        return bool(d.ncon) and bool((d.contact.dist[: d.ncon] < 0.0).any())
 
     def _refresh_state(self) -> None:
         if self._gather is not None:

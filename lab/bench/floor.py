@@ -2,11 +2,15 @@
 
 One thread in a fresh interpreter that does nothing but sleep to absolute 10 ms deadlines
 (the daemon's `DeadlineSleeper`, SCHED_FIFO at the loop's priority when asked), measured the
-same way as the daemon's control thread. Run right before each daemon run of the bench, under
-the same load, it says how much of the daemon's jitter the host (hypervisor, kernel, the other
-vCPU) causes by itself: the daemon cannot do better than this, and the difference is ours.
+same way as the daemon's control thread. Run before and after each daemon run of the bench,
+under the same load, it says how much of the daemon's jitter and how many of its overruns the
+host (hypervisor, kernel, the other vCPU) causes by itself: the daemon cannot do better than
+this, and the difference is ours.
 
-    python -m lab.bench.floor SECONDS {fifo|other}   -> one JSON object on stdout
+    python -m lab.bench.floor SECONDS {fifo|other} [SPIN_US]   -> one JSON object on stdout
+
+It sleeps as the daemon's control thread does (`DeadlineSleeper` with the daemon's spin margin,
+`[realtime] spin_us`), so the floor is what a loop doing no work at all would achieve.
 """
 from __future__ import annotations
 
@@ -20,25 +24,33 @@ from scarabd.clock import PERIOD_NS, DeadlineSleeper, make_realtime
 from scarabd.telemetry import distribution
 
 
-def measure(seconds: float, fifo: bool, priority: int = 45) -> dict:
+def measure(seconds: float, fifo: bool, priority: int = 45, spin_us: int = 0) -> dict:
     rt = make_realtime(fifo, priority)
     n = max(2, int(seconds * 1e9 / PERIOD_NS))
     wakes = np.zeros(n, dtype=np.int64)
-    sleeper = DeadlineSleeper()
+    sleeper = DeadlineSleeper(spin_us * 1000)  # the daemon's own way to wait (its spin margin)
     deadline = time.monotonic_ns() + PERIOD_NS
     for i in range(n):
         sleeper.sleep_until(deadline + i * PERIOD_NS)
         wakes[i] = time.monotonic_ns()
     late = wakes - (deadline + np.arange(n) * PERIOD_NS)
-    return {"seconds": seconds, "fifo": rt.fifo, "reason": rt.reason,
-            "jitter_us": distribution(np.abs(np.diff(wakes) - PERIOD_NS)), "late_us": distribution(late)}
+    return {"seconds": seconds, "fifo": rt.fifo, "reason": rt.reason, "ticks": n, "spin_us": spin_us,
+            "jitter_us": distribution(np.abs(np.diff(wakes) - PERIOD_NS)), "late_us": distribution(late),
+            "missed_deadlines": missed_deadlines(late)}
 
 
-def run_floor(seconds: float, fifo: bool) -> dict:
+def missed_deadlines(late_ns: np.ndarray) -> int:
+    """Wake-ups after the next deadline had passed: the ticks a loop doing no work at all would
+    have overrun, the host's own share of the daemon's overruns."""
+    return int(np.count_nonzero(late_ns >= PERIOD_NS))
+
+
+def run_floor(seconds: float, fifo: bool, spin_us: int = 0) -> dict:
     """`measure` in a child interpreter (nothing else in its process, as a floor must be)."""
     import subprocess
 
-    out = subprocess.run([sys.executable, "-m", "lab.bench.floor", str(seconds), "fifo" if fifo else "other"],
+    out = subprocess.run([sys.executable, "-m", "lab.bench.floor", str(seconds), "fifo" if fifo else "other",
+                          str(int(spin_us))],
                          capture_output=True, text=True, timeout=seconds + 60)
     if out.returncode != 0:
         return {"error": out.stderr.strip().splitlines()[-1] if out.stderr.strip() else f"exit {out.returncode}"}
@@ -46,4 +58,5 @@ def run_floor(seconds: float, fifo: bool) -> dict:
 
 
 if __name__ == "__main__":
-    print(json.dumps(measure(float(sys.argv[1]), sys.argv[2] == "fifo")))
+    print(json.dumps(measure(float(sys.argv[1]), sys.argv[2] == "fifo",
+                             spin_us=int(sys.argv[3]) if len(sys.argv) > 3 else 0)))

@@ -1,10 +1,12 @@
-"""`scarab bench loop`: how well the daemon holds its 10 ms tick (`scarab-bench-loop/1`).
+"""`scarab bench loop`: how well the daemon holds its 10 ms tick (`scarab-bench-loop/2`).
 
 Each run is the real daemon in-process (control thread, asyncio side, ZeroMQ sockets on
 temporary ipc endpoints, telemetry published every tick) driving the emulator world: the robot
 stands up, then walks (forward and turning, the deadman refreshed as a client would) for
 `seconds`, and only the walking window is measured. The matrix is SCHED_FIFO on/off x idle /
-one core kept busy by a separate `while True: pass` process.
+one core kept busy by a separate `while True: pass` process. Each configuration interleaves the
+host's floor (lab.bench.floor) with the daemon runs, floor, run, floor, ..., and the verdict is
+the daemon against the floor beside it, because this host's own floor moves 50x within minutes.
 
 Metrics (microseconds): jitter = |wake-to-wake interval - 10 ms| over consecutive ticks;
 late = wake-up - deadline; per-phase wall time (read, control, write, world = stepping the
@@ -23,8 +25,10 @@ import tempfile
 import time
 from dataclasses import replace
 
-SCHEMA = "scarab-bench-loop/1"
-TARGETS = {"fifo_jitter_p99_us": 200.0, "fifo_overruns": 0, "controller_cpu_max_us": 1000.0}
+SCHEMA = "scarab-bench-loop/2"
+# Judged against the host, not in absolute terms: its own floor moves 50x within minutes here.
+TARGETS = {"jitter_over_floor_p99_us": 100.0, "overrun_rate_over_floor": 0.001}
+MIN_PAIRS = 3
 
 
 def _busy_process() -> subprocess.Popen:
@@ -62,48 +66,97 @@ async def _drive(daemon, task, seconds: float, out: dict) -> None:
         out["walked_m"] = float(((pose1[1] - pose0[1]) ** 2 + (pose1[2] - pose0[2]) ** 2) ** 0.5)
         out["turned_rad"] = pose1[4] - pose0[4]
     out["robot_state_at_end"] = sup.ctl.state.value
+    out["estimator_fallbacks"] = fallbacks_by_cause(sup.ctl.estimator)
     daemon._stop.set()  # the normal shutdown: sit down, torque off
 
 
-def bench_loop(seconds: float, fifo: bool | None, load: bool, hal: str = "emulator",
-               floor_seconds: float = 0.0, spin_us: int | None = None) -> dict:
-    """One run: `seconds` of walking; fifo True/False/None (= try); load = one busy core.
-    With `floor_seconds`, the host's floor (`bench_floor`) is measured first under the same
-    load and scheduling, and reported beside the daemon's numbers."""
-    from lab.bench.floor import run_floor
+def fallbacks_by_cause(slots) -> dict:
+    """Legs on the threshold estimator at the end of a run, counted by cause (budget,
+    hard_limit, raised, ...), and which legs: a fallback for budget is the loop's cost showing."""
+    from scarabd.estimator_slots import EstimatorSlots
+
+    if not isinstance(slots, EstimatorSlots):
+        return {}
+    out: dict = {}
+    for leg, r in slots.leg_report().items():
+        if r["fallback"] is not None:
+            out.setdefault(r["fallback"]["cause"], []).append(leg)
+    return out
+
+
+def bench_loop(seconds: float, fifo: bool | None, hal: str = "emulator", spin_us: int | None = None) -> dict:
+    """One daemon run: `seconds` of walking; fifo True/False/None (= try). The caller keeps a
+    core busy for the `load` configurations (`run_config`)."""
     from scarabd.config import DaemonConfig
     from scarabd.daemon import Daemon
     from scarabd.logging_setup import configure_logging
 
     configure_logging("error")  # the bench reports overruns itself
+    out: dict = {"fifo_requested": fifo, "seconds": seconds, "hal": hal}
+    with tempfile.TemporaryDirectory(prefix="scarab-bench-") as tmp:
+        base = DaemonConfig() if spin_us is None else replace(DaemonConfig(), spin_us=spin_us)
+        out["spin_us"] = base.spin_us
+        cfg = replace(base, hal=hal, fifo=fifo,
+                      command_endpoint=f"ipc://{tmp}/c.ipc", telemetry_endpoint=f"ipc://{tmp}/t.ipc").check()
+        daemon = Daemon(cfg, stats_capacity=int(seconds * 100) + 2000)
+
+        async def main():
+            task = asyncio.get_running_loop().create_task(daemon.run())
+            await _drive(daemon, task, seconds, out)
+            return await task
+
+        code = asyncio.run(main())
+    rt = daemon.loop.rt
+    out["fifo"] = bool(rt and rt.fifo)
+    out["realtime"] = rt.as_dict() if rt else None
+    out["exit_code"] = code
+    return out
+
+
+def run_config(fifo: bool, load: bool, pairs: int, seconds: float, floor_seconds: float,
+               progress=None, hal: str = "emulator") -> list[dict]:
+    """floor, daemon, floor, daemon, ..., floor under one configuration (`pairs` daemon runs,
+    each between two floor windows): each run carries the floors measured right before and
+    right after it, so a slow spell of the host shows in the floor beside the run it hit."""
+    from lab.bench.floor import run_floor
+    from scarabd.config import DaemonConfig
+
+    spin_us = DaemonConfig().spin_us  # the floor waits as the daemon's loop does
     busy = _busy_process() if load else None
-    out: dict = {"fifo_requested": fifo, "load": "one busy process" if load else "idle",
-                 "seconds": seconds, "hal": hal}
+    runs: list[dict] = []
     try:
-        if floor_seconds > 0:
-            out["host_floor"] = run_floor(floor_seconds, fifo is not False)
-        with tempfile.TemporaryDirectory(prefix="scarab-bench-") as tmp:
-            base = DaemonConfig() if spin_us is None else replace(DaemonConfig(), spin_us=spin_us)
-            out["spin_us"] = base.spin_us
-            cfg = replace(base, hal=hal, fifo=fifo,
-                          command_endpoint=f"ipc://{tmp}/c.ipc", telemetry_endpoint=f"ipc://{tmp}/t.ipc").check()
-            daemon = Daemon(cfg, stats_capacity=int(seconds * 100) + 2000)
-
-            async def main():
-                task = asyncio.get_running_loop().create_task(daemon.run())
-                await _drive(daemon, task, seconds, out)
-                return await task
-
-            code = asyncio.run(main())
-        rt = daemon.loop.rt
-        out["fifo"] = bool(rt and rt.fifo)
-        out["realtime"] = rt.as_dict() if rt else None
-        out["exit_code"] = code
+        floors = [run_floor(floor_seconds, fifo, spin_us)]
+        for i in range(pairs):
+            if progress:
+                progress(f"fifo={'on' if fifo else 'off'} load={'busy' if load else 'idle'}: run {i + 1}/{pairs}")
+            run = bench_loop(seconds, fifo=fifo, hal=hal)
+            floors.append(run_floor(floor_seconds, fifo, spin_us))
+            run.update(load="one busy process" if load else "idle", pair=i + 1,
+                       floor_before=floors[-2], floor_after=floors[-1])
+            run["host_floor"] = adjacent_floor(floors[-2], floors[-1])
+            runs.append(run)
     finally:
         if busy is not None:
             busy.kill()
             busy.wait()
-    return out
+    return runs
+
+
+def adjacent_floor(before: dict, after: dict) -> dict:
+    """The floor a run is judged against: the mean of the windows before and after it (jitter
+    quantiles, and missed deadlines as a fraction of the floor's ticks)."""
+    windows = [w for w in (before, after) if "jitter_us" in w]
+    if not windows:
+        return {"error": "; ".join(w.get("error", "no floor") for w in (before, after))}
+
+    def mean(vals):
+        vals = [v for v in vals if v is not None]
+        return sum(vals) / len(vals) if vals else None
+
+    return {"windows": len(windows),
+            "jitter_us": {q: mean([w["jitter_us"][q] for w in windows]) for q in ("p50", "p99", "max")},
+            "missed_deadline_rate": mean([w["missed_deadlines"] / w["ticks"] for w in windows
+                                          if w.get("ticks")])}
 
 
 def machine_info() -> dict:
@@ -133,24 +186,33 @@ def machine_info() -> dict:
     }
 
 
-def _over_floor(r: dict, q: str) -> float | None:
-    """The daemon's jitter quantile minus the bare sleeper's in the same run and conditions."""
-    floor = _get(r, ("host_floor", "jitter_us", q))
-    own = _get(r, ("jitter_us", q))
-    return None if floor is None or own is None else own - floor
-
-
 def _config_key(r: dict) -> str:
     return f"fifo_{'on' if r.get('fifo') else 'off'}_{'load' if r['load'] != 'idle' else 'idle'}"
 
 
+def relative(r: dict) -> dict:
+    """One run against its adjacent floor: jitter quantiles over the floor's, and overruns as
+    a fraction of ticks beside the floor's own missed deadlines."""
+    floor = r.get("host_floor", {})
+    out = {"jitter_over_floor_us": {q: _minus(_get(r, ("jitter_us", q)), _get(floor, ("jitter_us", q)))
+                                    for q in ("p50", "p99")},
+           "overrun_rate": r["overruns"] / r["ticks"] if r.get("ticks") else None,
+           "floor_missed_deadline_rate": floor.get("missed_deadline_rate")}
+    return out
+
+
+def _minus(a, b):
+    return None if a is None or b is None else a - b
+
+
 def summarize(runs: list[dict]) -> dict:
-    """Per configuration, the median over repeated runs of each statistic (and the worst run),
-    so one run disturbed by the host does not decide the verdict, and none hides either."""
+    """Per configuration, the median over its runs of each statistic and of each run's
+    difference to its own adjacent floor (and the worst run), so one run disturbed by the host
+    does not decide the verdict, and none hides either."""
     groups: dict[str, list[dict]] = {}
     for r in runs:
         if "jitter_us" in r:
-            groups.setdefault(_config_key(r), []).append(r)
+            groups.setdefault(_config_key(r), []).append({**r, "relative": relative(r)})
     out = {}
     for key, rs in groups.items():
         def med(path):
@@ -160,6 +222,10 @@ def summarize(runs: list[dict]) -> dict:
             vals = [v for v in (_get(r, path) for r in rs) if v is not None]
             return max(vals) if vals else None
 
+        fallbacks: dict = {}
+        for r in rs:
+            for cause, legs in r.get("estimator_fallbacks", {}).items():
+                fallbacks[cause] = fallbacks.get(cause, 0) + len(legs)
         out[key] = {
             "runs": len(rs),
             "median": {
@@ -167,10 +233,14 @@ def summarize(runs: list[dict]) -> dict:
                 "overruns": med(("overruns",)),
                 "control_cpu_us": {q: med(("control_cpu_us", q)) for q in ("p50", "p99", "p999", "max")},
                 "host_floor_jitter_us": {q: med(("host_floor", "jitter_us", q)) for q in ("p50", "p99", "max")},
-                "jitter_over_floor_us": {q: _median([_over_floor(r, q) for r in rs]) for q in ("p50", "p99")},
+                "jitter_over_floor_us": {q: med(("relative", "jitter_over_floor_us", q)) for q in ("p50", "p99")},
+                "overrun_rate": med(("relative", "overrun_rate")),
+                "floor_missed_deadline_rate": med(("relative", "floor_missed_deadline_rate")),
             },
             "worst": {"jitter_p99_us": worst(("jitter_us", "p99")), "overruns": worst(("overruns",)),
+                      "jitter_over_floor_p99_us": worst(("relative", "jitter_over_floor_us", "p99")),
                       "control_cpu_max_us": worst(("control_cpu_us", "max"))},
+            "estimator_fallbacks": fallbacks,  # legs in fallback at the end of its runs, summed
         }
     return out
 
@@ -191,42 +261,45 @@ def _get(d: dict, path: tuple):
 
 
 def verdict(summary: dict) -> dict:
-    """Targets against the per-configuration medians of the SCHED_FIFO runs."""
+    """The SCHED_FIFO configurations against their host: jitter p99 within the adjacent floor's
+    + 100 us, overruns no more than the floor's own missed deadlines + 0.1 % of ticks (medians
+    over the runs), and no estimator fallback for budget. Fewer than MIN_PAIRS runs: provisional."""
     out = {}
     for key, s in summary.items():
         if not key.startswith("fifo_on"):
             continue
         m = s["median"]
-        p99, cpu = m["jitter_us"]["p99"], m["control_cpu_us"]["max"]
-        floor = m.get("host_floor_jitter_us", {}).get("p99")
+        over, rate, floor_rate = m["jitter_over_floor_us"]["p99"], m["overrun_rate"], m["floor_missed_deadline_rate"]
         out[key] = {
-            # the host alone, measured beside the run: when it misses, no daemon can pass here
-            "host_floor_jitter_p99_ok": None if floor is None else floor <= TARGETS["fifo_jitter_p99_us"],
-            "jitter_p99_ok": p99 is not None and p99 <= TARGETS["fifo_jitter_p99_us"],
-            "overruns_ok": m["overruns"] is not None and m["overruns"] <= TARGETS["fifo_overruns"],
-            "controller_cpu_ok": cpu is not None and cpu <= TARGETS["controller_cpu_max_us"],
+            "jitter_over_floor_ok": over is not None and over <= TARGETS["jitter_over_floor_p99_us"],
+            "overruns_ok": rate is not None and floor_rate is not None
+                           and rate <= floor_rate + TARGETS["overrun_rate_over_floor"],
+            "no_budget_fallbacks": not any(c in s["estimator_fallbacks"] for c in ("budget", "hard_limit")),
+            "provisional": s["runs"] < MIN_PAIRS,
         }
     return out
 
 
-def run_all(seconds: float = 60.0, progress=None, repeat: int = 1, floor_seconds: float | None = None) -> dict:
-    """The matrix: SCHED_FIFO off/on x idle/one busy core, `repeat` times (interleaved, so a
-    slow spell of the host spreads over the configurations); each run `seconds` of walking,
-    after `floor_seconds` (default: a third of a run, at most 20 s) of the host's floor."""
+CONFIGS = {"fifo_off_idle": (False, False), "fifo_off_load": (False, True),
+           "fifo_on_idle": (True, False), "fifo_on_load": (True, True)}
+
+
+def run_all(seconds: float = 60.0, progress=None, pairs: int = MIN_PAIRS, floor_seconds: float | None = None,
+            configs: tuple[str, ...] = tuple(CONFIGS)) -> dict:
+    """Each configuration (SCHED_FIFO off/on x idle/one busy core) as floor, daemon, floor, ...
+    with `pairs` daemon runs of `seconds` of walking and floor windows of `floor_seconds`
+    (default: a third of a run, at most 20 s) between them."""
     if floor_seconds is None:
         floor_seconds = min(20.0, seconds / 3.0)
+    load_before = os.getloadavg()
     runs = []
-    for i in range(repeat):
-        for fifo in (False, True):
-            for load in (False, True):
-                if progress:
-                    progress(f"run {i + 1}/{repeat}: fifo={'on' if fifo else 'off'} load={'busy' if load else 'idle'}")
-                runs.append(bench_loop(seconds, fifo=fifo, load=load, floor_seconds=floor_seconds))
+    for key in configs:
+        fifo, load = CONFIGS[key]
+        runs += run_config(fifo, load, pairs, seconds, floor_seconds, progress)
     summary = summarize(runs)
-    return {"schema": SCHEMA, "machine": machine_info(), "seconds_per_run": seconds, "repeat": repeat,
-            "host_floor_seconds_per_run": floor_seconds,
-            "load_before": os.getloadavg(), "targets": TARGETS, "runs": runs, "summary": summary,
-            "verdict": verdict(summary)}
+    return {"schema": SCHEMA, "machine": machine_info(), "seconds_per_run": seconds, "pairs": pairs,
+            "host_floor_seconds_per_run": floor_seconds, "load_before": load_before, "load_after": os.getloadavg(),
+            "targets": TARGETS, "runs": runs, "summary": summary, "verdict": verdict(summary)}
 
 
 def format_row(r: dict) -> str:
@@ -239,8 +312,9 @@ def format_row(r: dict) -> str:
     return (f"fifo {'on ' if r.get('fifo') else 'off'} {r['load']:16s} jitter p50/p99/p99.9/max "
             f"{f(j, 'p50')}/{f(j, 'p99')}/{f(j, 'p999')}/{f(j, 'max')} us  late p99 {f(late, 'p99')}  "
             f"overruns {r.get('overruns')}  ctl cpu p50/p99/max {f(cpu, 'p50')}/{f(cpu, 'p99')}/{f(cpu, 'max')}  "
-            f"world p50 {f(ph.get('world', {}), 'p50')} us  host floor jitter p99 "
-            f"{f(r.get('host_floor', {}).get('jitter_us', {}), 'p99')} us")
+            f"world p50 {f(ph.get('world', {}), 'p50')} us  adjacent floor jitter p99 "
+            f"{f(r.get('host_floor', {}).get('jitter_us', {}), 'p99')} us, missed "
+            f"{100 * (r.get('host_floor', {}).get('missed_deadline_rate') or 0):.2f} %")
 
 
 def main(argv=None) -> int:
@@ -248,12 +322,13 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m lab.bench.loop")
     p.add_argument("--seconds", type=float, default=60.0)
-    p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--pairs", type=int, default=MIN_PAIRS)
     p.add_argument("--floor-seconds", type=float, default=None)
+    p.add_argument("--config", action="append", choices=tuple(CONFIGS))
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args(argv)
     result = run_all(args.seconds, progress=lambda s: print(f"bench loop: {s}", file=sys.stderr, flush=True),
-                     repeat=args.repeat, floor_seconds=args.floor_seconds)
+                     pairs=args.pairs, floor_seconds=args.floor_seconds, configs=tuple(args.config or CONFIGS))
     for r in result["runs"]:
         print(format_row(r))
     if args.json:

@@ -10,11 +10,11 @@ dynamixel-sdk. This process is only a client: it stands the robot up, keeps a wa
 topics. If a safety layer stops the robot, it is stood up again and the walk goes on: the soak
 counts those stops and checks that each one is explained by a `safety` event.
 
-Result `scarab-bench-soak/1`: ticks, loop jitter p50/p99/p99.9/max and overruns from the tick
+Result `scarab-bench-soak/2`: ticks, loop jitter p50/p99/p99.9/max and overruns from the tick
 telemetry, stale/lost samples, events by name, every safety action with what it saw, stops not
 explained by a safety event, crashes (a process exiting on its own, a nonzero exit after
-SIGTERM, the ERROR state), and the loop targets of the daemon issue with a verdict (judged only
-with SCHED_FIFO, on a quiet machine: the machine's load is recorded at the start and end).
+SIGTERM, the ERROR state), estimator fallbacks by cause, and a verdict: the loop against the
+host's floor measured right before and right after the soak (judged with SCHED_FIFO only).
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ from typing import Callable
 import msgpack
 import numpy as np
 
-SCHEMA = "scarab-bench-soak/1"
+SCHEMA = "scarab-bench-soak/2"
 DEFAULT_FAULTS = "drop=0.01,corrupt=0.01"
 WALK_FRACTION = 0.7  # of the daemon's forward limit
 YAW_RATE = 0.02  # rad/s: a wide circle
@@ -155,14 +155,16 @@ def account(events: list[dict]) -> tuple[list[dict], list[dict]]:
 def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[float], None] | None = None,
              workdir: str | None = None, floor_seconds: float | None = None) -> dict:
     from lab.bench.floor import run_floor
-    from lab.bench.loop import TARGETS, machine_info
+    from lab.bench.loop import TARGETS, adjacent_floor, machine_info
+    from scarabd.config import DaemonConfig
     from scarabd.ctl import Client, CommandFailed, DaemonUnavailable
 
     seconds = minutes * 60.0
-    # the host's own wake-up jitter right before, as in `bench loop`: a soak on a host whose
-    # bare sleeper misses the target cannot meet it either
-    floor = run_floor(min(20.0, seconds / 6.0), True) if floor_seconds is None else (
-        run_floor(floor_seconds, True) if floor_seconds > 0 else None)
+    # the host's own wake-up jitter right before and right after, as in `bench loop`: the
+    # soak is judged against the floor beside it
+    floor_s = min(20.0, seconds / 6.0) if floor_seconds is None else floor_seconds
+    spin_us = DaemonConfig().spin_us  # the daemon's own way to wait, as in `bench loop`
+    floor_before = run_floor(floor_s, True, spin_us)
     tmp = Path(workdir or tempfile.mkdtemp(prefix="scarab-soak-"))
     emu_log, daemon_log = tmp / "emulate.log", tmp / "scarabd.log"
     cmd_ep, tel_ep = f"ipc://{tmp}/command.ipc", f"ipc://{tmp}/telemetry.ipc"
@@ -239,6 +241,8 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
             tally.stop()
     if daemon_exit not in (0, None) and not crashes:
         crashes.append(f"scarabd exited with {daemon_exit} after SIGTERM")
+    floor_after = run_floor(floor_s, True, spin_us)
+    floor = {**adjacent_floor(floor_before, floor_after), "before": floor_before, "after": floor_after}
     if progress:
         progress(1.0)
     periods = tally.period_us[: tally.n]
@@ -253,11 +257,18 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
     ticks_daemon = None if tally.first_tick is None else tally.last_tick - tally.first_tick + 1
     jd = _distribution(jitter)
     fifo = bool(tally.fifo)
+    floor_p99 = (floor.get("jitter_us") or {}).get("p99")
+    over = None if jd["p99"] is None or floor_p99 is None else jd["p99"] - floor_p99
+    overrun_rate = tally.overruns / tally.n if tally.n else None
+    floor_rate = floor.get("missed_deadline_rate")
+    fallbacks = _fallbacks_by_cause(status)
     checks = {
         "no_crash": not crashes,
         "safety_accounted": not unexplained,
-        "jitter_p99_ok": fifo and jd["p99"] is not None and jd["p99"] <= TARGETS["fifo_jitter_p99_us"],
-        "overruns_ok": fifo and tally.overruns <= TARGETS["fifo_overruns"],
+        "jitter_over_floor_ok": fifo and over is not None and over <= TARGETS["jitter_over_floor_p99_us"],
+        "overruns_ok": fifo and overrun_rate is not None and floor_rate is not None
+                       and overrun_rate <= floor_rate + TARGETS["overrun_rate_over_floor"],
+        "no_budget_fallbacks": not any(c in fallbacks for c in ("budget", "hard_limit")),
     }
     return {
         "schema": SCHEMA,
@@ -273,7 +284,9 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
                  # where the tick's time went: the servo reads are the part that overruns
                  "phase_us": {k: _distribution(col[: tally.n]) for k, col in tally.phase_us.items()},
                  "control_cpu_us": _distribution(tally.cpu_us[: tally.n]),
-                 "host_floor": floor},
+                 "host_floor": floor, "jitter_over_floor_p99_us": over,
+                 "overrun_rate": overrun_rate, "floor_missed_deadline_rate": floor_rate},
+        "estimator_fallbacks": fallbacks,
         "events": by_name,
         "safety_actions": {"count": len(actions), "by_action": by_action, "list": actions},
         "unexplained_stops": unexplained,
@@ -282,14 +295,25 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
         "exit": {"scarabd": daemon_exit, "emulate": emu_exit},
         "targets": TARGETS,
         "checks": checks,
-        # The jitter targets hold for SCHED_FIFO on a quiet machine only: without FIFO there is
-        # no verdict on them ("not judged"), the rest still counts.
+        # The timing targets hold for SCHED_FIFO only: without it there is no verdict on them
+        # ("not judged"), the rest still counts.
         "verdict": ("pass" if all(checks.values()) else
-                    "not judged (no SCHED_FIFO)" if checks["no_crash"] and checks["safety_accounted"] and not fifo
+                    "not judged (no SCHED_FIFO)" if not fifo and all(
+                        v for k, v in checks.items() if k not in ("jitter_over_floor_ok", "overruns_ok"))
                     else "fail"),
         "machine": {**machine_info(), "loadavg_start": list(load_start), "loadavg_end": list(os.getloadavg())},
         "logs": {"scarabd": str(daemon_log), "emulate": str(emu_log)},
     }
+
+
+def _fallbacks_by_cause(status: dict | None) -> dict:
+    """Legs on the threshold estimator at the soak's end by cause, from the daemon's status."""
+    out: dict = {}
+    legs = ((status or {}).get("estimator") or {}).get("legs") or {}
+    for leg, r in legs.items():
+        if r.get("fallback"):
+            out.setdefault(r["fallback"]["cause"], []).append(leg)
+    return out
 
 
 def _terminate(proc: subprocess.Popen | None, timeout: float) -> int | None:
@@ -313,7 +337,8 @@ def format_summary(r: dict) -> str:
     fl = (r["loop"].get("host_floor") or {}).get("jitter_us", {})
     return (f"soak {r['minutes']:g} min, faults {r['faults']}: {r['ticks']['received']} ticks, jitter "
             f"p50/p99/p99.9/max {f(j['p50'])}/{f(j['p99'])}/{f(j['p999'])}/{f(j['max'])} us "
-            f"(host floor p99 {f(fl.get('p99'))}), read phase p50/p99 {f(rd.get('p50'))}/{f(rd.get('p99'))} us "
+            f"(adjacent floor p99 {f(fl.get('p99'))}), read phase p50/p99 {f(rd.get('p50'))}/{f(rd.get('p99'))} us "
             f"(fifo {'on' if r['loop']['fifo'] else 'off'}), overruns {r['loop']['overruns']}, "
             f"safety actions {r['safety_actions']['count']} {r['safety_actions']['by_action']}, "
-            f"unexplained stops {len(r['unexplained_stops'])}, crashes {len(r['crashes'])}: {r['verdict']}")
+            f"unexplained stops {len(r['unexplained_stops'])}, crashes {len(r['crashes'])}, "
+            f"estimator fallbacks {r['estimator_fallbacks'] or 'none'}: {r['verdict']}")

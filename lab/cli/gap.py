@@ -101,6 +101,8 @@ def cmd_gap(args) -> int:
           f"gap after {1000 * v['gap_after']['total']:.2f} mrad, shrink {shrink}; {r['elapsed_s']:.1f} s")
     for w in r["warnings"]:
         print(f"warning: {w}")
+    for c in r.get("refused", []):  # a candidate the plant could not replay: named, not a traceback
+        print(f"refused {c['effect']}:{c['site']} ({c['stage']}): {c['reason']}")
     if args.report:
         from lab.gap.report import write_report
 

@@ -1,10 +1,10 @@
-"""`scarab`: the offline toolbox, one subcommand per job (DESIGN section 5.2)."""
+"""`scarab`: the offline toolbox, one subcommand per job (docs/architecture.md, the entry points)."""
 from __future__ import annotations
 
 import argparse
 import sys
 
-from scarabd.cliutil import Progress, UserError, check_output_path, write_json_atomic
+from scarabd.cliutil import DefaultsArgumentParser, Progress, UserError, check_output_path, write_json_atomic
 
 
 def _cmd_walk(args) -> int:
@@ -71,26 +71,54 @@ def _cmd_bench(args) -> int:
             "machine": per_terrain["flat"].get("machine"),
         }
     elif args.what == "loop":
-        from lab.bench.loop import format_row, run_all
+        from lab.bench.loop import CONFIGS, MIN_PAIRS, format_row, run_all
 
         check_output_path(args.json)
         if not 5.0 <= args.seconds <= 3600.0:
             raise UserError(f"--seconds must be in [5, 3600], got {args.seconds}")
-        if not 1 <= args.repeat <= 20:
-            raise UserError(f"--repeat must be in [1, 20], got {args.repeat}")
-        if args.floor_seconds is not None and not 0.0 <= args.floor_seconds <= 600.0:
-            raise UserError(f"--floor-seconds must be in [0, 600], got {args.floor_seconds}")
-        result = run_all(args.seconds, progress=lambda line: print(line, file=sys.stderr), repeat=args.repeat,
-                         floor_seconds=args.floor_seconds)
+        if not 1 <= args.pairs <= 20:
+            raise UserError(f"--pairs must be in [1, 20], got {args.pairs}")
+        if args.floor_seconds is not None and not 1.0 <= args.floor_seconds <= 600.0:
+            raise UserError(f"--floor-seconds must be in [1, 600], got {args.floor_seconds}")
+        configs = tuple(args.config or CONFIGS)
+        floor_s = min(20.0, args.seconds / 3.0) if args.floor_seconds is None else args.floor_seconds
+        total_min = len(configs) * (args.pairs * (args.seconds + 8.0) + (args.pairs + 1) * floor_s) / 60.0
+        print(f"bench loop: {len(configs)} configuration(s) x {args.pairs} run(s) of {args.seconds:g} s between "
+              f"floors of {floor_s:g} s: about {total_min:.0f} min", file=sys.stderr)
+        result = run_all(args.seconds, progress=lambda line: print(line, file=sys.stderr), pairs=args.pairs,
+                         floor_seconds=args.floor_seconds, configs=configs)
         for run in result["runs"]:
             print(format_row(run))
         for key, s in result["summary"].items():
             m = s["median"]
-            floor = m["host_floor_jitter_us"]["p99"]
-            print(f"{key}: median of {s['runs']}: jitter p99 {m['jitter_us']['p99']:.0f} us "
-                  f"(host floor {'-' if floor is None else f'{floor:.0f}'} us), "
-                  f"overruns {m['overruns']:g}, controller cpu p99 {m['control_cpu_us']['p99']:.0f} "
-                  f"max {m['control_cpu_us']['max']:.0f} us")
+            over = m["jitter_over_floor_us"]["p99"]
+            v = result["verdict"].get(key)
+            print(f"{key}: median of {s['runs']}: jitter p99 {m['jitter_us']['p99']:.0f} us, "
+                  f"{'-' if over is None else f'{over:+.0f}'} us over its adjacent floors; overruns "
+                  f"{100 * (m['overrun_rate'] or 0):.2f} % of ticks (floor missed "
+                  f"{100 * (m['floor_missed_deadline_rate'] or 0):.2f} %); controller cpu p99 "
+                  f"{m['control_cpu_us']['p99']:.0f} max {m['control_cpu_us']['max']:.0f} us; fallbacks "
+                  f"{s['estimator_fallbacks'] or 'none'}"
+                  + ("" if v is None else f"; verdict {'pass' if all(v[k] for k in v if k != 'provisional') else 'FAIL'}"
+                     + (f" (provisional: fewer than {MIN_PAIRS} runs)" if v["provisional"] else "")))
+    elif args.what == "controller":
+        from estimator.model_store import ModelFormatError
+        from estimator.registry import EstimatorSpecError, make_estimator
+        from gait.robot import load_robot
+        from lab.bench.controller import bench_controller, format_summary
+
+        check_output_path(args.json)
+        if not 2.0 <= args.seconds <= 600.0:
+            raise UserError(f"--seconds must be in [2, 600], got {args.seconds}")
+        if not 1 <= args.repeat <= 20:
+            raise UserError(f"--repeat must be in [1, 20], got {args.repeat}")
+        try:
+            make_estimator(args.estimator, load_robot())
+        except (EstimatorSpecError, ModelFormatError, OSError) as exc:
+            raise UserError(f"--estimator: {exc}") from None
+        result = bench_controller(args.seconds, estimator=args.estimator, terrain=args.terrain, replays=args.repeat,
+                                  pace=args.paced, progress=lambda line: print(line, file=sys.stderr))
+        print(format_summary(result))
     elif args.what == "bus":
         from lab.bench.bus import bench_bus, format_summary
 
@@ -131,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from gait.patterns import GAIT_NAMES
 
-    p = argparse.ArgumentParser(prog="scarab", description=__doc__)
+    p = DefaultsArgumentParser(prog="scarab", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     for name in SUBCOMMAND_MODULES:
         importlib.import_module(name).register(sub)
@@ -150,13 +178,25 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=_cmd_walk)
 
     b = sub.add_parser("bench", help="benchmarks that write JSON")
-    b.add_argument("what", choices=["world", "loop", "bus", "soak"])
+    b.add_argument("what", choices=["world", "loop", "bus", "soak", "controller"])
     b.add_argument("--seconds", type=float, default=20.0,
-                   help="world: simulated seconds per run; loop: seconds per configuration (60 for the targets)")
-    b.add_argument("--repeat", type=int, default=1, help="loop: runs per configuration (medians reported)")
+                   help="world: simulated seconds per run; loop: seconds of walking per run (60 for the verdict); "
+                        "controller: seconds of walking recorded and replayed")
+    b.add_argument("--repeat", type=int, default=3,
+                   help="controller: replays of the recording; each tick's least CPU time over them is judged (default 3)")
+    b.add_argument("--pairs", type=int, default=3,
+                   help="loop: daemon runs per configuration, each between two host-floor windows (default 3, "
+                        "the fewest the verdict counts)")
+    b.add_argument("--config", action="append", choices=["fifo_off_idle", "fifo_off_load", "fifo_on_idle", "fifo_on_load"],
+                   help="loop: run only this configuration (repeatable; default all four)")
+    b.add_argument("--estimator", default="recommended", help="controller: KIND or KIND:MODEL_FILE (default: recommended)")
+    b.add_argument("--terrain", choices=["flat", "steps", "rough"], default="rough",
+                   help="controller: the terrain of the recorded walk (default rough)")
+    b.add_argument("--paced", action="store_true",
+                   help="controller: replay on 10 ms deadlines, as the daemon ticks (default: back to back)")
     b.add_argument("--floor-seconds", type=float, default=None,
-                   help="loop: seconds of a bare deadline sleeper (the host's own jitter) before each run "
-                        "(default: a third of a run, at most 20 s; 0 = none)")
+                   help="loop: seconds of each window of a bare deadline sleeper (the host's own jitter), "
+                        "before and after every run (default: a third of a run, at most 20 s)")
     b.add_argument("--minutes", type=float, default=10.0, help="soak: minutes of walking (default 10)")
     b.add_argument("--faults", default="drop=0.01,corrupt=0.01",
                    help="soak: bus faults of scarab emulate (default drop=0.01,corrupt=0.01)")

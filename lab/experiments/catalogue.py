@@ -73,7 +73,7 @@ def run_datasets(ctx: Context) -> ExperimentResult:
     md = "\n\n".join([
         "The seed's Table 3 datasets: the LF foot follows random targets in its operational space, "
         "interpolated by 0.4 mm per 10 ms tick, open loop, the trunk on the block; a leg rests "
-        "10-50 ticks at a quarter of the targets. Each modification is a DESIGN 5.3 effect of the "
+        "10-50 ticks at a quarter of the targets. Each modification is an effect of the vocabulary (docs/architecture.md) in the "
         "world; the magnitudes and why are in `lab/datasets.py` (halved(t): -12 g at 99 mm on "
         "the tibia; weight(t)/weight(f): +31 g at the link's centre of mass; loosen(t): 0.15 rad of "
         "backlash; rubber: a 0.2 N*m/rad spring about -1 rad, 2-5 ticks of static deflection).",

@@ -17,7 +17,7 @@ from lab.touchdowns import SwingOutcome
 
 WITHIN_TICKS = 3
 LATE_PUSH_M = 0.005
-# The must-show criteria, for our estimator on the modified legs.
+# The claim's criteria, for our estimator on the modified legs.
 MIN_RECALL = 0.99
 MAX_PREMATURE_PER_100 = 1.0
 MAX_MEDIAN_LATENCY = 2.0

@@ -133,13 +133,15 @@ def _must_show_md(doc: dict) -> str:
     verdict = {True: "**holds** in this run", False: "**does not hold** in this run",
                None: "cannot be judged (an estimator is missing)"}[ms["holds"]]
     return "\n\n".join([
-        f"Rough terrain, tripod gait, triangular swings, every leg modified as in Table 3; every estimator "
+        "\"Seed\" marks the estimators of the seed thesis (J. Kubík, *Learnable state estimator for multi-legged "
+        "robot*, Master's thesis, CTU Prague, 2021; see [architecture.md](architecture.md)). "
+        f"Rough terrain, tripod gait, triangular swings, every leg modified as in its Table 3; every estimator "
         f"trained on the vanilla (unmodified) leg only. Criteria: recall >= {100 * c['min_recall']:g} %, "
         f"premature stops <= {c['max_premature_per_100_swings']:g} per 100 swings, median latency <= "
         f"{c['max_median_latency_ticks']:g} ticks.",
         md_table(["modification", "estimator", "recall", "premature / 100 swings", "median latency [ticks]",
                   "fell", "verdict"], rows),
-        f"{summary}. The issue's must-show ({ms['holds_means']}) {verdict}."
+        f"{summary}. The claim ({ms['holds_means']}) {verdict}."
         + (f" It holds on {', '.join(ms.get('holds_on') or []) or 'no modification'}"
            + (f" and not on {', '.join(ms['fails_on'])}" if ms.get("fails_on") else "") + "."
            if ms["holds"] is not None else ""),
@@ -215,7 +217,7 @@ def render(doc: dict, figures_dir: str | None, report_path: str | None, command:
         f"prediction times are under that load). One run per scenario and terrain seed ({runs} scored walks per "
         f"estimator and variant, {cfg['walk_distance_m']:g} m each); rough terrain pools "
         f"{len(next((s['seeds'] for s in doc['scenarios'] if s['id'] == 'rough'), []))} terrain seeds.*",
-        "## Must show (issue 6)",
+        "## The claim: every leg modification, trained on the unmodified leg only",
         _must_show_md(doc),
         "## Estimators",
         _estimators_md(doc),
@@ -268,7 +270,7 @@ SCENARIOS_AND_SCHEMA = """## What the benchmark runs
 | `machine` | `cpus`, `load_avg_start`, `load_avg_end` (1/5/15 min), `python`, `platform` |
 | `config` | walk and warm-up distance, free-run horizon, `within_ticks` (3), `late_push_mm` (5), gait, swing, which legs are modified |
 | `estimators.KIND` | `label`, `adapts`, `trained_on`, `settings`, `training_code_sha256` (the trainer and model code it came from), `model_file`, `from_cache`, `train_seconds`, `prediction_us_per_leg` {`mean`, `median_of_walks`, `walks`, `calls`}: time of one `update` call (one leg, one tick) measured in the walks |
-| `scenarios[]` | `id` (`trials`, `flat`, `steps`, `rough`, `mod:NAME`), `group` (trials / terrain / modification), `title`, `terrain`, `seeds`, `effects` (DESIGN 5.3 strings), `free_motion` (the log of the cRMSE) |
+| `scenarios[]` | `id` (`trials`, `flat`, `steps`, `rough`, `mod:NAME`), `group` (trials / terrain / modification), `title`, `terrain`, `seeds`, `effects` (effect strings of the [vocabulary](architecture.md#effect-vocabulary)), `free_motion` (the log of the cRMSE) |
 | `results[]` | one per scenario, estimator and `variant` (`vanilla` / `adapted`); `status` `ok` or `n/a`; `swings`, `touchdowns`, `detected`, `late`, `missed`, `premature`, `no_ground`, `recall`, `premature_per_100_swings`, `latency_ticks` {`median`, `p90`, `max`}, `latencies` (every detection), `late_5mm`, `late_5mm_per_100_touchdowns`, `push_mm` {`median`, `p90`, `max`} (commanded foot travel past first contact), `free_run_crmse` (rad), `prediction_us_per_leg`, `walks` [{`seed`, `distance_m`, `fell`, `walk_seconds`}], `fell`; trials: `trials` {T: {`kind`, `latency`, `first_contact_row`, `first_flag_row`, `push_mm`}}; adapted: `warmup`, `adaptation_updates` {`after_warmup`, `at_end`} |
 | `must_show` | `criteria`, `rows` (oe both variants and linear on each modification, with `meets` {`recall`, `premature`, `median_latency`, `all`}), `summary` {"KIND (VARIANT)": {`modifications`, `meeting_all`, `meets_all_on`}}, `holds` (on every modification), `holds_on` / `fails_on` (modifications where an oe variant meets all three and linear does not / the rest) |
 """

@@ -116,7 +116,7 @@ def run_contact(ctx: Context) -> ExperimentResult:
         Finding("A separate e'_thld = 0.166 rad makes the ReLU net usable, though some collisions are missed.", None,
                 f"Ours: at 0.166 rad the ReLU net detects {100 * relu_rule_recall:.0f} % of the T2-T6 collisions, "
                 f"with {t1['relu']['relu_rule']['false_alarms']} false alarms on T1."),
-        Finding("(The issue's question.) The linear regressor, the one the seed deployed, misses sustained "
+        Finding("(The question we set out to answer.) The linear regressor, the one the seed deployed, misses sustained "
                 "contacts: it follows the blocked measurement, so its error does not show how far the obstacle "
                 "holds the leg.",
                 vis["linear"] is not None and vis["dynamic"] is not None and vis["linear"] < 0.5 * vis["dynamic"],
@@ -301,7 +301,7 @@ def run_deployment(ctx: Context) -> ExperimentResult:
                 f"Ours: {100 * (lin2['recall'] or 0):.0f} % detected within {lin2['detected_within']} ticks, "
                 f"{lin2['late']} late, {lin2['missed']} missed, {lin2['premature']} premature: its margins, "
                 "derived from residuals on fast motions, are too wide for a walking swing."),
-        Finding("(The issue's question.) On the deployment triangle the regressors' error does not show a "
+        Finding("(The question we set out to answer.) On the deployment triangle the regressors' error does not show a "
                 "sustained contact.",
                 all((block[k]["visibility"] or 0) < 0.5 * (block["dynamic"]["visibility"] or 0)
                     for k in ("linear", "linear 1-10ppcm")),

@@ -46,7 +46,7 @@ def render(results) -> str:
                      "analytic / linear / poly / ReLU", "regressors catch a contact only at its first sample (5.11.3)",
                      " / ".join(f"{v[k]:.2f}" for k in kinds) + "; contact rows flagged at 0.044 rad "
                      + " / ".join(f"{100 * sr[k]:.0f} %" for k in kinds),
-                     _verdict(r["contact"].findings, "(The issue's question.)")])
+                     _verdict(r["contact"].findings, "(The question we set out to answer.)")])
     if "deployment" in r:
         d = r["deployment"].data
         b = d["block"]
@@ -55,7 +55,7 @@ def render(results) -> str:
                      "contacts missed after their first sample",
                      " / ".join(f"{b[k]['visibility'] or 0:.2f}" for k in kinds) + "; contact rows flagged "
                      + " / ".join(f"{100 * b[k]['sustained_recall']:.0f} %" for k in kinds),
-                     _verdict(r["deployment"].findings, "(The issue's question.)")])
+                     _verdict(r["deployment"].findings, "(The question we set out to answer.)")])
         w = d["walks"]
         rows.append(["Walking with the linear regressor: touchdowns detected / premature stops",
                      "up to half missed; premature stops every few cycles",

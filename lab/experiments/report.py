@@ -97,7 +97,7 @@ def render_report(results, ctx, wall: float, figures_dir: str | None, report_pat
         "on the block (`lab/datasets.py`), cached outside the repository and never committed; "
         "each is deterministic from its spec.",
         "",
-        "The seed (Kubik 2021) measured a real SCARAB leg; we measure the emulated one. Every section "
+        "The seed thesis (J. Kubík, *Learnable state estimator for multi-legged robot*, Master's thesis, CTU Prague, 2021; see docs/architecture.md) measured a real SCARAB leg; we measure the emulated one. Every section "
         "gives our number next to the seed's and says whether the seed's finding holds here "
         "(**holds** / **differs**; *ours only* marks what the seed did not measure).",
         "",

@@ -36,10 +36,21 @@ class BenchPlantError(ValueError):
     """A bench plant description that cannot be used; str() names the file and the key."""
 
 
-def _effect_sites(joint: str) -> tuple[EffectSite, ...]:
+PAYLOAD_KEEP = 0.2  # a payload leaves at least this share of the arm's own inertia and gravity moment
+
+
+def _effect_sites(joint: str, mass: float, length: float, arm_mass: float) -> tuple[EffectSite, ...]:
+    """The candidates and their bounds. Every point inside the bounds is a physical plant: a
+    payload sits up to twice the arm's length out, and a negative one (mass taken away) takes
+    at most 1 - PAYLOAD_KEEP of the arm's own inertia and gravity moment even there; frictions,
+    springs, plays and delays are not negative."""
     P = ParamSpec
+    reach = 2 * length
+    inertia = mass * length ** 2 + arm_mass * length ** 2 / 3
+    moment = (mass + arm_mass / 2) * length
+    removable = (1 - PAYLOAD_KEEP) * min(inertia / reach ** 2, moment / reach)
     return (
-        EffectSite("payload", joint, (P("mass", -0.3, 0.5, 0.0, "kg"), P("position", 0.0, 0.2, 0.1, "m"))),
+        EffectSite("payload", joint, (P("mass", -removable, 0.5, 0.0, "kg"), P("position", 0.0, reach, length, "m"))),
         EffectSite("spring", joint, (P("stiffness", 0.0, 2.0, 0.0, "N.m/rad"), P("rest", -1.6, 1.6, 0.0, "rad"))),
         EffectSite("backlash", joint, (P("play", 0.0, 0.1, 0.0, "rad"),)),
         EffectSite("coulomb_friction", joint, (P("torque", 0.0, 0.3, 0.0, "N.m"),)),
@@ -83,7 +94,7 @@ class BenchPlant:
         return self.calibration
 
     def effect_sites(self) -> tuple[EffectSite, ...]:
-        return _effect_sites(self.joint)
+        return _effect_sites(self.joint, self.mass, self.length, self.arm_mass)
 
     def describe(self) -> str:
         return (f"bench plant {self.name}: servo (kp register from each log, else {self.kp:g}; "
@@ -233,6 +244,8 @@ class BenchPlant:
         p["inertia"] += p["armature"]
         if p["inertia"] <= 1e-6:
             raise ValueError(f"the arm's inertia {p['inertia']:g} kg.m^2 is not positive (payload too negative)")
+        if p["mgl"] < 0:
+            raise ValueError(f"the arm's gravity moment {p['mgl']:g} N.m is negative (payload too negative)")
         return p
 
 

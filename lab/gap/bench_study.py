@@ -6,7 +6,9 @@
 Unlike `scarab gap`, which fits and tests within one target, this fits the whole model
 (nominal and effect parameters) on runs at some P gains and tests on runs at a P gain never
 seen (the runs at `held_kp`), so a model that only curve-fits the training gains is found out.
-Models: nominal (BAM's M1), each effect alone, then a greedy combination.
+Models: nominal (BAM's M1), each effect alone, then a greedy combination. A model the plant
+cannot replay (a parameter set its fit tries is not physical) is refused, with the plant's
+reason in the JSON's `refused`, and the study goes on without it.
 
 Segments, models and model selection: docs/design/bench-plant.md ("The study").
 """
@@ -25,7 +27,7 @@ from scipy.optimize import least_squares
 
 from lab.gap.bam import BamFormatError, BamRun, read_bam_run, runs_to_log
 from lab.gap.bench_plant import BenchPlant, BenchPlantError, load_bench_plant
-from lab.gap.fit import grid_points, residuals
+from lab.gap.fit import SEARCH_ERRORS, grid_points, refusal, residuals
 from lab.gap.plant import EffectSite, ParamSpec, Segment
 
 SCHEMA = "scarab-gap-bench/1"
@@ -231,25 +233,41 @@ def study(plant: BenchPlant, runs: Sequence[BamRun], held_kp: float = 800, *, wi
                                     time.monotonic() - t0, select)
         return results[effects]
 
+    refused: dict[tuple[str, ...], str] = {}
+
+    def try_model(effects: tuple[str, ...], start_from: ModelFit | None = None) -> ModelFit | None:
+        """run_model, or None with the model refused if the plant cannot replay a set its fit tries."""
+        key = tuple(sorted(set(effects), key=order.__getitem__))
+        if key in refused:
+            return None
+        try:
+            return run_model(effects, start_from)
+        except SEARCH_ERRORS as exc:
+            refused[key] = refusal(exc)
+            return None
+
     nominal_fit = None
-    nominal = nominal_fit = run_model(())
+    try:
+        nominal = nominal_fit = run_model(())
+    except SEARCH_ERRORS as exc:
+        raise BenchPlantError(f"bench plant {plant.name} cannot replay its nominal model: {refusal(exc)}") from None
     total = len(names) + (len(FRICTION_LADDER) if combine else 0) + (MAX_EFFECTS * len(names) if combine else 0)
     done = 1
     for name in names:
-        run_model((name,))
+        try_model((name,))
         done += 1
         tick(done / total)
     steps = []
     if combine:
         for ladder in FRICTION_LADDER:
             if all(e in names for e in ladder):
-                run_model(tuple(ladder))
-        best = min((results[(n,)] for n in names), key=lambda m: m.select_rmse)
+                try_model(tuple(ladder))
+        best = min((results[(n,)] for n in names if (n,) in results), key=lambda m: m.select_rmse, default=nominal)
         if best.select_rmse < nominal.select_rmse * (1 - MIN_GAIN):
             steps.append(best.name)
             while len(best.effects) < MAX_EFFECTS:
-                trials = [run_model(tuple(best.effects) + (n,), best)
-                          for n in names if n not in best.effects]
+                trials = [m for n in names if n not in best.effects
+                          if (m := try_model(tuple(best.effects) + (n,), best)) is not None]
                 done += 1
                 tick(min(1.0, done / total))
                 if not trials:
@@ -264,7 +282,7 @@ def study(plant: BenchPlant, runs: Sequence[BamRun], held_kp: float = 800, *, wi
         if base:
             for ladder in FRICTION_LADDER:
                 if all(e in names for e in ladder):
-                    run_model(base + tuple(ladder), results.get(base))
+                    try_model(base + tuple(ladder), results.get(base))
     tick(1.0)
     ranked = sorted(results.values(), key=lambda m: m.test_rmse)
     chosen = next(m for m in ranked if m.name == steps[-1]) if steps else nominal
@@ -281,6 +299,7 @@ def study(plant: BenchPlant, runs: Sequence[BamRun], held_kp: float = 800, *, wi
                      "metric": "free-run replay residual sim - meas (rad), row 0 of each segment left out"},
         "nominal": nominal.as_json(nominal.test_rmse),
         "models": [m.as_json(nominal.test_rmse) for m in ranked],
+        "refused": [{"model": "+".join(k), "effects": list(k), "reason": why} for k, why in refused.items()],
         "combination_steps": steps,
         "verdict": {"effects": list(chosen.effects), "test_rmse_rad": chosen.test_rmse,
                     "shrink": 1.0 - chosen.test_rmse / nominal.test_rmse},
@@ -362,6 +381,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(markdown_table(result))
+    for r in result["refused"]:
+        print(f"refused {r['model']}: {r['reason']}")
     v = result["verdict"]
     print(f"\nverdict: {' + '.join(v['effects']) or 'none'}: kp={args.held_kp:g} RMSE "
           f"{math.degrees(result['nominal']['test_rmse_rad']):.2f}° -> {math.degrees(v['test_rmse_rad']):.2f}° "

@@ -14,21 +14,25 @@ and the runner-up (another effect or site) leaves at least CLEAR_RATIO times its
 otherwise the verdict is `none` or `ambiguous` with the ranked contenders. Combinations are
 greedy: with the best effect in, every other candidate is added and refitted jointly; the best
 addition stays if it shrinks the remaining gap by MIN_SHRINK again; repeat up to MAX_EFFECTS.
+A candidate the plant cannot replay (it raises for a parameter set, e.g. an unphysical one)
+is refused: it leaves the ranking and is listed in `refused` with the plant's reason.
 """
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
 
 from lab.gap import checks
-from lab.gap.fit import (Fitted, calibrate, fine_scan, grid_search, least_squares_fit, replay_many, residuals,
-                               zoom_search)
+from lab.gap.fit import (SEARCH_ERRORS, Fitted, calibrate, fine_scan, grid_search, least_squares_fit, refusal,
+                         replay_many, residuals, residuals_by_owner, zoom_search)
 from lab.gap.localize import localize
+from lab.gap.lockstep import side_by_side
 from lab.gap.plant import Plant, nominal_calibration
+from lab.gap.replay_memo import remembering
 from lab.gap.segments import SEGMENT_LENGTH, make_segments, split, subsample
 from lab.logio import JointLog
 
@@ -82,6 +86,7 @@ def diagnose(plant: Plant, target: JointLog, reference: JointLog | None = None, 
     made earlier by `calibrate_on` for that reference, to reuse it across targets)."""
     t_start = time.monotonic()
     tick = progress or (lambda f: None)
+    plant = remembering(plant)  # the search repeats some replays (lab/gap/replay_memo.py)
     resolution = float(getattr(plant, "resolution", 0.0) or 0.0)
     joints = tuple(plant.joints)
     target = checks.conform(target, joints, plant.period, target_name)
@@ -120,7 +125,6 @@ def diagnose(plant: Plant, target: JointLog, reference: JointLog | None = None, 
     loc = localize(plant, segs, sim_before_all)
     r0 = held_res([[]])[0]
     before = gap_of(r0, joints, resolution)
-    score0 = _score(r0, n_eff, 0)
     tick(0.25)
 
     # --- single candidates: grid on the fit part, least squares for the most promising ---
@@ -130,13 +134,28 @@ def diagnose(plant: Plant, target: JointLog, reference: JointLog | None = None, 
     grid = zoom_search(plant, coarse, calibration, [], grid, sites)
     order = np.argsort([g.fit_sse for g in grid])  # which candidates are refined: by SSE
     fitted: list[Fitted] = list(grid)
-    for n, i in enumerate(order[:REFINE_TOP]):
-        g = fine_scan(plant, fit_segs, calibration, [], grid[i], sites[i])
-        fitted[i] = least_squares_fit(plant, fit_segs, calibration, [], [sites[i]], g.effects[0][1], max_nfev=LS_NFEV)
-        tick(0.5 + 0.2 * (n + 1) / REFINE_TOP)
-    held_r = held_res([f.effects for f in fitted])
+
+    def refine(i):
+        def fit(pl):
+            g = fine_scan(pl, fit_segs, calibration, [], grid[i], sites[i])
+            return least_squares_fit(pl, fit_segs, calibration, [], [sites[i]], g.effects[0][1], max_nfev=LS_NFEV)
+        return _or_refused(fit, grid[i])
+
+    refine_top = [int(i) for i in order if not grid[i].refused][:REFINE_TOP]
+    for i, f in zip(refine_top, side_by_side(plant, [refine(i) for i in refine_top])):
+        fitted[i] = f
+    tick(0.7)
+    live = [i for i, f in enumerate(fitted) if not f.refused]
+    held_r, why = residuals_by_owner(plant, held, calibration, [fitted[i].effects for i in live], live)
+    for i, w in why.items():
+        fitted[i] = replace(fitted[i], refused=w)
+    refused = [{"effect": sites[i].effect, "site": sites[i].site, "stage": "single", "reason": f.refused}
+               for i, f in enumerate(fitted) if f.refused]
     candidates = []
-    for site, f, r in zip(sites, fitted, held_r):
+    for i, r in zip(live, held_r):
+        site, f = sites[i], fitted[i]
+        if f.refused:
+            continue
         after = gap_of(r, joints, resolution)
         candidates.append({
             "effect": site.effect, "site": site.site,
@@ -167,15 +186,24 @@ def diagnose(plant: Plant, target: JointLog, reference: JointLog | None = None, 
             if not rest:
                 break
             g2 = grid_search(plant, subsample(fit_segs, GRID_SEGMENTS), calibration, chosen, rest)
-            top = np.argsort([g.fit_sse for g in g2])[:1]
+            refused += [{"effect": s.effect, "site": s.site, "stage": f"added to {'+'.join(sorted(taken))}",
+                         "reason": g.refused} for s, g in zip(rest, g2) if g.refused]
+            top = [i for i in np.argsort([g.fit_sse for g in g2]) if not g2[i].refused][:1]
             best_combo, best_r = None, None
             for i in top:
                 x0 = [v for _, vals in g2[i].effects for v in vals]
-                combo = least_squares_fit(plant, fit_segs, calibration, [], [s for s, _ in g2[i].effects], x0,
-                                          max_nfev=LS_NFEV)
-                r = held_res([combo.effects])[0]
+                try:
+                    combo = least_squares_fit(plant, fit_segs, calibration, [], [s for s, _ in g2[i].effects], x0,
+                                              max_nfev=LS_NFEV)
+                    r = held_res([combo.effects])[0]
+                except SEARCH_ERRORS as exc:
+                    refused.append({"effect": rest[i].effect, "site": rest[i].site,
+                                    "stage": f"added to {'+'.join(sorted(taken))}", "reason": refusal(exc)})
+                    continue
                 if best_r is None or np.mean(r * r) < np.mean(best_r * best_r):
                     best_combo, best_r = combo, r
+            if best_combo is None:
+                break
             after = gap_of(best_r, joints, resolution)
             if not _significant(chosen_after, after, min_gap):
                 break
@@ -188,13 +216,22 @@ def diagnose(plant: Plant, target: JointLog, reference: JointLog | None = None, 
     rival_gaps = {}
     if len(chosen) >= 2:
         keys = {s.key for s, _ in chosen}
-        for c in candidates[1:1 + RIVALS]:
-            if f"{c['effect']}:{c['site']}" in keys:
-                continue
+        rivals = [c for c in candidates[1:1 + RIVALS] if f"{c['effect']}:{c['site']}" not in keys]
+
+        def swap(c):
             start = c["_fitted"].effects + chosen[1:]
             x0 = [v for _, vals in start for v in vals]
-            swap = least_squares_fit(plant, fit_segs, calibration, [], [s for s, _ in start], x0, max_nfev=LS_NFEV)
-            rival_gaps[f"{c['effect']}:{c['site']}"] = gap_of(held_res([swap.effects])[0], joints, resolution)
+            return lambda pl: least_squares_fit(pl, fit_segs, calibration, [], [s for s, _ in start], x0,
+                                                max_nfev=LS_NFEV)
+
+        swaps = side_by_side(plant, [_or_refused(swap(c), c["_fitted"]) for c in rivals])
+        live = [i for i, f in enumerate(swaps) if not f.refused]
+        held_r, why = residuals_by_owner(plant, held, calibration, [swaps[i].effects for i in live], live)
+        for i, r in zip(live, held_r):
+            if r is not None:
+                rival_gaps[f"{rivals[i]['effect']}:{rivals[i]['site']}"] = gap_of(r, joints, resolution)
+        refused += [{"effect": rivals[i]["effect"], "site": rivals[i]["site"], "stage": "in place of the first effect",
+                     "reason": swaps[i].refused or why[i]} for i in range(len(rivals)) if swaps[i].refused or i in why]
     tick(0.9)
 
     verdict = _verdict(before, candidates, chosen, chosen_after, steps, min_gap, warnings, floor, rival_gaps)
@@ -217,6 +254,7 @@ def diagnose(plant: Plant, target: JointLog, reference: JointLog | None = None, 
         "localization": _localization_rows(loc),
         "lag": {j: l for j, l in zip(joints, loc["lag"])},
         "candidates": candidates,
+        "refused": refused,
         "combination_steps": steps,
         "verdict": verdict,
         "warnings": warnings,
@@ -227,6 +265,16 @@ def diagnose(plant: Plant, target: JointLog, reference: JointLog | None = None, 
     tick(1.0)
     verdict.pop("effects_fitted")
     return Diagnosis(result, held, sims[0], sims[1], loc)
+
+
+def _or_refused(fit: Callable[[Plant], Fitted], fallback: Fitted) -> Callable[[Plant], Fitted]:
+    """fit, or `fallback` refused with the reason if the plant cannot replay a set it tries."""
+    def guarded(pl: Plant) -> Fitted:
+        try:
+            return fit(pl)
+        except SEARCH_ERRORS as exc:
+            return replace(fallback, refused=refusal(exc))
+    return guarded
 
 
 def calibrate_on(plant: Plant, reference: JointLog, segment_length: int = SEGMENT_LENGTH,

@@ -17,13 +17,24 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy.optimize import least_squares
 
+from lab.gap.checks import GapInputError
 from lab.gap.plant import EffectSite, Effects, ParamSpec, Plant, Segment
+from lab.gap.replay_memo import remembering
 
 GRID_1D = 9  # grid points for a one-parameter effect
 GRID_ND = 4  # per parameter for several
 FD_STEP = 0.01  # finite-difference step in normalised units (the firmware's integer ticks make
                 # the cost rough at small scales; 1 % of the range sees through that)
 MAX_BATCH_ROWS = 12000  # sets x segments per numpy pass (bounds memory)
+SEARCH_ERRORS = (ValueError, ArithmeticError)  # a plant that cannot replay a parameter set raises these
+
+
+def refusal(exc: Exception) -> str:
+    """Why a candidate is refused, from what its replay raised (input errors are not a
+    candidate's: they propagate)."""
+    if isinstance(exc, GapInputError):
+        raise exc
+    return str(exc) or type(exc).__name__
 
 
 def replay_many(plant: Plant, segments: Sequence[Segment], calibration: Mapping[str, float],
@@ -45,6 +56,28 @@ def residuals(sim: Sequence[np.ndarray], segments: Sequence[Segment]) -> np.ndar
 
 def residuals_many(plant, segments, calibration, effect_sets) -> list[np.ndarray]:
     return [residuals(sim, segments) for sim in replay_many(plant, segments, calibration, effect_sets)]
+
+
+def residuals_by_owner(plant, segments, calibration, effect_sets, owner: Sequence[int]):
+    """(residuals, refused): residuals of `effect_sets`, each set owned by one candidate. If
+    the batched replay fails, each candidate's sets are replayed apart, and a candidate whose
+    replay fails is refused: its sets' residuals are None, refused[owner] the reason."""
+    try:
+        return residuals_many(plant, segments, calibration, effect_sets), {}
+    except SEARCH_ERRORS as exc:
+        owners = sorted(set(owner))
+        if len(owners) == 1:
+            return [None] * len(effect_sets), {owners[0]: refusal(exc)}
+    out: list = [None] * len(effect_sets)
+    refused: dict[int, str] = {}
+    for o in owners:
+        idx = [i for i, w in enumerate(owner) if w == o]
+        try:
+            for i, r in zip(idx, residuals_many(plant, segments, calibration, [effect_sets[i] for i in idx])):
+                out[i] = r
+        except SEARCH_ERRORS as exc:
+            refused[o] = refusal(exc)
+    return out, refused
 
 
 def _to_x(specs: Sequence[ParamSpec], u) -> list[float]:
@@ -83,6 +116,7 @@ class Fitted:
     fit_sse: float
     evaluations: int = 0
     fit_cost: float = float("nan")  # segment_cost on the fit segments (picks a candidate's grid, zoom, scan point)
+    refused: str | None = None  # why the plant could not replay this candidate (then it is not fitted)
 
     @property
     def keys(self) -> list[str]:
@@ -91,7 +125,10 @@ class Fitted:
 
 def least_squares_fit(plant: Plant, segments, calibration, fixed: Effects,
                       sites: Sequence[EffectSite], x0: Sequence[float], max_nfev: int = 10) -> Fitted:
-    """Bounded least squares over the parameters of `sites` (jointly), the `fixed` effects kept."""
+    """Bounded least squares over the parameters of `sites` (jointly), the `fixed` effects kept.
+    Each evaluation also replays the point's finite-difference neighbours, in the same pass:
+    the Jacobian there follows whenever the step to it is taken, and is then remembered."""
+    plant = remembering(plant)
     specs = [p for s in sites for p in s.params]
     sizes = [len(s.params) for s in sites]
 
@@ -105,14 +142,18 @@ def least_squares_fit(plant: Plant, segments, calibration, fixed: Effects,
 
     count = [0]
 
-    def fun(u):
-        count[0] += 1
-        return residuals_many(plant, segments, calibration, [effects_of(u)])[0].ravel()
-
-    def jac(u):
+    def point_and_neighbours(u):
         # forward differences, all parameters in one batched replay; step away from a bound
         steps = [np.where(u[i] + FD_STEP <= 1.0, FD_STEP, -FD_STEP) for i in range(len(u))]
-        sets = [effects_of(u)] + [effects_of(u + np.eye(len(u))[i] * steps[i]) for i in range(len(u))]
+        return [effects_of(u)] + [effects_of(u + np.eye(len(u))[i] * steps[i]) for i in range(len(u))], steps
+
+    def fun(u):
+        count[0] += 1
+        sets, _ = point_and_neighbours(u)
+        return residuals(replay_many(plant, segments, calibration, sets)[0], segments).ravel()
+
+    def jac(u):
+        sets, steps = point_and_neighbours(u)
         count[0] += len(sets)
         r = residuals_many(plant, segments, calibration, sets)
         base = r[0].ravel()
@@ -136,14 +177,28 @@ def grid_search(plant: Plant, segments, calibration, fixed: Effects,
         for point in grid_points(site.params):
             sets.append(list(fixed) + [(site, point)])
             owner.append(i)
-    res = residuals_many(plant, segments, calibration, sets)
+    res, refused = residuals_by_owner(plant, segments, calibration, sets, owner)
     best: dict[int, Fitted] = {}
     for i, eff, r in zip(owner, sets, res):
+        if r is None:
+            continue
         cost = segment_cost(r, segments)
         if i not in best or cost < best[i].fit_cost:
             best[i] = Fitted([(s, list(v)) for s, v in eff], float(np.sum(r * r)), 0, cost)
-    counts = {i: owner.count(i) for i in best}
-    return [Fitted(best[i].effects, best[i].fit_sse, counts[i], best[i].fit_cost) for i in range(len(sites))]
+    out = []
+    for i, site in enumerate(sites):
+        n = owner.count(i)
+        if i in best and np.isfinite(best[i].fit_cost):
+            out.append(Fitted(best[i].effects, best[i].fit_sse, n, best[i].fit_cost))
+        else:
+            why = refused.get(i, "its replays are not finite anywhere on the grid")
+            out.append(_refused(fixed, site, n, why))
+    return out
+
+
+def _refused(fixed: Effects, site: EffectSite, evaluations: int, why: str) -> Fitted:
+    start = [(s, list(v)) for s, v in fixed] + [(site, [p.start for p in site.params])]
+    return Fitted(start, float("inf"), evaluations, float("inf"), refused=why)
 
 
 def calibrate(plant: Plant, segments, max_nfev: int = 10) -> tuple[dict[str, float], float]:
@@ -157,21 +212,23 @@ def calibrate(plant: Plant, segments, max_nfev: int = 10) -> tuple[dict[str, flo
     def cal_of(u):
         return dict(zip(names, _to_x(specs, u)))
 
-    pairs_fn = getattr(plant, "simulate_pairs", None) or getattr(plant, "simulate_variants", None)
+    plant = remembering(plant)  # each evaluation also replays the Jacobian's sets (least_squares_fit)
 
-    def run(u_list):
-        if pairs_fn is not None:  # one batched replay for all evaluations
-            sims = pairs_fn(segments, [(cal_of(u), []) for u in u_list])
-        else:
-            sims = [plant.simulate(segments, cal_of(u), []) for u in u_list]
-        return [residuals(sim, segments).ravel() for sim in sims]
+    def point_and_neighbours(u):
+        steps = [FD_STEP if u[i] + FD_STEP <= 1.0 else -FD_STEP for i in range(len(u))]
+        return [u] + [u + np.eye(len(u))[i] * steps[i] for i in range(len(u))], steps
+
+    def run(u_list, used: int):
+        sims = plant.simulate_pairs(segments, [(cal_of(u), []) for u in u_list])  # one batched replay
+        return [residuals(sim, segments).ravel() for sim in sims[:used]]
 
     def fun(u):
-        return run([u])[0]
+        us, _ = point_and_neighbours(u)
+        return run(us, 1)[0]
 
     def jac(u):
-        steps = [FD_STEP if u[i] + FD_STEP <= 1.0 else -FD_STEP for i in range(len(u))]
-        r = run([u] + [u + np.eye(len(u))[i] * steps[i] for i in range(len(u))])
+        us, steps = point_and_neighbours(u)
+        r = run(us, len(us))
         return np.column_stack([(r[i + 1] - r[0]) / steps[i] for i in range(len(u))])
 
     u0 = _to_u(specs, [p.start for p in specs])
@@ -187,6 +244,8 @@ def zoom_search(plant: Plant, segments, calibration, fixed: Effects, found: Sequ
     half a spacing for several), all sites in one batched replay; keeps the better point."""
     sets, owner = [], []
     for i, (f, site) in enumerate(zip(found, sites)):
+        if f.refused:
+            continue
         if len(site.params) == 1:
             s = site.params[0]
             step = (s.hi - s.lo) / (GRID_1D - 1)
@@ -204,7 +263,12 @@ def zoom_search(plant: Plant, segments, calibration, fixed: Effects, found: Sequ
             sets.append(list(fixed) + [(site, list(point))])
             owner.append(i)
     out = list(found)
-    for i, eff, r in zip(owner, sets, residuals_many(plant, segments, calibration, sets)):
+    res, refused = residuals_by_owner(plant, segments, calibration, sets, owner)
+    for i, why in refused.items():
+        out[i] = _refused(fixed, sites[i], out[i].evaluations, why)
+    for i, eff, r in zip(owner, sets, res):
+        if r is None:
+            continue
         cost = segment_cost(r, segments)
         if cost < out[i].fit_cost:
             out[i] = Fitted([(s, list(v)) for s, v in eff], float(np.sum(r * r)), out[i].evaluations + points, cost)

@@ -3,57 +3,26 @@
 What the world does (hal/emulator/world.py), written for one leg in numpy: Coulomb friction and
 the backlash teeth are MuJoCo's soft constraints, not a hard stick-slip or a rigid stop, and with
 a backlash, friction and tooth forces are solved together through the links' mass matrix, damping
-implicit (`LegSteps.coupled_step`), at the world's 1 kHz. `run` replays goal ticks from a start
-state; `lab.gap.leg_plant.LegPlant` folds calibration and effects into the per-row parameters it
-runs on. Why each of these, with the measurements: docs/design/gap-leg-plant.md.
+implicit (`LegSteps.coupled_step`, `lab.gap.soft_constraints`), at the world's 1 kHz. `run`
+replays goal ticks from a start state; `lab.gap.leg_plant.LegPlant` folds calibration and effects
+into the per-row parameters it runs on. The state is held joint-major, (3, R): every per-joint
+operation runs on a contiguous row, and whatever is constant over a replay is computed once.
+Why each modelling choice, with the measurements: docs/design/gap-leg-plant.md.
 """
 from __future__ import annotations
 
+from dataclasses import fields, replace
+
 import numpy as np
 
-from estimator.dynamic import _ARRAY
+from estimator.dynamic import _ARRAY, LegDynamics
 from hal.ax12 import CENTER_TICK, MAX_TICK, RAD_PER_TICK
+from lab.gap.soft_constraints import (TOOTH_B, TOOTH_K, CoupledSolve, femur_tibia_inverse, friction_law, link_inverse,
+                                      tooth_impedance)
 
-
-# MuJoCo's frictionloss is a soft constraint (default solref 0.02 1, solimp 0.9 0.95): below
-# the friction limit it does not stop the joint, it pulls the velocity towards a slow creep,
-# a = (1 - d) a0 - d b v with d = 0.9, b = 2 / (0.95 * 0.02 s). A gravity-loaded joint in the
-# servo's dead band therefore creeps to where the drive holds it, instead of sticking anywhere
-# the friction could hold.
-SOFT_IMPEDANCE = 0.9
-SOFT_B = 2.0 / (0.95 * 0.02)
-# The world's backlash tooth is a MuJoCo joint limit, solref "0.004 1" (world.PLAY_SOLREF),
-# default solimp (0.9 0.95 0.001 0.5 2): a critically damped contact of 4 ms that the link
-# penetrates, not a rigid inelastic stop. Over a limit cycle of the loose joint the difference
-# decides whether the cycle lasts.
-TOOTH_TC = 0.004
-TOOTH_IMP = (0.9, 0.95, 0.001)  # impedance at zero / full penetration, width (rad)
-TOOTH_B = 2.0 / (TOOTH_IMP[1] * TOOTH_TC)
-TOOTH_K = 1.0 / (TOOTH_IMP[1] ** 2 * TOOTH_TC ** 2)
 PLAY_DAMPING = 1e-4  # N*m*s/rad between motor and link inside the play (the world's, world.PLAY_DAMPING)
-SOLVER_SWEEPS = 3  # Gauss-Seidel sweeps of the coupled constraint solve (weak couplings: converged)
 PLAY_SUBSTEPS = 10  # steps per tick with play: the world's 1 kHz (a loose joint's limit cycle is
 # chaotic; at 2 ms a replay loses it)
-
-
-def _stick(v, d):
-    """Coulomb friction over one step: velocity change d (>= 0) removed, never reversing."""
-    return np.where(np.abs(v) <= d, 0.0, v - np.copysign(d, v))
-
-
-def _soft_friction(v0, v_free, d, dt):
-    """Friction over one step as MuJoCo's soft frictionloss: v0 the velocity before the step,
-    v_free after it without friction, d (>= 0) the most friction can remove (F dt / m)."""
-    need = SOFT_IMPEDANCE * (SOFT_B * dt * v0 + (v_free - v0))
-    return v_free - np.clip(need, -d, d)
-
-
-def friction_law(soft: bool, dt: float):
-    """(v0, v_free, d) -> velocity after a step with friction: MuJoCo's soft frictionloss (as
-    the world), or with soft False a hard stick-slip."""
-    if soft:
-        return lambda v0, v_free, d: _soft_friction(v0, v_free, d, dt)
-    return lambda v0, v_free, d: _stick(v_free, d)
 
 
 def _soft_tooth(r, v, vm, vn, vmn, half, has_play, jr, ilink, dt):
@@ -68,176 +37,166 @@ def _soft_tooth(r, v, vm, vn, vmn, half, has_play, jr, ilink, dt):
         return vn, vmn
     s = np.sign(r)
     a0 = s * ((vn - v) - (vmn - vm)) / dt  # outward relative acceleration without the tooth
-    x = np.clip(pen / TOOTH_IMP[2], 0.0, 1.0)
-    imp = TOOTH_IMP[0] + (TOOTH_IMP[1] - TOOTH_IMP[0]) * np.where(x < 0.5, 2 * x * x, 1 - 2 * (1 - x) ** 2)
+    imp = tooth_impedance(pen)
     aref = -TOOTH_B * s * (v - vm) - TOOTH_K * imp * pen
     dvr = np.where(touch, dt * np.minimum(imp * (aref - a0), 0.0), 0.0)  # outward change, <= 0
     return vn + s * dvr * jr / (jr + ilink), vmn - s * dvr * ilink / (jr + ilink)
 
 
-def mass_terms(p, q, v):
-    """LegDynamics.terms at link angles q, speeds v, with the thin-rod inertia of each link
-    about its centre (the rods form, with the folded inertias)."""
-    c, f, t = q
-    vc, vf, vt = v
-    i_c, i_f, i_t = p.inertia
-    dcc, dff, dft, dtt, hc, hf, ht, gf, gt = p.leg.terms(q, v, _ARRAY)
-    sf, cf = np.sin(f), np.cos(f)
-    ss, cs = np.sin(f + t), np.cos(f + t)
-    vc2 = vc * vc
-    return (dcc + i_c + i_f * cf * cf + i_t * ss * ss, dff + i_f + i_t, dft + i_t, dtt + i_t,
-            hc - 2 * i_f * sf * cf * vf * vc + 2 * i_t * cs * ss * (vf + vt) * vc,
-            hf + i_f * vc2 * sf * cf - i_t * vc2 * cs * ss,
-            ht - i_t * vc2 * cs * ss, gf, gt)
-
-
-def _link_inverse(mcc, mff, dft, mtt) -> dict:
-    """Inverse of the links' mass matrix (the coxa is decoupled from femur and tibia on the
-    block), as {(i, k): entry} for the non-zero entries."""
-    det = mff * mtt - dft * dft
-    return {(0, 0): 1.0 / mcc, (1, 1): mtt / det, (2, 2): mff / det, (1, 2): -dft / det, (2, 1): -dft / det}
-
-
-def _cons_dofs(c, s):
-    """A constraint's Jacobian as (dof kind, joint, coefficient): link friction on the link,
-    motor friction on the motor, the tooth on s * (link - motor)."""
-    kind, j = c
-    if kind == "L":
-        return (("l", j, 1.0),)
-    if kind == "M":
-        return (("m", j, 1.0),)
-    return (("l", j, s), ("m", j, -s))
-
-
-def _inverse_entry(a, b, ml, im):
-    """Entry of the inverse mass matrix of links and motors between dofs a and b, or None."""
-    if a[0] == b[0] == "l":
-        return ml.get((a[1], b[1]))
-    if a[0] == b[0] == "m" and a[1] == b[1]:
-        return im
-    return None
-
-
-def _cons_inverse_inertia(ci, ck, ml, im, si, sk):
-    """J_i M^-1 J_k^T between two constraints (MuJoCo's A)."""
-    total = 0.0
-    for a in _cons_dofs(ci, si):
-        for b in _cons_dofs(ck, sk):
-            e = _inverse_entry(a, b, ml, im)
-            if e is not None:
-                total = total + a[2] * b[2] * e
-    return total
-
-
-def _coupled(ci, ck) -> bool:
-    """Whether two constraints share inertia (a non-zero A entry)."""
-    ml = _link_inverse(1.0, 1.0, 0.0, 1.0)
-    return any(_inverse_entry(a, b, ml, 1.0) is not None for a in _cons_dofs(ci, 1.0) for b in _cons_dofs(ck, 1.0))
+def _rows(x, rows: int) -> np.ndarray:
+    """A per-row parameter, (R, 3) or (R, 1), as a contiguous joint-major (3, R) array."""
+    return np.ascontiguousarray(np.broadcast_to(x, (rows, 3)).T)
 
 
 class LegSteps:
     """The physics steps of one replay: R rows of the leg (sets x segments, or guesses), each
-    with its folded parameters `p` (per-row arrays), on the plant's servo and step settings."""
+    with its folded parameters `p` (per-row arrays), on the plant's servo and step settings.
+    Arrays are joint-major, (3, R). Every row has play at the same number of joints (which
+    ones may differ), so the coupled solve has the same constraints in every row."""
 
     def __init__(self, plant, p, rows: int):
         self.plant, self.p = plant, p
-        has_play = p.play > 0
-        self.has_play, self.any_play = has_play, bool(has_play.any())
+        has_play = self.has_play = _rows(p.play > 0, rows)
+        count = has_play.sum(axis=0)
+        if (count != count[0]).any():
+            raise ValueError("a replay batch mixes rows with play at different numbers of joints; "
+                             "LegPlant.simulate_pairs runs them apart")
+        self.loose = np.argsort(~has_play, axis=0, kind="stable")[:count[0]]  # (n, R) joints with play
+        self.any_play = bool(count[0])
         substeps = plant.substeps
         if self.any_play and plant.coupled:
             substeps = max(substeps, PLAY_SUBSTEPS)
         self.substeps = substeps
         self.dt = dt = plant.period / substeps
         self.fr = friction_law(plant.soft_friction, dt)
-        self.jr = plant._armature
-        sign = self.sign = plant._sign
-        self.bias = CENTER_TICK + 0.5 + sign * (plant._map_offset + p.offset) / RAD_PER_TICK
-        self.gain_tick = sign / RAD_PER_TICK
-        self.half = p.play / 2
+        self.jr = jr = plant._armature
+        sign = plant._sign
+        self.lut = plant._lut
+        self.drive = _rows(sign * p.drive, rows)  # torque per compliance-curve volt, signed
+        self.brake = _rows(p.brake, rows)
+        self.bias = _rows(CENTER_TICK + 0.5 + sign * (plant._map_offset + p.offset) / RAD_PER_TICK, rows)
+        self.gain_tick = (sign / RAD_PER_TICK)[:, None]
+        self.offset = _rows(p.offset, rows)
+        self.half = _rows(p.play / 2, rows)
+        self.capped = bool(np.isfinite(p.cap).any())
+        if self.capped:
+            self.cap = _rows(p.cap, rows)
+            self.neg_cap = -self.cap
+        self.sprung = bool(np.any(p.spring_k) or np.any(p.spring_moment))
+        if self.sprung:
+            self.spring_k, self.spring_moment = _rows(p.spring_k, rows), _rows(p.spring_moment, rows)
         # joint coupled to its motor: friction and damping of gear and effect act together;
         # with play the link side keeps only the positive extras (negative ones act on the
-        # motor, as in the world)
-        self.fric_rigid = np.maximum(p.friction + p.extra_friction, 0.0)
-        self.damp_rigid = p.damping + p.extra_damping
-        self.fric_link = np.maximum(p.extra_friction, 0.0)
-        self.damp_link = np.maximum(p.extra_damping, 0.0)
-        self.fric_motor = np.maximum(p.friction + np.minimum(p.extra_friction, 0.0), 0.0)
-        self.damp_motor = p.damping + np.minimum(p.extra_damping, 0.0)
-        self.capped = bool(np.isfinite(p.cap).any())
+        # motor, as in the world); a negative extra takes away at most what the gear has
+        self.fric_rigid = _rows(np.maximum(p.friction + p.extra_friction, 0.0), rows)  # (3, R)
+        self.damp_rigid = _rows(np.maximum(p.damping + p.extra_damping, 0.0), rows)
+        self.fric_link = _rows(np.maximum(p.extra_friction, 0.0), rows)
+        self.damp_link = _rows(np.maximum(p.extra_damping, 0.0), rows)
+        self.fric_motor = _rows(np.maximum(p.friction + np.minimum(p.extra_friction, 0.0), 0.0), rows)
+        self.damp_motor = _rows(np.maximum(p.damping + np.minimum(p.extra_damping, 0.0), 0.0), rows)
+        self.rigid_dt_fric = self.fric_rigid * dt
         self.delay = np.rint(p.delay_steps * (substeps / plant.substeps)).astype(np.int64)  # (R,) physics steps
         self.same_delay = bool((self.delay == self.delay[0]).all())
-        self.rows = np.arange(rows)
+        self.rows = rows
         self.rigid0 = ~has_play
-        self._constraints(rows)
-
-    def _constraints(self, S: int) -> None:
-        """With play, friction and teeth are solved together (`coupled_step`). Constraints: per
-        joint j, friction on the link ("L", j), on the motor ("M", j), the tooth ("T", j) on
-        the distance half - |link - motor|. Only those some row can use are kept."""
-        p, has_play, rigid0, jr = self.p, self.has_play, self.rigid0, self.jr
-        fric_l = self.fric_l = np.where(rigid0, self.fric_rigid, self.fric_link)
-        fric_m = self.fric_m = np.where(has_play, self.fric_motor, 0.0)
-        self.damp_l = np.where(rigid0, self.damp_rigid, self.damp_link)
-        cons = [("L", j) for j in range(3) if (fric_l[:, j] > 0).any()] \
-            + [("M", j) for j in range(3) if (fric_m[:, j] > 0).any()] + [("T", j) for j in range(3) if has_play[:, j].any()]
-        self.cons = cons
-        arm = self.arm = np.where(rigid0, jr, 0.0)
-        im = self.im = 1.0 / jr
+        self.im = 1.0 / jr
         if self.any_play:
-            # MuJoCo regularises each constraint with its inverse inertia at qpos0 (all joints 0)
-            z = np.zeros(S)
-            dcc0, dff0, dft0, dtt0, *_ = mass_terms(p, (z, z, z), (z, z, z))
-            ml0 = _link_inverse(dcc0 + arm[:, 0], dff0 + arm[:, 1], dft0, dtt0 + arm[:, 2])
-            self.a0diag = {c: _cons_inverse_inertia(c, c, ml0, im, 1.0, 1.0) for c in cons}
-            self.couplings = [[k for k, ck in enumerate(cons) if k != i and _coupled(ci, ck)] for i, ci in enumerate(cons)]
+            self._constraints(rows)
+
+    def _constraints(self, rows: int) -> None:
+        """With play, friction and teeth are solved together (`coupled_step`)."""
+        has_play, rigid0, jr = self.has_play, self.rigid0, self.jr
+        fric_l = np.where(rigid0, self.fric_rigid, self.fric_link)
+        fric_m = np.where(has_play, self.fric_motor, 0.0)
+        self.damp_l = np.where(rigid0, self.damp_rigid, self.damp_link)
+        self.dt_damp_l = self.dt * self.damp_l
+        self.arm = np.where(rigid0, jr, 0.0)  # a rigid joint's link carries its rotor
+        # MuJoCo regularises each constraint with its inverse inertia at qpos0 (all joints 0)
+        z = np.zeros(rows)
+        ml0 = link_inverse(*self._link_inertia(self.terms((z, z, z), (z, z, z))))
+        self.solve = solve = CoupledSolve(fric_l, fric_m, self.loose, self.half, self.im, ml0)
+        self.motor_inertia_dt = [solve.gather(jr + self.dt * self.damp_motor, k) for k in range(len(self.loose))]
+
+    def _link_inertia(self, dm):
+        """(mcc, mff, dft, mtt): the links' mass matrix with the rotors the links carry."""
+        arm = self.arm
+        return dm[0] + arm[0], dm[1] + arm[1], dm[2], dm[3] + arm[2]
 
     # --- one step ---------------------------------------------------------------------------
-    def goal(self, goal_ticks, step: int):
-        """The goal ticks the servos see at physics step `step`, each row after its delay."""
+    def goal_table(self, goal_ticks) -> np.ndarray:
+        """Goal ticks (n, R, 3) as the (n, 3, R) table `goal` reads, plus MAX_TICK (the index
+        of a zero error in the compliance curve)."""
+        table = np.ascontiguousarray(goal_ticks.transpose(0, 2, 1)) + MAX_TICK
+        if not self.same_delay:
+            self._flat = table.reshape(-1)
+            self._base = np.arange(3 * self.rows).reshape(3, self.rows)
+        return table
+
+    def goal(self, table, step: int):
+        """The goal ticks (plus MAX_TICK) the servos see at physics step `step`, each row after
+        its delay."""
         substeps, delay = self.substeps, self.delay
         if self.same_delay:
-            return goal_ticks[max(step - int(delay[0]), 0) // substeps]
-        return goal_ticks[np.maximum(step - delay, 0) // substeps, self.rows]
+            return table[max(step - int(delay[0]), 0) // substeps]
+        tick = np.maximum(step - delay, 0) // substeps
+        return self._flat.take(tick * (3 * self.rows) + self._base)
 
     def servo_torque(self, goal, q, v, vm):
         """The servo: potentiometer on the output (link) shaft, integer error, compliance curve,
         back-EMF on the motor's speed, the torque cap."""
-        p = self.p
-        pos = np.clip(np.floor(q * self.gain_tick + self.bias), 0, MAX_TICK)
-        err = (goal - pos).astype(np.int64) + MAX_TICK
-        tau = self.sign * p.drive * self.plant._lut[err] - p.brake * (np.where(self.has_play, vm, v) if self.any_play else v)
+        pos = q * self.gain_tick
+        pos += self.bias
+        np.floor(pos, out=pos)
+        np.maximum(pos, 0, out=pos)
+        np.minimum(pos, MAX_TICK, out=pos)
+        np.subtract(goal, pos, out=pos)  # the error, plus MAX_TICK: the curve's index
+        tau = self.drive * self.lut.take(pos.astype(np.intp))
+        tau -= self.brake * (np.where(self.has_play, vm, v) if self.any_play else v)
         if self.capped:
-            tau = np.clip(tau, -p.cap, p.cap)
+            np.maximum(tau, self.neg_cap, out=tau)
+            np.minimum(tau, self.cap, out=tau)
         return tau
+
+    def terms(self, q, v):
+        """The links' mass matrix, velocity and gravity torques (LegDynamics.terms, with each
+        link's rod inertia about its centre)."""
+        return self.p.leg.terms((q[0], q[1], q[2]), (v[0], v[1], v[2]), _ARRAY, inertia=self.p.inertia)
 
     def step(self, tau, dm, q, v, qm, vm) -> None:
         """Advance links (q, v) and motors (qm, vm) in place by one physics step."""
         if not self.any_play:
-            v[:] = self.velocity_step(self.rigid0, tau, v, dm, q)
+            v[:] = self._link_velocity(tau, v, dm, q, (self.jr,) * 3, self.rigid_dt_fric, self.damp_rigid)
             q += self.dt * v
         elif self.plant.coupled:
             self.coupled_step(tau, dm, q, v, qm, vm)
         else:
             self.uncoupled_play_step(tau, dm, q, v, qm, vm)
 
-    def velocity_step(self, rigid, tau, v0, dm, q):
-        """Link velocities after dt; `rigid` joints carry their rotor (no play open)."""
-        p, dt, fr = self.p, self.dt, self.fr
+    def _link_velocity(self, link_tau, v0, dm, q, arm, dt_fric, damp):
+        """Link velocities after dt under the drive torques `link_tau` on the links; `arm` the
+        rotor inertia each link carries, `dt_fric` its friction limit times dt."""
+        dt, fr = self.dt, self.fr
         dcc, dff, dft, dtt, hc, hf, ht, gf, gt = dm
-        arm = np.where(rigid, self.jr, 0.0)
-        fric = np.where(rigid, self.fric_rigid, self.fric_link)
-        damp = np.where(rigid, self.damp_rigid, self.damp_link)
-        link_tau = np.where(rigid, tau, 0.0) - damp * v0 - (p.spring_k * q - p.spring_moment)
-        rc = link_tau[:, 0] - hc
-        rf = link_tau[:, 1] - hf - gf
-        rt = link_tau[:, 2] - ht - gt
-        mcc, mff, mtt = dcc + arm[:, 0], dff + arm[:, 1], dtt + arm[:, 2]
+        link_tau = link_tau - damp * v0
+        if self.sprung:
+            link_tau -= self.spring_k * q - self.spring_moment
+        rc = link_tau[0] - hc
+        rf = link_tau[1] - hf - gf
+        rt = link_tau[2] - ht - gt
+        mcc, mff, mtt = dcc + arm[0], dff + arm[1], dtt + arm[2]
         det = mff * mtt - dft * dft
         vn = np.empty_like(v0)
-        vn[:, 0] = fr(v0[:, 0], v0[:, 0] + dt * rc / mcc, fric[:, 0] * dt / mcc)
-        vn[:, 1] = fr(v0[:, 1], v0[:, 1] + dt * (mtt * rf - dft * rt) / det, fric[:, 1] * dt / mff)
-        vn[:, 2] = fr(v0[:, 2], v0[:, 2] + dt * (mff * rt - dft * rf) / det, fric[:, 2] * dt / mtt)
+        vn[0] = fr(v0[0], v0[0] + dt * rc / mcc, dt_fric[0] / mcc)
+        vn[1] = fr(v0[1], v0[1] + dt * (mtt * rf - dft * rt) / det, dt_fric[1] / mff)
+        vn[2] = fr(v0[2], v0[2] + dt * (mff * rt - dft * rf) / det, dt_fric[2] / mtt)
         return vn
+
+    def velocity_step(self, rigid, tau, v0, dm, q):
+        """Link velocities after dt; `rigid` joints carry their rotor (no play open)."""
+        fric = np.where(rigid, self.fric_rigid, self.fric_link)
+        damp = np.where(rigid, self.damp_rigid, self.damp_link)
+        return self._link_velocity(np.where(rigid, tau, 0.0), v0, dm, q, np.where(rigid, self.jr, 0.0),
+                                   fric * self.dt, damp)
 
     def uncoupled_play_step(self, tau, dm, q, v, qm, vm) -> None:
         """Play, solved one by one (`coupled = False`): motor and link move apart until a tooth
@@ -246,9 +205,9 @@ class LegSteps:
         dt, jr, half, has_play = self.dt, self.jr, self.half, self.has_play
         vn = self.velocity_step(self.rigid0, tau, v, dm, q)
         vmn = self.fr(vm, vm + dt * (tau - self.damp_motor * vm) / jr, self.fric_motor * dt / jr)
+        ilink = np.stack([dm[0], dm[1], dm[3]])
         if self.plant.soft_tooth:
-            vn, vmn = _soft_tooth(q - qm, v, vm, vn, vmn, half, has_play, jr,
-                                 np.column_stack([dm[0], dm[1], dm[3]]), dt)
+            vn, vmn = _soft_tooth(q - qm, v, vm, vn, vmn, half, has_play, jr, ilink, dt)
             q += dt * vn
             qm += dt * vmn
             vm[:] = vmn
@@ -257,7 +216,6 @@ class LegSteps:
         d = (q + dt * vn) - (qm + dt * vmn)
         over = has_play & (np.abs(d) > half)
         if over.any():
-            ilink = np.column_stack([dm[0], dm[1], dm[3]])
             v0 = np.where(over, (jr * vm + ilink * v) / (jr + ilink), v)
             vn = self.velocity_step(~has_play | over, tau, v0, dm, q)
             q += dt * vn
@@ -269,95 +227,129 @@ class LegSteps:
             vm[:] = vmn
         v[:] = vn
 
-    # --- the coupled solve --------------------------------------------------------------------
     def coupled_step(self, tau, dm, q, v, qm, vm) -> None:
         """One step of links and motors with friction and teeth solved together, as the
-        world's solver does: a friction or tooth force on one joint also moves the others
-        through the links' mass matrix (a free tibia link hanging on a femur that its gear
-        friction brakes is pushed by that friction); damping implicit (MuJoCo's Euler)."""
-        p, dt, jr, has_play, arm = self.p, self.dt, self.jr, self.has_play, self.arm
-        damp_l, damp_motor = self.damp_l, self.damp_motor
-        dcc, dff, dft, dtt, hc, hf, ht, gf, gt = dm
-        r = q - qm
+        world's solver does (`lab.gap.soft_constraints.CoupledSolve`); damping implicit
+        (MuJoCo's Euler). A rigid joint's motor moves with its link; a loose one's link is
+        driven through the play (its tooth), not by the servo directly."""
+        dt, has_play, solve = self.dt, self.has_play, self.solve
+        hc, hf, ht, gf, gt = dm[4:]
         slip = np.where(has_play, PLAY_DAMPING * (v - vm), 0.0)  # the world's damping in the play
-        link_tau = np.where(self.rigid0, tau, 0.0) - damp_l * v - slip - (p.spring_k * q - p.spring_moment)
-        force_l = [link_tau[:, 0] - hc, link_tau[:, 1] - hf - gf, link_tau[:, 2] - ht - gt]
-        force_m = tau - damp_motor * vm + slip
-        mcc, mff, mtt = dcc + arm[:, 0], dff + arm[:, 1], dtt + arm[:, 2]
-        ml = _link_inverse(mcc, mff, dft, mtt)
-        a0l = [ml[0, 0] * force_l[0], ml[1, 1] * force_l[1] + ml[1, 2] * force_l[2],
-               ml[1, 2] * force_l[1] + ml[2, 2] * force_l[2]]
-        a0m = force_m * self.im
-        sv = -np.where(r >= 0, 1.0, -1.0)  # tooth direction: the distance grows with sv (link - motor)
-        f = self._solve(*self._constraint_rows(r, v, vm, a0l, a0m, ml, sv), ml, sv)
-        gl, gm = list(force_l), force_m.copy()  # smooth + constraint forces
-        for (kind, j), fk in zip(self.cons, f):
+        link_tau = np.where(self.rigid0, tau, 0.0) - self.damp_l * v - slip
+        if self.sprung:
+            link_tau -= self.spring_k * q - self.spring_moment
+        gl = np.empty_like(v)  # forces on the links: smooth, then + constraint forces
+        np.subtract(link_tau[0], hc, out=gl[0])
+        np.subtract(link_tau[1] - hf, gf, out=gl[1])
+        np.subtract(link_tau[2] - ht, gt, out=gl[2])
+        force_m = tau - self.damp_motor * vm + slip
+        mcc, mff, dft, mtt = self._link_inertia(dm)
+        ml = link_inverse(mcc, mff, dft, mtt)
+        a0l = np.empty_like(v)
+        np.multiply(ml[0, 0], gl[0], out=a0l[0])
+        np.add(ml[1, 1] * gl[1], ml[1, 2] * gl[2], out=a0l[1])
+        np.add(ml[1, 2] * gl[1], ml[2, 2] * gl[2], out=a0l[2])
+        f, sv = solve.forces(v, vm, a0l, force_m * self.im, ml, q - qm)
+        slots = range(len(solve.slots))
+        gm = {k: solve.gather(force_m, k) for k in slots}  # a loose joint's motor: smooth + constraint forces
+        for (kind, j), fk in zip(solve.cons, f):
             if kind == "L":
-                gl[j] = gl[j] + fk
+                gl[j] += fk
             elif kind == "M":
-                gm[:, j] += fk
-            else:
-                gl[j] = gl[j] + sv[:, j] * fk
-                gm[:, j] -= sv[:, j] * fk
+                gm[j] = gm[j] + fk
+        for (kind, k), fk in zip(solve.cons, f):
+            if kind == "T":
+                push = sv[k] * fk
+                solve.add(gl, k, push)
+                gm[k] = gm[k] - push
         # implicit damping: (M + dt D) a = forces
-        v[:, 0] += dt * gl[0] / (mcc + dt * damp_l[:, 0])
-        mi = _link_inverse(mcc, mff + dt * damp_l[:, 1], dft, mtt + dt * damp_l[:, 2])
-        v[:, 1] += dt * (mi[1, 1] * gl[1] + mi[1, 2] * gl[2])
-        v[:, 2] += dt * (mi[1, 2] * gl[1] + mi[2, 2] * gl[2])
-        vm[:] = np.where(has_play, vm + dt * gm / (jr + dt * damp_motor), v)
-        q[:] += dt * v
-        qm[:] = np.where(has_play, qm + dt * vm, q)
-
-    def _constraint_rows(self, r, v, vm, a0l, a0m, ml, sv):
-        """Per constraint: reference minus unconstrained acceleration b, force bounds lo and hi,
-        and the diagonal of A + R (MuJoCo's soft-constraint regularisation)."""
-        pen = np.abs(r) - self.half
-        touch = self.has_play & (pen > 0)
-        x = np.clip(pen / TOOTH_IMP[2], 0.0, 1.0)
-        imp_t = TOOTH_IMP[0] + (TOOTH_IMP[1] - TOOTH_IMP[0]) * np.where(x < 0.5, 2 * x * x, 1 - 2 * (1 - x) ** 2)
-        fric_l, fric_m, im = self.fric_l, self.fric_m, self.im
-        b, lo, hi, diag = [], [], [], []
-        for kind, j in self.cons:
-            if kind == "L":
-                b.append(-SOFT_B * v[:, j] - a0l[j])
-                lo.append(-fric_l[:, j]), hi.append(fric_l[:, j])
-                imp = SOFT_IMPEDANCE
-            elif kind == "M":
-                b.append(-SOFT_B * vm[:, j] - a0m[:, j])
-                lo.append(-fric_m[:, j]), hi.append(fric_m[:, j])
-                imp = SOFT_IMPEDANCE
-            else:
-                jv, ja = sv[:, j] * (v[:, j] - vm[:, j]), sv[:, j] * (a0l[j] - a0m[:, j])
-                b.append(-TOOTH_B * jv + TOOTH_K * imp_t[:, j] * pen[:, j] - ja)
-                lo.append(0.0), hi.append(np.where(touch[:, j], np.inf, 0.0))
-                imp = imp_t[:, j]
-            diag.append(_cons_inverse_inertia((kind, j), (kind, j), ml, im, sv[:, j], sv[:, j])
-                        + (1.0 - imp) / imp * self.a0diag[(kind, j)])
-        return b, lo, hi, diag
-
-    def _solve(self, b, lo, hi, diag, ml, sv):
-        """The constraint forces: projected Gauss-Seidel over the coupled constraints."""
-        cons, im = self.cons, self.im
-        pairs = [[(k, _cons_inverse_inertia(cons[i], cons[k], ml, im, sv[:, cons[i][1]], sv[:, cons[k][1]]))
-                  for k in ks] for i, ks in enumerate(self.couplings)]
-        f = [np.zeros(len(self.rows)) for _ in cons]
-        for sweep in range(SOLVER_SWEEPS if len(cons) > 1 else 1):
-            for i in range(len(cons)):
-                g = b[i]
-                for k, a_ik in pairs[i]:
-                    g = g - a_ik * f[k]
-                f[i] = np.minimum(np.maximum(g / diag[i], lo[i]), hi[i])
-        return f
+        v[0] += dt * gl[0] / (mcc + self.dt_damp_l[0])
+        m11, m12, m22 = femur_tibia_inverse(mff + self.dt_damp_l[1], dft, mtt + self.dt_damp_l[2])
+        v[1] += dt * (m11 * gl[1] + m12 * gl[2])
+        v[2] += dt * (m12 * gl[1] + m22 * gl[2])
+        motor_v = {k: solve.gather(vm, k) + dt * gm[k] / self.motor_inertia_dt[k] for k in slots}
+        motor_q = {k: solve.gather(qm, k) + dt * motor_v[k] for k in slots}
+        q += dt * v
+        vm[:] = v
+        qm[:] = q
+        for k in slots:
+            solve.scatter(vm, k, motor_v[k])
+            solve.scatter(qm, k, motor_q[k])
 
 
-def run(plant, p, goal_ticks, q, v, qm, vm, out) -> None:
+def run(plant, p, goal_ticks, q, v, qm, vm, out, ticks: tuple[int, int] | None = None) -> None:
     """Replay rows of the leg over goal_ticks (n, R, 3) from the state (q, v) of the links and
-    (qm, vm) of the motors, advanced in place; out[k] (k >= 1) receives the measured angles."""
+    (qm, vm) of the motors (R, 3), advanced in place; out[k] (k >= 1) receives the measured
+    angles. `ticks` (first, last): replay only from tick `first` (the state then) to `last`."""
     steps = LegSteps(plant, p, goal_ticks.shape[1])
     substeps = steps.substeps
-    for k in range(1, goal_ticks.shape[0]):
+    table = steps.goal_table(goal_ticks)
+    first, last = ticks or (0, goal_ticks.shape[0] - 1)
+    qt, vt, qmt, vmt = (np.ascontiguousarray(x.T) for x in (q, v, qm, vm))
+    for k in range(first + 1, last + 1):
         for sub in range(substeps):
-            tau = steps.servo_torque(steps.goal(goal_ticks, (k - 1) * substeps + sub), q, v, vm)
-            dm = mass_terms(p, (q[:, 0], q[:, 1], q[:, 2]), (v[:, 0], v[:, 1], v[:, 2]))
-            steps.step(tau, dm, q, v, qm, vm)
-        out[k] = q + p.offset
+            tau = steps.servo_torque(steps.goal(table, (k - 1) * substeps + sub), qt, vt, vmt)
+            steps.step(tau, steps.terms(qt, vt), qt, vt, qmt, vmt)
+        out[k] = (qt + steps.offset).T
+    q[:], v[:], qm[:], vm[:] = qt.T, vt.T, qmt.T, vmt.T
+
+
+def select_rows(p, rows):
+    """The folded per-row parameters `p` of the given rows only."""
+    def pick(x):
+        if isinstance(x, LegDynamics):
+            return replace(x, com=tuple(c[rows] for c in x.com), mass=tuple(m[rows] for m in x.mass))
+        if isinstance(x, tuple):
+            return tuple(pick(e) for e in x)
+        return x[rows] if isinstance(x, np.ndarray) else x
+
+    return replace(p, **{f.name: pick(getattr(p, f.name)) for f in fields(p)})
+
+
+GUESS_LEAD_TICKS = 5  # ticks every guess runs before each group's lead is picked
+GUESS_WINDOW = 5  # ticks between checks for guesses that can no longer be the best
+GUESS_MIN_ROWS = 1500  # below this many rows one plain replay costs less than the stages
+
+
+def run_guesses(plant, p, goal_ticks, q, v, qm, vm, out, target, groups: int, tie: tuple[float, float]) -> None:
+    """`run` for rows that are guesses of G = `groups` groups (guess-major: row g * G + i),
+    where what matters is which guesses of each group come closest to `target` (n, R, 3) in
+    summed squared error (within the tolerance `tie` = (relative, absolute) of the best).
+
+    Each group's lead (the guess closest after GUESS_LEAD_TICKS) is replayed to the end first;
+    the other guesses then stop as soon as their error so far exceeds the lead's whole error
+    beyond the tolerance (the error only grows), and their rows of `out` from there on are
+    +inf. Rows that do not stop are replayed exactly as `run` replays them."""
+    n, rows = goal_ticks.shape[0], goal_ticks.shape[1]
+    last = n - 1
+    if rows < GUESS_MIN_ROWS or last <= GUESS_LEAD_TICKS + GUESS_WINDOW:
+        run(plant, p, goal_ticks, q, v, qm, vm, out)
+        return
+
+    def replay(sel, first, end):
+        state = [x[sel] for x in (q, v, qm, vm)]
+        part = out[:, sel]
+        run(plant, select_rows(p, sel), goal_ticks[:, sel], *state, part, (first, end))
+        for x, y in zip((q, v, qm, vm), state):
+            x[sel] = y
+        out[first + 1:end + 1, sel] = part[first + 1:end + 1]
+        return ((part[first + 1:end + 1] - target[first + 1:end + 1, sel]) ** 2).sum(axis=(0, 2))
+
+    everyone = np.arange(rows)
+    error = ((out[0] - target[0]) ** 2).sum(axis=1) + replay(everyone, 0, GUESS_LEAD_TICKS)
+    lead = error.reshape(-1, groups).argmin(axis=0) * groups + np.arange(groups)
+    error[lead] += replay(lead, GUESS_LEAD_TICKS, last)
+    # a guess whose error so far exceeds this cannot be within the tolerance of the best
+    # (margin 1e-9 for the different order of summation)
+    bound = (error[lead] * (1 + tie[0]) + tie[1]) * (1 + 1e-9)
+    active = np.setdiff1d(everyone, lead)
+    t = GUESS_LEAD_TICKS
+    while active.size:
+        off = error[active] > bound[active % groups]
+        out[t + 1:, active[off]] = np.inf
+        active = active[~off]
+        if t == last or not active.size:
+            break
+        end = min(t + GUESS_WINDOW, last)
+        error[active] += replay(active, t, end)
+        t = end

@@ -18,7 +18,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from estimator.dynamic import _ARRAY, LegDynamics
-from lab.gap.leg_physics import run
+from lab.gap.leg_physics import run, run_guesses
 from lab.gap.plant import EffectSite, Effects, ParamSpec, Segment
 from gait.robot import JOINT_NAMES, LEG_NAMES, Robot, load_robot
 from hal.ax12 import CENTER_TICK, MAX_TICK, RAD_PER_TICK, quantize_slope
@@ -30,6 +30,7 @@ MAX_DELAY = 0.1  # s, upper bound of the delay parameters
 START_GUESSES = 7  # motor places across the play tried on a segment's history (LegPlant._start_state)
 MOTOR_SPEED_GUESSES = (-1.0, 0.0, 1.0)  # rad/s, motor speed relative to the link's, times each place
 MIN_HISTORY = 10  # rows of history needed to fit them
+GUESS_TIE = (1e-6, 1e-12)  # guesses within this (relative, absolute) of the best history match tie
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,9 @@ class LegPlant:
         )
 
     def effect_sites(self) -> tuple[EffectSite, ...]:
+        """The candidates. Every point inside their bounds is a physical leg: a payload takes
+        at most 80 % of a link's mass away, and a negative extra friction or damping (a gear
+        running easier than the reference's) at most what the calibrated gear has."""
         r = self.robot
         out = []
         for j, name in enumerate(JOINT_NAMES):
@@ -212,21 +216,23 @@ class LegPlant:
     def simulate_pairs(self, segments: Sequence[Segment],
                        pairs: Sequence[tuple[Mapping[str, float], Effects]]) -> list[list[np.ndarray]]:
         """Like simulate_many, each set with its own calibration (batched calibration fits).
-        Sets with a backlash run in their own pass: they need 1 ms steps, the coupled
-        constraint solve and the start-state fit, the others do not."""
+        Sets run in one pass per number of joints with a backlash: those with play need 1 ms
+        steps, the coupled constraint solve and the start-state fit, the others do not. A
+        set's replay does not depend on which others share its pass."""
         if not segments or not pairs:
             return [[] for _ in pairs]
         for s in segments:
             if s.set.ndim != 2 or s.set.shape[1] != 3 or s.meas.shape != s.set.shape or len(s) < 2:
                 raise ValueError("leg plant segments must be (n >= 2, 3) set and meas arrays")
         folds = [self._fold(c, e) for c, e in pairs]
-        loose = [i for i, f in enumerate(folds) if (f.play > 0).any()]
-        firm = [i for i, f in enumerate(folds) if not (f.play > 0).any()]
+        passes: dict[int, list[int]] = {}
+        for i, f in enumerate(folds):
+            passes.setdefault(int((f.play > 0).sum()), []).append(i)
         out: list = [None] * len(pairs)
-        for group in (firm, loose):
-            if group:
-                for i, sims in zip(group, self._simulate_folds(segments, [folds[i] for i in group])):
-                    out[i] = sims
+        for loose in sorted(passes):
+            group = passes[loose]
+            for i, sims in zip(group, self._simulate_folds(segments, [folds[i] for i in group])):
+                out[i] = sims
         return out
 
     def _simulate_folds(self, segments: Sequence[Segment], folds: list[_Folded]) -> list[list[np.ndarray]]:
@@ -310,11 +316,12 @@ class LegPlant:
         qmh, vmh = qh + frac * (pk.play / 2), vh + dvm * (pk.play > 0)
         out = np.empty_like(hq)
         out[0] = hq[0]
-        run(self, pk, ticks, qh, vh, qmh, vmh, out)
+        # guesses far from the best stop early (their sse is then +inf; they are not tied)
+        run_guesses(self, pk, ticks, qh, vh, qmh, vmh, out, hq, M * S, GUESS_TIE)
         sse = ((out - hq) ** 2).sum(axis=(0, 2)).reshape(K, M * S)
         # a history that does not tell (a still link) keeps the guess nearest the gravity side
         prior = np.abs(qmh - qh - np.tile(resting - q, (K, 1))).sum(axis=1).reshape(K, M * S)
-        tied = sse <= sse.min(axis=0) * (1 + 1e-6) + 1e-12
+        tied = sse <= sse.min(axis=0) * (1 + GUESS_TIE[0]) + GUESS_TIE[1]
         best = np.where(tied, prior, np.inf).argmin(axis=0) * (M * S) + np.arange(M * S)
         # the whole leg's state from the replay: the loose link is pushed by the others
         has = np.tile(lengths >= MIN_HISTORY, M)[:, None] & play.any(axis=1, keepdims=True)

@@ -143,6 +143,9 @@ def _markdown(r: dict, joints) -> str:
     for i, c in enumerate(r["candidates"], 1):
         ps = ", ".join(f"{k}={x:.4g}" for k, x in c["params"].items())
         L.append(f"| {i} | {c['effect']} | {c['site']} | {ps} | {_mrad(c['gap_after']['total'])} | {_pct(c['shrink'])} |")
+    if r.get("refused"):
+        L += ["", "Refused (the plant cannot replay them):", ""]
+        L += [f"* {c['effect']}:{c['site']} ({c['stage']}): {c['reason']}" for c in r["refused"]]
     if r["combination_steps"]:
         L += ["", "Greedy combination steps: " + "; ".join(
             "+".join(f"{e['effect']}:{e['site']}" for e in s["effects"]) + f" -> {_pct(s['shrink'])}"

@@ -70,3 +70,26 @@ def test_a_dead_worker_leaves_the_leg_on_its_last_model_and_says_why(model, work
     drive(est, 3)  # submits go nowhere; decisions go on
     np.testing.assert_array_equal(est.params(0), before)
     assert worker.failed is not None and "adaptation worker" in worker.failed
+
+
+def test_a_legs_setup_crosses_the_pipe_once_and_a_started_worker_takes_the_first_swing(model, worker):
+    worker.start()  # as the daemon does at start-up
+    worker.wait_idle()
+    sent = []
+    conn = worker._conn
+    assert conn is not None, "start() spawned the child before any swing"
+
+    class Spy:
+        def send(self, msg):
+            sent.append(msg)
+            conn.send(msg)
+
+        def __getattr__(self, name):
+            return getattr(conn, name)
+
+    worker._conn = Spy()
+    est = FreeRunEstimator(model, worker=worker)
+    drive(est, 4, after_submit=worker.wait_idle)
+    assert len(sent) >= 2 and sent[0][1] is not None
+    assert all(setup is None for _, setup, _ in sent[1:]), "later swings send the segment alone"
+    assert est.adaptation_updates(0) > 0

@@ -94,3 +94,47 @@ def test_all_legs_at_once_is_each_leg_on_its_own():
             assert np.allclose(each[:3], KIN[0].ik_nearest(KIN[0].body_to_leg(feet[0])), atol=1e-12)
     with pytest.raises(UnreachableError, match="not finite"):
         ik_nearest_all(KIN, np.full((6, 3), np.nan))
+
+
+def test_the_tick_s_float_forward_kinematics_is_fk_body_to_the_bit():
+    rng = np.random.default_rng(4)
+    for k in KIN:
+        for _ in range(500):
+            q = rng.uniform(k.lower, k.upper)
+            assert k.foot_body(*q.tolist()) == tuple(k.leg_to_body(k.fk(q)).tolist())
+            assert k.fk_body(q).tolist() == k.leg_to_body(k.fk(q)).tolist()
+
+
+def test_ik_of_all_legs_takes_an_array_or_rows_of_floats():
+    feet = np.array([k.leg_to_body((0.12, 0.0, -0.09)) for k in KIN])
+    assert ik_nearest_all(KIN, feet).tolist() == ik_nearest_all(KIN, feet.tolist()).tolist()
+
+
+def _reference_nearest_angles(k, x, y, z):
+    """The nearest-point IK as first written (min/max clamps), for the bit-for-bit check."""
+    a_c, a_f, a_t = k.a_c, k.a_f, k.a_t
+    rho = math.hypot(x, y)
+    tc = math.atan2(y, x) if rho > 1e-6 else 0.0
+    r = rho - a_c
+    d = math.hypot(r, z)
+    d_min, d_max = abs(a_t - a_f) * 1.0001, (a_f + a_t) * 0.9999
+    if d < 1e-9:
+        r, z, d = d_min, 0.0, d_min
+    kk = min(max(d, d_min), d_max) / d
+    r = max(a_c + r * kk, 1e-3) - a_c
+    z *= kk
+    s = min(max((r * r + z * z - a_f * a_f - a_t * a_t) / (2.0 * a_f * a_t), -1.0), 1.0)
+    tt = math.asin(s)
+    tf = math.atan2(z, r) - math.atan2(-a_t * math.cos(tt), a_f + a_t * s)
+    tf = (tf + math.pi) % (2 * math.pi) - math.pi
+    lo, hi = k.lower.tolist(), k.upper.tolist()
+    return tuple(min(max(v, a), b) for v, a, b in zip((tc, tf, tt), lo, hi))
+
+
+def test_the_nearest_point_ik_is_its_reference_to_the_bit_inside_and_outside_the_workspace():
+    rng = np.random.default_rng(9)
+    for k in KIN:
+        for _ in range(3000):
+            p = rng.normal(0.0, 0.15, 3)
+            assert k.nearest_angles(*p.tolist()) == _reference_nearest_angles(k, *p.tolist())
+        assert k.nearest_angles(0.0, 0.0, 0.0) == _reference_nearest_angles(k, 0.0, 0.0, 0.0)

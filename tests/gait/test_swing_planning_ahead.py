@@ -1,5 +1,5 @@
-"""Swings are planned during the body phase, one per tick, so no tick plans a whole frame; the
-paths walked are exactly the ones planning at the frame start would give."""
+"""Swings are planned during the body phase, a piece at a time, so no tick plans a whole swing;
+the paths walked are exactly the ones planning at the frame start would give."""
 import numpy as np
 import pytest
 
@@ -11,31 +11,45 @@ from gait.robot import load_robot
 ROBOT = load_robot()
 
 
-def _count_plans(monkeypatch):
-    calls = []
-    real = strides_module.plan_swing
+def _count_planning(monkeypatch):
+    """-> (whole plans, pieces of plans): the calls of plan_swing and the resumptions of the
+    plan_swing_steps generators."""
+    whole, pieces = [], []
+    real_plan, real_steps = strides_module.plan_swing, strides_module.plan_swing_steps
 
     def counting(*a, **k):
-        calls.append(1)
-        return real(*a, **k)
+        whole.append(1)
+        return real_plan(*a, **k)
+
+    def counting_steps(*a, **k):
+        inner = real_steps(*a, **k)
+        while True:
+            pieces.append(1)
+            try:
+                next(inner)
+            except StopIteration as done:
+                return done.value
+            yield
 
     monkeypatch.setattr(strides_module, "plan_swing", counting)
-    return calls
+    monkeypatch.setattr(strides_module, "plan_swing_steps", counting_steps)
+    return whole, pieces
 
 
 @pytest.mark.parametrize("gait", ["tripod", "wave", "pentapod"])
-def test_no_tick_plans_more_than_one_swing_once_walking(monkeypatch, gait, standing_controller):
+def test_no_tick_plans_more_than_a_piece_of_a_swing_once_walking(monkeypatch, gait, standing_controller):
     c, q = standing_controller(gait=gait)
     c.walk(1.0, 0.0, 0.1)
     for _ in range(200):  # the first frame plans at its start: nothing was ahead of it
         q = c.step(q).copy()
-    calls = _count_plans(monkeypatch)
+    whole, pieces = _count_planning(monkeypatch)
     frames = c.frame
     for _ in range(1500):
-        before = len(calls)
+        before = len(pieces)
         q = c.step(q).copy()
-        assert len(calls) - before <= 1
-    assert c.frame - frames >= 5
+        assert len(pieces) - before <= 1
+    assert not whole  # every frame found its swings planned ahead
+    assert len(pieces) > 0 and c.frame - frames >= 5
 
 
 def test_planned_ahead_swings_equal_swings_planned_at_the_frame_start(standing_controller):
@@ -67,7 +81,7 @@ def _target(c, leg):
 def test_a_new_velocity_during_the_body_phase_is_planned_for_not_the_stale_plan(standing_controller):
     c, q = standing_controller(gait="tripod")
     c.walk(1.0, 0.0, 0.0)
-    while not (c.phase is FramePhase.BODY and c._body.tick > 10):
+    while not (c.phase is FramePhase.BODY and c._body is not None and c._body.tick > 10):
         q = c.step(q).copy()
     c.walk(-1.0, 0.0, 0.0)  # after the next frame's swings were planned ahead
     while c.phase is FramePhase.BODY:

@@ -114,7 +114,7 @@ def test_report_shows_the_must_show_table_and_embeds_its_figures(tmp_path):
     figs = cb_report.figures(doc)
     assert set(figs) == set(cb_report.FIGURES) and all(f.startswith(b"\x89PNG") for f in figs.values())
     md = cb_report.render(doc, str(tmp_path / "fig"), str(tmp_path / "r.md"), "scarab experiment contact-benchmark")
-    assert "## Must show (issue 6)" in md
+    assert "## The claim: every leg modification, trained on the unmodified leg only" in md
     assert "| weight(t) | oe, adapted |" in md and "| weight(t) | linear |" in md
     assert "n/a (no online adaptation)" in md
     assert "![contact-benchmark-recall](fig/contact-benchmark-recall.png)" in md
@@ -171,7 +171,7 @@ def test_quick_benchmark_end_to_end(tmp_path, capsys, scarab):
     for kind, e in doc["estimators"].items():
         assert e["prediction_us_per_leg"]["calls"] > 0 and e["prediction_us_per_leg"]["mean"] > 0
     report = (plots / "contact-benchmark.md").read_text()
-    assert "## Must show (issue 6)" in report
+    assert "## The claim: every leg modification, trained on the unmodified leg only" in report
     for stem in cb_report.FIGURES:
         assert (plots / f"{stem}.png").read_bytes().startswith(b"\x89PNG")
         assert f"({stem}.png)" in report

@@ -4,7 +4,6 @@ segmentation never spans a gap, bad input gets a clear error. The withheld-effec
 tests/test_gap_withheld.py (slow)."""
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +15,7 @@ from lab.datasets import DatasetSpec, collect, write_dataset
 from lab.gap import checks
 from lab.gap.fit import grid_search, least_squares_fit, residuals, zoom_search
 from lab.gap.leg_plant import LegPlant
-from lab.gap.plant import EffectSite, ParamSpec, Plant, Segment
+from lab.gap.plant import ParamSpec, Plant, Segment
 from lab.gap.segments import make_segments, split
 from lab.logio import JointLog, read_log
 from hal.ax12 import RAD_PER_TICK

@@ -1,5 +1,5 @@
 """`scarab bench soak`: the daemon walks the robot served by the wire-level emulator with bus
-faults; a short run checks the scarab-bench-soak/1 JSON (the 10-minute run is the lead's, on a
+faults; a short run checks the scarab-bench-soak/2 JSON (the 10-minute run is the lead's, on a
 quiet machine). Bad arguments are one line and exit 2, with no JSON left behind."""
 from __future__ import annotations
 
@@ -60,9 +60,13 @@ def test_a_short_soak_walks_through_bus_faults_without_a_crash_and_accounts_for_
     # host most ticks overrun (a CI run here measured 10-17 ms per bus cycle), so few remain.
     assert j["n"] > 0 and 0 <= j["p50"] <= j["p99"] <= j["p999"] <= j["max"]
     assert res["loop"]["phase_us"]["read"]["n"] == t["received"]  # where each tick's time went
-    assert res["loop"]["host_floor"]["jitter_us"]["n"] > 100  # the bare sleeper ran first
+    floor = res["loop"]["host_floor"]  # the bare sleeper ran before and after the soak
+    assert floor["before"]["jitter_us"]["n"] > 100 and floor["after"]["jitter_us"]["n"] > 100
+    assert floor["windows"] == 2 and 0.0 <= floor["missed_deadline_rate"] <= 1.0
+    assert res["loop"]["jitter_over_floor_p99_us"] == pytest.approx(j["p99"] - floor["jitter_us"]["p99"])
+    assert res["checks"]["no_budget_fallbacks"] == (not ({"budget", "hard_limit"} & set(res["estimator_fallbacks"])))
     assert res["safety_actions"]["count"] == len(res["safety_actions"]["list"])
     assert res["events"].get("safety", 0) == res["safety_actions"]["count"]
     assert res["verdict"] in ("pass", "fail", "not judged (no SCHED_FIFO)")
-    assert "loadavg_start" in res["machine"] and res["targets"]["fifo_jitter_p99_us"] == 200.0
+    assert "loadavg_start" in res["machine"] and res["targets"]["jitter_over_floor_p99_us"] == 100.0
     assert "soak 0.34 min" in r.stdout

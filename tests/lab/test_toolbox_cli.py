@@ -41,3 +41,31 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path):
         assert r.returncode == 2, (args, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert not out.exists()
+
+
+def _parsers(parser, path=("scarab",)):
+    import argparse
+
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _parsers(sub, (*path, name))
+
+
+def test_every_option_with_a_default_shows_it_in_help():
+    import argparse
+
+    from lab.cli.toolbox import build_parser
+
+    missing = []
+    for path, parser in _parsers(build_parser()):
+        text = parser.format_help()
+        for a in parser._actions:
+            if not a.option_strings or a.nargs == 0 or a.default in (None, [], (), argparse.SUPPRESS):
+                continue
+            shown = parser._get_formatter()._expand_help(a) if a.help else ""
+            if "default" not in shown:
+                missing.append(f"{' '.join(path)} {a.option_strings[-1]}")
+        assert "--help" in text
+    assert not missing, missing

@@ -69,7 +69,7 @@ def test_keygen_writes_a_zeromq_certificate_pair_with_a_private_secret(tmp_path,
     again = scarabctl_here(capsys, "keygen", str(tmp_path), "--name", "laptop")
     assert again.returncode == 2 and "already exists" in again.stderr and again.stderr.count("\n") == 1
     assert load_secret_key(secret) == pair  # never overwritten
-    bad = scarabctl_here(capsys, "keygen", str(tmp_path / "missing"))
+    bad = scarabctl_here(capsys, "keygen", str(public))  # a missing folder is made (test_ctl_fixes.py)
     assert bad.returncode == 2 and "not a directory" in bad.stderr
     assert scarabctl_here(capsys, "keygen", str(tmp_path), "--name", "../evil").returncode == 2
 
@@ -171,7 +171,7 @@ def test_curve_daemon_serves_an_authorized_client_and_refuses_others(start_daemo
     r = scarabctl(*common, *keyed, "status")
     assert r.returncode == 0 and "lifecycle active" in r.stdout, r.stderr
     r = scarabctl(*common, "status")
-    assert r.returncode == 1 and "no reply" in r.stderr
+    assert r.returncode == 1 and "no reply" in r.stderr and "--server-key/--client-key" in r.stderr  # the hint
     r = scarabctl_here(capsys, *common, "--server-key", str(kdir / "server.key"), "status")
     assert r.returncode == 2 and "--client-key" in r.stderr
 
@@ -184,6 +184,9 @@ def test_curve_daemon_serves_an_authorized_client_and_refuses_others(start_daemo
                        "--duration", "1", *keyed)
     assert r.returncode == 0, r.stderr
     assert len(read_recording(tmp / "keyed.mcap").ticks) > 10
+    r = scarabctl(*common, "record", "--mcap", str(tmp / "after.mcap"), "--duration", "1", *keyed)  # keys last
+    assert r.returncode == 0, r.stderr
+    assert len(read_recording(tmp / "after.mcap").ticks) > 10
     r = run_in_process(recorder, capsys, "--telemetry", d.telemetry, "--mcap", str(tmp / "clear.mcap"),
                        "--duration", "1", "--wait", "1")
     assert r.returncode == 1 and "no telemetry" in r.stderr and not (tmp / "clear.mcap").exists()

@@ -93,7 +93,10 @@ def test_an_alarm_shutdown_in_health_counts_as_a_failed_servo():
     assert a.kind == "five_legs" and a.fields["why"] == "alarm shutdown" and a.fields["leg"] == "LM"
 
 
-def test_lifted_needs_lifted_s_of_unloaded_legs_and_landed_needs_landed_s_of_weight():
+def test_lifted_needs_lifted_s_of_unloaded_legs_and_landed_needs_landed_s_on_its_feet():
+    from scarabd.trunk_state import TrunkReading
+
+    on_its_feet, hanging = TrunkReading(0.85, 0.85, 0.0, 0.074, 6), TrunkReading(-0.25, 0.25, math.pi, 0.08, 6)
     w = SafetyWatch(SafetyConfig(lifted_s=0.2, landed_s=0.3), period_s=0.01)
     for _ in range(19):
         assert w.on_stance(-0.02, 6) == ()
@@ -102,9 +105,10 @@ def test_lifted_needs_lifted_s_of_unloaded_legs_and_landed_needs_landed_s_of_wei
         assert w.on_stance(-0.02, 6) == ()
     (a,) = w.on_stance(-0.02, 6)
     assert a.kind == "lifted" and w.lifted
+    assert all(w.on_trunk(hanging) == () for _ in range(100))  # still in the air
     for _ in range(29):
-        assert w.on_stance(0.3, 6) == ()
-    (a,) = w.on_stance(0.3, 6)
+        assert w.on_trunk(on_its_feet) == ()
+    (a,) = w.on_trunk(on_its_feet)
     assert a.kind == "landed" and not w.lifted
 
 
@@ -134,6 +138,11 @@ def test_safety_config_keys_are_validated():
         parse_config({"safety": {"on_servo_lost": "limp"}})
     with pytest.raises(ConfigError, match="temperature_reduce_c < temperature_stop_c"):
         parse_config({"safety": {"temperature_reduce_c": 64, "temperature_stop_c": 62}}).check()
+    trunk = parse_config({"safety": {"flipped_support": -0.3, "tilt_limit_rad": 0.5, "flipped_torque": 0.7}})
+    c = trunk.safety_config()
+    assert (c.flipped_support, c.tilt_limit_rad, c.flipped_torque) == (-0.3, 0.5, 0.7)
+    with pytest.raises(ConfigError, match="supported"):
+        parse_config({"safety": {"supported": 3.0}})
 
 
 # --- five legs and the hold in the pure controller --------------------------------------------------------
@@ -354,6 +363,14 @@ def test_daemon_a_dead_servo_stops_the_robot_safely_by_default(start_daemon, sub
     assert any(m["event"] == "servo_lost" for m in seen)
     assert seen[-1]["joints"] == ["RM.tibia"] and seen[-1]["reason"] == "servo lost"
     d.wait_for(lambda s: s["lifecycle"] == "inactive" and s["torque"] is False, what="seated, torque off")
+    refused = d.ctl("stand")
+    assert refused.returncode != 0 and "RM.tibia" in refused.stderr  # the servo is still lost
+    # the way back from the drill: the servo answers again, the daemon finds it, the robot stands
+    cleared = d.call("inject", fault="clear", target="RM.tibia")
+    assert any("RM.tibia" in line for line in cleared["cleared"]), cleared
+    events_until(sub, lambda m: m["event"] == "servo_found")
+    d.stand()
+    assert d.status()["robot"]["state"] == "standing"
 
 
 @needs_world
