@@ -15,6 +15,12 @@ class UserError(Exception):
     """A mistake in the user's input: reported as one line on stderr, exit status 2."""
 
 
+def _shows_a_default(action: argparse.Action) -> bool:
+    """An option that takes a value and has a default worth printing (not None, not empty)."""
+    return (bool(action.option_strings) and action.nargs != 0
+            and action.default is not argparse.SUPPRESS and action.default not in (None, [], ()))
+
+
 class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter):
     """--help that gives every option's default: "(default: X)" is appended to an option that
     takes a value, unless its help already says what the default is (the word "default") or
@@ -23,8 +29,7 @@ class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if (not action.option_strings or action.nargs == 0 or "default" in text
-                or action.default in (None, [], ()) or action.default is argparse.SUPPRESS):
+        if not _shows_a_default(action) or "default" in text:
             return text
         return text + " (default: %(default)s)"
 
@@ -39,8 +44,7 @@ class DefaultsArgumentParser(argparse.ArgumentParser):
 
     def add_argument(self, *args, **kwargs):
         action = super().add_argument(*args, **kwargs)
-        if action.help is None and action.option_strings and action.nargs != 0 \
-                and action.default not in (None, [], (), argparse.SUPPRESS):
+        if action.help is None and _shows_a_default(action):
             action.help = "default: %(default)s"  # argparse shows no help line for an option without help
         return action
 

@@ -173,6 +173,27 @@ def telemetry_subscriber(endpoint: str, topics=("state",)):
     return sub
 
 
+def messages_until(sub, predicate, timeout: float = 10.0) -> list[dict]:
+    """Messages from the telemetry subscriber `sub` until one satisfies `predicate` (returned
+    last); AssertionError naming what came, after `timeout`."""
+    import msgpack
+
+    seen = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if sub.poll(100):
+            msg = msgpack.unpackb(sub.recv_multipart()[1])
+            seen.append(msg)
+            if predicate(msg):
+                return seen
+    raise AssertionError(f"none such within {timeout} s; saw {[m.get('event', m.get('type')) for m in seen][-20:]}")
+
+
+def is_safety(action: str):
+    """Predicate for messages_until: the `safety` event of that action."""
+    return lambda m: m.get("event") == "safety" and m.get("action") == action
+
+
 @pytest.fixture
 def subscribe():
     socks = []
@@ -233,3 +254,22 @@ def standing_controller():
 def error_line(capsys):
     """error_line() -> the one stderr line a user mistake got since the last call (no traceback)."""
     return lambda: _one_error_line(capsys)
+
+
+@pytest.fixture(scope="module")
+def xl330_runs():
+    """The 16 real XL-330 pendulum runs kept in tests/data/gap (torque on), as BamRuns."""
+    import json
+
+    import numpy as np
+
+    from lab.gap.bam import BamRun
+
+    doc = json.loads((Path(__file__).parent / "data" / "gap" / "xl330-torque-on.json").read_text())
+    runs = []
+    for r in doc["runs"]:
+        goal = np.array(r["goal_position_1e-4rad"]) * 1e-4
+        pos = np.array(r["position_1e-4rad"]) * 1e-4
+        meta = {k: r[k] for k in ("kp", "trajectory", "mass", "length", "vin", "motor", "dt")}
+        runs.append(BamRun(r["file"], meta, np.arange(len(pos)) * r["dt"], goal, pos, np.ones(len(pos), bool)))
+    return runs

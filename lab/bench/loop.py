@@ -37,6 +37,7 @@ def _busy_process() -> subprocess.Popen:
 
 async def _drive(daemon, task, seconds: float, out: dict) -> None:
     from gait.controller import RobotState
+    from scarabd.estimator_slots import EstimatorSlots
 
     while not (hasattr(daemon, "loop") and daemon.loop.started.is_set()):
         if task.done():
@@ -66,20 +67,18 @@ async def _drive(daemon, task, seconds: float, out: dict) -> None:
         out["walked_m"] = float(((pose1[1] - pose0[1]) ** 2 + (pose1[2] - pose0[2]) ** 2) ** 0.5)
         out["turned_rad"] = pose1[4] - pose0[4]
     out["robot_state_at_end"] = sup.ctl.state.value
-    out["estimator_fallbacks"] = fallbacks_by_cause(sup.ctl.estimator)
+    slots = sup.ctl.estimator
+    out["estimator_fallbacks"] = fallbacks_by_cause(slots.leg_report() if isinstance(slots, EstimatorSlots) else {})
     daemon._stop.set()  # the normal shutdown: sit down, torque off
 
 
-def fallbacks_by_cause(slots) -> dict:
-    """Legs on the threshold estimator at the end of a run, counted by cause (budget,
-    hard_limit, raised, ...), and which legs: a fallback for budget is the loop's cost showing."""
-    from scarabd.estimator_slots import EstimatorSlots
-
-    if not isinstance(slots, EstimatorSlots):
-        return {}
+def fallbacks_by_cause(legs: dict) -> dict:
+    """{cause: [legs]} of the legs on the threshold estimator, from a per-leg report
+    (`EstimatorSlots.leg_report()`, or the `estimator.legs` of a status): a fallback for
+    budget is the loop's cost showing."""
     out: dict = {}
-    for leg, r in slots.leg_report().items():
-        if r["fallback"] is not None:
+    for leg, r in legs.items():
+        if r.get("fallback"):
             out.setdefault(r["fallback"]["cause"], []).append(leg)
     return out
 
@@ -284,13 +283,18 @@ CONFIGS = {"fifo_off_idle": (False, False), "fifo_off_load": (False, True),
            "fifo_on_idle": (True, False), "fifo_on_load": (True, True)}
 
 
+def default_floor_seconds(seconds: float) -> float:
+    """Each floor window: a third of a run, at most 20 s."""
+    return min(20.0, seconds / 3.0)
+
+
 def run_all(seconds: float = 60.0, progress=None, pairs: int = MIN_PAIRS, floor_seconds: float | None = None,
             configs: tuple[str, ...] = tuple(CONFIGS)) -> dict:
     """Each configuration (SCHED_FIFO off/on x idle/one busy core) as floor, daemon, floor, ...
     with `pairs` daemon runs of `seconds` of walking and floor windows of `floor_seconds`
     (default: a third of a run, at most 20 s) between them."""
     if floor_seconds is None:
-        floor_seconds = min(20.0, seconds / 3.0)
+        floor_seconds = default_floor_seconds(seconds)
     load_before = os.getloadavg()
     runs = []
     for key in configs:

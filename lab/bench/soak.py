@@ -155,7 +155,7 @@ def account(events: list[dict]) -> tuple[list[dict], list[dict]]:
 def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[float], None] | None = None,
              workdir: str | None = None, floor_seconds: float | None = None) -> dict:
     from lab.bench.floor import run_floor
-    from lab.bench.loop import TARGETS, adjacent_floor, machine_info
+    from lab.bench.loop import TARGETS, adjacent_floor, fallbacks_by_cause, machine_info
     from scarabd.config import DaemonConfig
     from scarabd.ctl import Client, CommandFailed, DaemonUnavailable
 
@@ -261,7 +261,7 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
     over = None if jd["p99"] is None or floor_p99 is None else jd["p99"] - floor_p99
     overrun_rate = tally.overruns / tally.n if tally.n else None
     floor_rate = floor.get("missed_deadline_rate")
-    fallbacks = _fallbacks_by_cause(status)
+    fallbacks = fallbacks_by_cause(((status or {}).get("estimator") or {}).get("legs") or {})
     checks = {
         "no_crash": not crashes,
         "safety_accounted": not unexplained,
@@ -304,16 +304,6 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
         "machine": {**machine_info(), "loadavg_start": list(load_start), "loadavg_end": list(os.getloadavg())},
         "logs": {"scarabd": str(daemon_log), "emulate": str(emu_log)},
     }
-
-
-def _fallbacks_by_cause(status: dict | None) -> dict:
-    """Legs on the threshold estimator at the soak's end by cause, from the daemon's status."""
-    out: dict = {}
-    legs = ((status or {}).get("estimator") or {}).get("legs") or {}
-    for leg, r in legs.items():
-        if r.get("fallback"):
-            out.setdefault(r["fallback"]["cause"], []).append(leg)
-    return out
 
 
 def _terminate(proc: subprocess.Popen | None, timeout: float) -> int | None:

@@ -50,14 +50,19 @@ def _cmd_walk(args) -> int:
     return 0 if result["reached"] else 1
 
 
+def _require_range(option: str, value: float, lo: float, hi: float, value_format: str = "") -> None:
+    """UserError "OPTION must be in [LO, HI], got VALUE" unless lo <= value <= hi."""
+    if not lo <= value <= hi:
+        raise UserError(f"{option} must be in [{lo:g}, {hi:g}], got {value:{value_format}}")
+
+
 def _cmd_bench(args) -> int:
     if args.what == "world":
         from hal.emulator.bench import bench_world
         from hal.emulator.terrain import parse_terrain
 
         check_output_path(args.json)
-        if not 1.0 <= args.seconds <= 600.0:
-            raise UserError(f"--seconds must be in [1, 600], got {args.seconds}")
+        _require_range("--seconds", args.seconds, 1.0, 600.0)
         per_terrain = {}
         for name in ("flat", "rough"):
             per_terrain[name] = bench_world(seconds=args.seconds, terrain=parse_terrain(name, 0))
@@ -71,17 +76,15 @@ def _cmd_bench(args) -> int:
             "machine": per_terrain["flat"].get("machine"),
         }
     elif args.what == "loop":
-        from lab.bench.loop import CONFIGS, MIN_PAIRS, format_row, run_all
+        from lab.bench.loop import CONFIGS, MIN_PAIRS, default_floor_seconds, format_row, run_all
 
         check_output_path(args.json)
-        if not 5.0 <= args.seconds <= 3600.0:
-            raise UserError(f"--seconds must be in [5, 3600], got {args.seconds}")
-        if not 1 <= args.pairs <= 20:
-            raise UserError(f"--pairs must be in [1, 20], got {args.pairs}")
-        if args.floor_seconds is not None and not 1.0 <= args.floor_seconds <= 600.0:
-            raise UserError(f"--floor-seconds must be in [1, 600], got {args.floor_seconds}")
+        _require_range("--seconds", args.seconds, 5.0, 3600.0)
+        _require_range("--pairs", args.pairs, 1, 20)
+        if args.floor_seconds is not None:
+            _require_range("--floor-seconds", args.floor_seconds, 1.0, 600.0)
         configs = tuple(args.config or CONFIGS)
-        floor_s = min(20.0, args.seconds / 3.0) if args.floor_seconds is None else args.floor_seconds
+        floor_s = default_floor_seconds(args.seconds) if args.floor_seconds is None else args.floor_seconds
         total_min = len(configs) * (args.pairs * (args.seconds + 8.0) + (args.pairs + 1) * floor_s) / 60.0
         print(f"bench loop: {len(configs)} configuration(s) x {args.pairs} run(s) of {args.seconds:g} s between "
               f"floors of {floor_s:g} s: about {total_min:.0f} min", file=sys.stderr)
@@ -108,10 +111,8 @@ def _cmd_bench(args) -> int:
         from lab.bench.controller import bench_controller, format_summary
 
         check_output_path(args.json)
-        if not 2.0 <= args.seconds <= 600.0:
-            raise UserError(f"--seconds must be in [2, 600], got {args.seconds}")
-        if not 1 <= args.repeat <= 20:
-            raise UserError(f"--repeat must be in [1, 20], got {args.repeat}")
+        _require_range("--seconds", args.seconds, 2.0, 600.0)
+        _require_range("--repeat", args.repeat, 1, 20)
         try:
             make_estimator(args.estimator, load_robot())
         except (EstimatorSpecError, ModelFormatError, OSError) as exc:
@@ -130,8 +131,7 @@ def _cmd_bench(args) -> int:
         from lab.bench.soak import SoakError, format_summary, run_soak
 
         check_output_path(args.json)
-        if not 0.1 <= args.minutes <= 1440:
-            raise UserError(f"--minutes must be in [0.1, 1440], got {args.minutes:g}")
+        _require_range("--minutes", args.minutes, 0.1, 1440.0, value_format="g")
         try:
             parse_faults(args.faults)
         except FaultSpecError as exc:

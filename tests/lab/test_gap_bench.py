@@ -13,31 +13,18 @@ import numpy as np
 import pytest
 
 from lab.gap import bench_study
-from lab.gap.bam import BamRun, main as bam_main, parse_bam_run, runs_to_log
+from lab.gap.bam import main as bam_main, parse_bam_run, runs_to_log
 from lab.gap.bench_plant import BenchPlantError, load_bench_plant, parse_bench_plant
 from lab.gap.fit import grid_search, least_squares_fit
 from lab.gap.plant import Plant, Segment
 from lab.logio import read_log, write_log
 
-DATA = Path(__file__).parents[1] / "data" / "gap"
 PLANT_TOML = Path(__file__).parents[2] / "lab" / "gap" / "plants" / "xl330-pendulum.toml"
 
 
 @pytest.fixture(scope="module")
 def plant():
     return load_bench_plant(PLANT_TOML)
-
-
-@pytest.fixture(scope="module")
-def real_runs() -> list[BamRun]:
-    doc = json.loads((DATA / "xl330-torque-on.json").read_text())
-    runs = []
-    for r in doc["runs"]:
-        goal = np.array(r["goal_position_1e-4rad"]) * 1e-4
-        pos = np.array(r["position_1e-4rad"]) * 1e-4
-        meta = {k: r[k] for k in ("kp", "trajectory", "mass", "length", "vin", "motor", "dt")}
-        runs.append(BamRun(r["file"], meta, np.arange(len(pos)) * r["dt"], goal, pos, np.ones(len(pos), bool)))
-    return runs
 
 
 def _sweep_segments(n_seg=6, n=200, period=0.005, kp=400.0, seed=0) -> list[Segment]:
@@ -153,8 +140,8 @@ def test_fitting_recovers_a_known_effect(plant, effect, truth, tol):
     assert fitted.effects[0][1] == pytest.approx(truth, abs=tol)
 
 
-def test_segment_kp_comes_from_the_log_header(plant, real_runs):
-    log = runs_to_log([r for r in real_runs if r.meta["trajectory"] == "sin_sin"])
+def test_segment_kp_comes_from_the_log_header(plant, xl330_runs):
+    log = runs_to_log([r for r in xl330_runs if r.meta["trajectory"] == "sin_sin"])
     assert log.meta["kp"] == "mixed"
     # segments cut by the framework carry no header: the plant finds it through check_log
     plant.check_log(log)
@@ -257,11 +244,11 @@ def test_converter_resamples_raw_runs():
 
 
 @pytest.mark.slow  # ~7 s of CPU; 20-28 s wall on the loaded 2-core machine
-def test_real_xl330_held_out_gap_shrinks_with_torque_limit_and_load_friction(plant, real_runs):
+def test_real_xl330_held_out_gap_shrinks_with_torque_limit_and_load_friction(plant, xl330_runs):
     """Fit on kp 100/200/400, test on kp 800 (BAM's --validation_kp): measured 7.8 deg ->
     3.1 deg (60 %) with torque_limit + load_friction, load friction alone on top of the torque
     limit 3.9 -> 3.1 deg; the margins below leave room for optimiser differences."""
-    result = bench_study.study(plant, real_runs, 800, singles=["torque_limit", "load_friction"], max_nfev=20)
+    result = bench_study.study(plant, xl330_runs, 800, singles=["torque_limit", "load_friction"], max_nfev=20)
     models = {m["model"]: m for m in result["models"]}
     nominal = models["nominal"]["test_rmse_rad"]
     assert math.degrees(nominal) > 5.0  # Coulomb-viscous leaves a large held-out gap
@@ -284,12 +271,12 @@ def test_study_cli_rejects_bad_input(tmp_path):
 
 
 @pytest.mark.slow  # a whole diagnosis: ~4 s of CPU
-def test_scarab_gap_diagnoses_converted_bench_logs(tmp_path, real_runs, capsys):
+def test_scarab_gap_diagnoses_converted_bench_logs(tmp_path, xl330_runs, capsys):
     from lab.cli.toolbox import main as scarab_main
 
     ref, target = tmp_path / "ref.csv", tmp_path / "target.csv"
-    write_log(ref, runs_to_log([r for r in real_runs if r.kp != 800]))
-    write_log(target, runs_to_log([r for r in real_runs if r.kp == 800]))
+    write_log(ref, runs_to_log([r for r in xl330_runs if r.kp != 800]))
+    write_log(target, runs_to_log([r for r in xl330_runs if r.kp == 800]))
     out = tmp_path / "gap.json"
     argv = ["gap", str(target), "--reference", str(ref), "--plant", str(PLANT_TOML), "--json", str(out)]
     assert scarab_main(argv) == 0

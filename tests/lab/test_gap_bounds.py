@@ -13,14 +13,13 @@ import numpy as np
 import pytest
 
 from lab.gap import bench_study
-from lab.gap.bam import BamRun, runs_to_log
+from lab.gap.bam import runs_to_log
 from lab.gap.bench_plant import parse_bench_plant
 from lab.gap.diagnose import diagnose
 from lab.gap.leg_plant import LegPlant
 from lab.gap.plant import EffectSite, ParamSpec, Segment
 from lab.gap.report import write_report
 
-DATA = Path(__file__).parents[1] / "data" / "gap"
 PLANT_TOML = Path(__file__).parents[2] / "lab" / "gap" / "plants" / "xl330-pendulum.toml"
 
 
@@ -39,18 +38,6 @@ def _corners(site: EffectSite):
 def _lowest(specs) -> dict:
     """The calibration at its lower bounds: the least inertia, friction and damping."""
     return {p.name: p.lo for p in specs}
-
-
-@pytest.fixture(scope="module")
-def xl330_runs() -> list[BamRun]:
-    doc = json.loads((DATA / "xl330-torque-on.json").read_text())
-    runs = []
-    for r in doc["runs"]:
-        pos = np.array(r["position_1e-4rad"]) * 1e-4
-        meta = {k: r[k] for k in ("kp", "trajectory", "mass", "length", "vin", "motor", "dt")}
-        runs.append(BamRun(r["file"], meta, np.arange(len(pos)) * r["dt"], np.array(r["goal_position_1e-4rad"]) * 1e-4,
-                           pos, np.ones(len(pos), bool)))
-    return runs
 
 
 @pytest.mark.parametrize("mass,length,arm_mass", [(None, None, None),  # the XL-330 bench

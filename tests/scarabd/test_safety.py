@@ -12,7 +12,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from conftest import DAEMON_HAL
+from conftest import DAEMON_HAL, is_safety, messages_until
 from gait.controller import CommandRejected, Controller, LegState, RobotState
 from gait.patterns import gait_pattern, without_leg
 from gait.robot import LEG_NAMES, load_robot
@@ -304,24 +304,6 @@ def test_lockstep_no_safety_action_on_a_long_walk_over_rough_terrain():
 # --- each layer through the daemon: ZeroMQ and inject --------------------------------------------------------
 
 
-def events_until(sub, predicate, timeout=10.0):
-    """Event messages until one satisfies predicate; AssertionError with what came, else."""
-    seen = []
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if sub.poll(100):
-            _, payload = sub.recv_multipart()
-            msg = msgpack.unpackb(payload)
-            seen.append(msg)
-            if predicate(msg):
-                return seen
-    raise AssertionError(f"no such event within {timeout} s; saw {[(m['event'], m) for m in seen]}")
-
-
-def is_safety(action):
-    return lambda m: m["event"] == "safety" and m["action"] == action
-
-
 def walking_daemon(start_daemon, *extra, config=None, tmp_path=None):
     args = ["--fault-injection", *extra]
     if config:
@@ -340,12 +322,12 @@ def test_daemon_a_servo_overheating_mid_walk_gets_less_torque_then_the_robot_sit
     with walk_refresher(d.command, vx=0.02):
         d.wait_for(lambda s: s["robot"]["state"] == "walking", what="walking")
         d.call("inject", fault="servo_overheat", target="LF.femur", value=62.0)
-        seen = events_until(sub, is_safety("reduce_torque"))
+        seen = messages_until(sub, is_safety("reduce_torque"))
         reduce = seen[-1]
         assert reduce["joint"] == "LF.femur" and reduce["temperature_c"] >= 60 and reduce["applied"] is True
         assert d.status()["robot"]["state"] == "walking"  # reduced torque, still walking
         d.call("inject", fault="servo_overheat", target="LF.femur", value=68.0)
-        seen = events_until(sub, is_safety("sit_down"))
+        seen = messages_until(sub, is_safety("sit_down"))
         assert seen[-1]["joint"] == "LF.femur" and 66 <= seen[-1]["temperature_c"] < 70
     s = d.wait_for(lambda s: s["lifecycle"] == "inactive", what="seated, torque off")
     assert s["torque"] is False
@@ -359,7 +341,7 @@ def test_daemon_a_dead_servo_stops_the_robot_safely_by_default(start_daemon, sub
     with walk_refresher(d.command, vx=0.02):
         d.wait_for(lambda s: s["robot"]["state"] == "walking", what="walking")
         d.call("inject", fault="servo_dead", target="RM.tibia")
-        seen = events_until(sub, is_safety("safe_stop"))
+        seen = messages_until(sub, is_safety("safe_stop"))
     assert any(m["event"] == "servo_lost" for m in seen)
     assert seen[-1]["joints"] == ["RM.tibia"] and seen[-1]["reason"] == "servo lost"
     d.wait_for(lambda s: s["lifecycle"] == "inactive" and s["torque"] is False, what="seated, torque off")
@@ -368,7 +350,7 @@ def test_daemon_a_dead_servo_stops_the_robot_safely_by_default(start_daemon, sub
     # the way back from the drill: the servo answers again, the daemon finds it, the robot stands
     cleared = d.call("inject", fault="clear", target="RM.tibia")
     assert any("RM.tibia" in line for line in cleared["cleared"]), cleared
-    events_until(sub, lambda m: m["event"] == "servo_found")
+    messages_until(sub, lambda m: m["event"] == "servo_found")
     d.stand()
     assert d.status()["robot"]["state"] == "standing"
 
@@ -382,7 +364,7 @@ def test_daemon_a_dead_servo_walks_on_five_legs_when_configured(start_daemon, su
     with walk_refresher(d.command, vx=0.02):
         d.wait_for(lambda s: s["robot"]["state"] == "walking", what="walking")
         d.call("inject", fault="servo_dead", target="RM.tibia")
-        seen = events_until(sub, is_safety("five_legs"))
+        seen = messages_until(sub, is_safety("five_legs"))
         assert seen[-1]["leg"] == "RM"
         time.sleep(4.0)
         msgs = []
@@ -408,13 +390,13 @@ def test_daemon_a_lifted_robot_stops_the_gait_holds_and_stands_when_set_down(sta
     with walk_refresher(d.command, vx=0.02) as w:
         d.wait_for(lambda s: s["robot"]["state"] == "walking", what="walking")
         d.call("inject", fault="lift", value=0.1)
-        seen = events_until(sub, is_safety("lifted"))
+        seen = messages_until(sub, is_safety("lifted"))
         assert seen[-1]["stance_legs"] == 6 and seen[-1]["stance_bend_rad"] < seen[-1]["threshold_rad"]
         d.wait_for(lambda s: s["robot"]["state"] == "holding", what="holding")
         with pytest.raises(Exception):
             d.call("walk", vx=0.02, vy=0.0, yaw_rate=0.0)  # no walking in the air
         d.call("inject", fault="lift", value=0.0)
-        events_until(sub, is_safety("landed"))
+        messages_until(sub, is_safety("landed"))
     d.wait_for(lambda s: s["robot"]["state"] == "standing", what="standing again")
     assert d.status()["lifecycle"] == "active"
     assert w.errors  # the refresher's walks were refused while holding
@@ -431,7 +413,7 @@ def test_daemon_the_model_raising_falls_back_and_the_robot_keeps_walking(start_d
     with walk_refresher(d.command, vx=0.02):
         d.wait_for(lambda s: s["robot"]["state"] == "walking", what="walking")
         d.call("inject", fault="estimator_raise", target="all")
-        seen = events_until(sub, lambda m: m["event"] == "estimator_fallback")
+        seen = messages_until(sub, lambda m: m["event"] == "estimator_fallback")
         time.sleep(1.0)
         s = d.status()
     assert s["lifecycle"] == "active" and s["robot"]["state"] == "walking"

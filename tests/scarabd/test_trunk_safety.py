@@ -11,10 +11,9 @@ from __future__ import annotations
 import math
 import time
 
-import msgpack
 import pytest
 
-from conftest import DAEMON_HAL
+from conftest import DAEMON_HAL, is_safety, messages_until
 from gait.controller import CommandRejected, Controller, RobotState
 from gait.robot import load_robot
 
@@ -211,23 +210,6 @@ def test_lockstep_walking_over_rough_ground_never_trips_the_trunk_watch():
 # --- through the daemon, as the issue's user did --------------------------------------------------------
 
 
-def events_until(sub, predicate, timeout=15.0) -> list[dict]:
-    """Messages from `sub` until one satisfies predicate (returned last); AssertionError after timeout."""
-    seen = []
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if sub.poll(100):
-            msg = msgpack.unpackb(sub.recv_multipart()[1])
-            seen.append(msg)
-            if predicate(msg):
-                return seen
-    raise AssertionError(f"none such within {timeout} s; saw {[m.get('event', m.get('type')) for m in seen][-20:]}")
-
-
-def safety_event(action):
-    return lambda m: m["event"] == "safety" and m["action"] == action
-
-
 def one_line(result) -> str:
     lines = result.stderr.strip().splitlines()
     assert result.returncode != 0 and len(lines) == 1 and "Traceback" not in lines[0], result.stderr
@@ -240,13 +222,13 @@ def test_daemon_the_lift_drill_on_rough_terrain_lifted_held_set_down_and_standin
     sub = subscribe(d.telemetry, ("event",))
     d.stand()
     d.call("inject", fault="lift", value=0.1)
-    events_until(sub, safety_event("lifted"))
+    messages_until(sub, is_safety("lifted"), timeout=15.0)
     d.wait_for(lambda s: s["robot"]["state"] == "holding", what="holding")
     time.sleep(2.0)  # the old lift had tipped it over by now
     assert d.status()["pose"]["tilt"] < 0.05
     assert "carry no weight" in one_line(d.ctl("stand"))
     d.call("inject", fault="lift", value=0.0)
-    events_until(sub, safety_event("landed"))
+    messages_until(sub, is_safety("landed"), timeout=15.0)
     s = d.wait_for(lambda s: s["robot"]["state"] == "standing", what="standing again")
     assert s["lifecycle"] == "active" and s["pose"]["tilt"] < 0.1
 
@@ -258,15 +240,16 @@ def test_daemon_a_robot_turned_over_is_seen_within_50_ticks_and_refuses_stand(st
     ticks = subscribe(d.telemetry, ("state",))
     d.stand()
     at = d.call("inject", fault="flip")["ctl_tick"]
-    first = events_until(events, lambda m: m["event"] == "safety")[-1]
+    first = messages_until(events, lambda m: m["event"] == "safety", timeout=15.0)[-1]
     assert first["action"] in ("lifted", "flipped") and first["ctl_tick"] - at <= FLIP_SEEN_WITHIN_TICKS
     assert "on its feet" in one_line(d.ctl("stand"))
-    events_until(events, safety_event("flipped"))
+    messages_until(events, is_safety("flipped"), timeout=15.0)
     line = one_line(d.ctl("stand"))
     assert "upside down" in line and "set it on its feet" in line
-    tick = events_until(ticks, lambda m: m["safety"]["trunk"] == "flipped")[-1]  # the ticks say so too
+    # the ticks say so too
+    tick = messages_until(ticks, lambda m: m["safety"]["trunk"] == "flipped", timeout=15.0)[-1]
     assert tick["robot"]["state"] == "holding"
     d.call("inject", fault="flip")  # righted
-    events_until(events, safety_event("righted"))
+    messages_until(events, is_safety("righted"), timeout=15.0)
     d.wait_for(lambda s: s["robot"]["state"] == "standing", what="standing once righted")
     assert d.status()["pose"]["tilt"] < 0.1
