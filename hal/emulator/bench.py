@@ -3,7 +3,8 @@
 The robot stands on the terrain and every joint follows a small sinusoid around the standing
 pose (different frequency and phase per joint), so the servos, contacts and solver all work.
 Each run builds a fresh world and times only the stepping; the real-time factor reported is the
-median over the runs, and every run is listed.
+median over the runs, and every run is listed with where MuJoCo's own timers put its time
+(mj_step, of it collision and constraint solve) and the contacts and constraint rows per step.
 """
 from __future__ import annotations
 
@@ -36,17 +37,37 @@ def _run(robot: Robot, terrain: Terrain, seconds: float) -> dict:
     q0 = standing_pose(robot)
     world.reset(q0, robot.gait.stand_height + robot.foot_radius + 0.002)
     steps = int(round(seconds / CONTROL_PERIOD))
+    data = world.data
+    for timer in data.timer:  # count the stepping only, not the model's first forward
+        timer.duration, timer.number = 0.0, 0
+    contacts = rows = 0
     start, cpu_start = time.perf_counter(), time.process_time()
     for i in range(steps):
         world.set_goals(_goals(q0, i * CONTROL_PERIOD))
         world.step(CONTROL_PERIOD)
+        contacts += data.ncon
+        rows += data.nefc
     wall = time.perf_counter() - start
     cpu = time.process_time() - cpu_start
     sim = world.time
     # CPU time is reported too: on a shared machine it is less disturbed by other processes.
     return {"sim_seconds": sim, "wall_seconds": wall, "real_time_factor": sim / wall,
             "cpu_seconds": cpu, "cpu_real_time_factor": sim / cpu if cpu > 0 else None,
-            "trunk_height_end": float(world.trunk_position()[2])}
+            "trunk_height_end": float(world.trunk_position()[2]),
+            "mujoco": _mujoco_profile(data, wall, steps, contacts, rows)}
+
+
+def _mujoco_profile(data, wall: float, ticks: int, contacts: int, rows: int) -> dict:
+    """Wall time per physics step inside mj_step and two of its parts (MuJoCo's timers), the
+    share of the run's wall time inside mj_step, and contacts and constraint rows per step."""
+    timer = data.timer
+    step = timer[mujoco.mjtTimer.mjTIMER_STEP]
+    per_step = lambda t: 1e6 * t.duration / max(t.number, 1)  # noqa: E731
+    return {"step_us": per_step(step),
+            "collision_us": per_step(timer[mujoco.mjtTimer.mjTIMER_POS_COLLISION]),
+            "constraint_us": per_step(timer[mujoco.mjtTimer.mjTIMER_CONSTRAINT]),
+            "share_of_wall": step.duration / wall if wall > 0 else None,
+            "contacts_per_step": contacts / max(ticks, 1), "rows_per_step": rows / max(ticks, 1)}
 
 
 def bench_world(seconds: float = 20.0, terrain: Terrain = Flat(), runs: int = 3, robot: Robot | None = None) -> dict:

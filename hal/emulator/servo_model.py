@@ -8,6 +8,11 @@ readouts and runs the slow parts (thermal, overload, voltage, alarm shutdown) ev
 Driven in the load's coordinates (joint angle, velocity, output torque), mapped to the shaft
 through a per-servo mount as the real servo is installed.
 
+A plant that can apply the motor line itself (the MuJoCo world: an affine actuator, evaluated
+in C at every physics step) runs the firmware half of each tick with `drive()`, takes the
+line's coefficients from `motor_line()` and books the torques it applied with `account()`;
+that is `tick()` to the last bit, with half the numpy calls per tick.
+
 The tick, the mount and the chosen numbers: docs/design/emulator.md ("The servo model").
 """
 from __future__ import annotations
@@ -178,6 +183,7 @@ class ServoModel:
         self._w_set = np.full(n, np.inf)
         self._u_ff = np.zeros(n)
         self._kv = SPEED_GAIN * V_REF / servo.no_load_speed
+        self._line_epoch = 0  # bumped whenever the motor line's coefficients may have changed
         self._ring_len = int(round(max_delay / timestep)) + 1
         self._ring = np.zeros((self._ring_len, n), dtype=np.int64)
         self._ring_flat = self._ring.reshape(-1)
@@ -186,13 +192,17 @@ class ServoModel:
         self._delayed = False
         self._k = 0
         self._f = np.zeros(n)
+        self._adc_low, self._adc_high = np.zeros(n), np.full(n, MAX_TICK + 0.5)
         self._pos = np.zeros(n, dtype=np.int64)
         self._idx = np.zeros(n, dtype=np.int64)
         self._ridx = np.zeros(n, dtype=np.int64)
-        self._u = np.zeros(n)  # drive voltage d*V, shaft frame
+        self._drive = np.zeros(n)  # tick()'s drive buffer
+        self._u = self._drive  # drive voltage d*V of the last tick, shaft frame
         self._t1 = np.zeros(n)
         self._t2 = np.zeros(n)
         self._heat = np.zeros(n)  # sum of tau^2 since the last slow update
+        self._log = np.zeros((64, n))  # account()'s torques since the last slow update, from row 1
+        self._logged = 0
         self._ticks = 0
         self._slow_elapsed = 0.0
         self._out = np.zeros(n)
@@ -240,6 +250,7 @@ class ServoModel:
         self.current[:] = 0.0
         self._stall_time[:] = 0.0
         self._heat[:] = 0.0
+        self._logged = 0
         self._ticks = 0
         self._slow_elapsed = 0.0
         self.latch()
@@ -279,6 +290,7 @@ class ServoModel:
         enabled = (self.torque_enable != 0) * self.torque_gain * self.motor.drive_gain
         np.multiply(enabled, self.sign, out=self._ks)
         np.multiply(enabled, self.motor.back_emf, out=self._kc)
+        self._line_epoch += 1
         np.divide(self.sign, RAD_PER_TICK, out=self._pos_gain)
         self._pos_bias[:] = CENTER_TICK + 0.5 + self.sign * (self.offset + self.encoder_offset) / RAD_PER_TICK
         self._capped = bool(np.isfinite(self.torque_cap).any())
@@ -303,27 +315,73 @@ class ServoModel:
     def tick(self, q, qd, out) -> None:
         """One 1 ms firmware + motor step. q: joint angles (the pot is on the output shaft),
         qd: motor shaft speed in joint coordinates; writes the joint torque into `out`."""
-        f, pos, idx, u, t1 = self._f, self._pos, self._idx, self._u, self._t1
-        np.multiply(q, self._pos_gain, out=f)
-        np.add(f, self._pos_bias, out=f)
-        np.maximum(f, 0.0, out=f)
-        np.minimum(f, MAX_TICK + 0.5, out=f)
-        np.copyto(pos, f, casting="unsafe")  # 10-bit ADC: round to the nearest tick
-        goal_base = self._delayed_goal() if self._delayed else self._goal_base
-        np.subtract(goal_base, pos, out=idx)
-        self._lut.take(idx, out=u)  # compliance curve of the integer error
-        if self._speed_ctl:
-            self._limit_speed(qd)
+        u, t1 = self.drive(q, qd, self._drive), self._t1
         # Joint frame: tau = sign * (k_t/R) (u - k_e * sign * qd) = ks * u - kc * qd.
         np.multiply(u, self._ks, out=out)
         np.multiply(qd, self._kc, out=t1)
         np.subtract(out, t1, out=out)
         if self._capped:
             np.clip(out, -self._cap, self._cap, out=out)
+        self._sum_logged_heat()
         np.multiply(out, out, out=t1)
         np.add(self._heat, t1, out=self._heat)
         self._ticks += 1
         self._out = out
+
+    def drive(self, q, qd, out) -> np.ndarray:
+        """The firmware's part of one tick: the potentiometer at joint angles q (10-bit, rounded
+        to a tick), the compliance curve of the integer error and, with a Moving Speed set, the
+        speed regulator (qd: motor speed, joint coordinates). Writes the drive voltage d*V
+        (shaft frame) into `out` and returns it; `motor_line()` makes it a torque."""
+        f, pos, idx = self._f, self._pos, self._idx
+        # Array operands and an unchecked take: the fewest and cheapest numpy calls (each
+        # costs more than its arithmetic at this size); the indices are in range by the clamp.
+        np.multiply(q, self._pos_gain, out=f)
+        np.add(f, self._pos_bias, out=f)
+        np.maximum(f, self._adc_low, out=f)
+        np.minimum(f, self._adc_high, out=f)
+        pos[...] = f  # 10-bit ADC: round to the nearest tick (f >= 0: truncation is the floor)
+        goal_base = self._delayed_goal() if self._delayed else self._goal_base
+        np.subtract(goal_base, pos, out=idx)
+        self._lut.take(idx, out=out, mode="clip")  # compliance curve of the integer error
+        if self._speed_ctl:
+            self._limit_speed(qd, out)
+        self._u = out
+        return out
+
+    def motor_line(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """(gain, damping, cap, epoch) of the motor line in joint coordinates, as latched:
+        tau = clip(gain * u - damping * qd, -cap, cap) for the drive u of `drive()` (cap inf =
+        none). The arrays are live working registers; `epoch` changes whenever they may have
+        changed, so a plant copies them only then."""
+        return self._ks, self._kc, self._cap, self._line_epoch
+
+    def account(self, torques) -> None:
+        """Book the output torques (n, N) a plant applied over n ticks of `drive()`: the
+        `torque` readout, and the heat they make (logged here and summed tick by tick at the
+        next slow update, exactly as `tick()` sums it)."""
+        n = len(torques)
+        if n == 0:
+            return
+        end = self._logged + n
+        if end >= len(self._log):
+            grown = np.zeros((2 * end, self.n))
+            grown[: self._logged + 1] = self._log[: self._logged + 1]
+            self._log = grown
+        self._log[self._logged + 1 : end + 1] = torques
+        self._logged = end
+        self._ticks += n
+        self._out = torques[-1]
+
+    def _sum_logged_heat(self) -> None:
+        """Add the squares of the logged torques to the heat, in tick order (row 0 carries the
+        running sum, so the additions happen in the same order as tick()'s)."""
+        if self._logged:
+            rows = self._log[: self._logged + 1]
+            np.multiply(rows[1:], rows[1:], out=rows[1:])
+            rows[0] = self._heat
+            np.add.reduce(rows, axis=0, out=self._heat)
+            self._logged = 0
 
     def _delayed_goal(self) -> np.ndarray:
         k = self._k % self._ring_len
@@ -335,9 +393,10 @@ class ServoModel:
         self._k += 1
         return self._ring_flat.take(self._ridx)
 
-    def _limit_speed(self, qd) -> None:
-        """Speed regulator: cap |d V| at feed-forward + P on the speed along the drive."""
-        u, t1, t2 = self._u, self._t1, self._t2
+    def _limit_speed(self, qd, u) -> None:
+        """Speed regulator: cap |d V| (in u, in place) at feed-forward + P on the speed along
+        the drive."""
+        t1, t2 = self._t1, self._t2
         np.sign(u, out=t2)  # drive direction, shaft frame
         np.multiply(qd, self.sign, out=t1)
         np.multiply(t1, t2, out=t1)  # speed along the drive direction
@@ -362,6 +421,7 @@ class ServoModel:
             self._slow_elapsed = 0.0
 
     def _slow_update(self, elapsed: float) -> None:
+        self._sum_logged_heat()
         if self._ticks:
             np.sqrt(self._heat / self._ticks, out=self.current)  # rms torque
             self.current /= self.motor.torque_constant

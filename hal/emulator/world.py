@@ -132,14 +132,24 @@ def build_mjcf(robot: Robot, terrain: Terrain, block: bool, mods: Modifications,
     trunk_inertia = _v(m * (sy**2 + sz**2) / 12, m * (sx**2 + sz**2) / 12, m * (sx**2 + sy**2) / 12)
     root = "" if block else '<freejoint name="root"/>'
     trunk_z = BLOCK_HEIGHT if block else robot.gait.stand_height + robot.foot_radius
+    # Solver and collision switches that cost time and change nothing here (docs/design/
+    # world-speed.md): the midphase prunes geom pairs that the few near the ground pass anyway;
+    # the free robot is one kinematic tree, so one constraint island (on the block the six
+    # legs are six islands, solved apart, and the island pass stays).
+    island = "" if block else ' island="disable"'
 
     legs, actuators, tendons, sensors = [], [], [], []
     for leg in robot.legs:
         legs.append(_leg_xml(robot, leg, mods, tendons))
         for joint in JOINT_NAMES:
-            actuators.append(f'<motor name="{leg.name}_{joint}" joint="{leg.name}_{joint}" gear="1"/>')
+            # The servo's motor line, tau = gain * ctrl - damping * qd (explicit, as the servo
+            # model's tick), with ctrl the firmware's drive voltage; World loads the coefficients.
+            actuators.append(f'<general name="{leg.name}_{joint}" joint="{leg.name}_{joint}" gear="1" '
+                             f'gainprm="0" biastype="affine" biasprm="0 0 0"/>')
         sensors.append(f'<contact name="{leg.name}_contact" subtree1="{leg.name}_coxa" num="1" data="found"/>')
     sensors.append('<contact name="trunk_contact" body1="trunk" num="1" data="found"/>')
+    # Right after the contacts, so one copy per physics step records both (World.step).
+    sensors.extend(f'<actuatorfrc actuator="{leg.name}_{joint}"/>' for leg in robot.legs for joint in JOINT_NAMES)
     tendon_xml = f"<tendon>{''.join(tendons)}</tendon>" if tendons else ""
     # The drills' hand (World.lift): a weld of the trunk to the world, off until a lift grips.
     hand_xml = "" if block else (f'<equality><weld name="hand" body1="world" body2="trunk" active="false" '
@@ -148,7 +158,9 @@ def build_mjcf(robot: Robot, terrain: Terrain, block: bool, mods: Modifications,
     return f"""<mujoco model="{robot.name}">
   <compiler angle="radian" autolimits="true" inertiafromgeom="false"/>
   <option timestep="{timestep:.9g}" gravity="0 0 -9.81" integrator="Euler" cone="pyramidal"
-          solver="Newton" iterations="30" ls_iterations="10" tolerance="1e-8"/>
+          solver="Newton" iterations="30" ls_iterations="10" tolerance="1e-8">
+    <flag midphase="disable"{island}/>
+  </option>
   <default>
     <geom contype="2" conaffinity="1" condim="3" friction="{FOOT_FRICTION}"/>
     <default class="terrain"><geom contype="1" conaffinity="2" friction="{FOOT_FRICTION}" rgba="0.6 0.6 0.55 1"/></default>
@@ -268,7 +280,7 @@ class World:
         self.servos.torque_cap[:] = mods.torque_cap
         self.servos.goal_delay[:] = int(round(mods.delay / timestep))
         self.servos.encoder_offset[:] = mods.offset
-        self._contacts = np.zeros(len(LEG_NAMES) + 1)
+        self._contacts = np.zeros(self._nc)
         self.reset(standing_pose(robot), BLOCK_HEIGHT if block else robot.gait.stand_height + robot.foot_radius)
 
     def _index_model(self) -> None:
@@ -284,7 +296,12 @@ class World:
         self._play_dadr = np.array([m.jnt_dofadr[p] if p >= 0 else a for p, a in zip(play, self._dadr)])
         self._play_w = self._has_play.astype(float)
         self._ctrl = d.ctrl  # actuators are declared in canonical order
-        self._sensors = d.sensordata[: len(LEG_NAMES) + 1]
+        # Sensor data: the leg and trunk contacts, then each actuator's force (build_mjcf).
+        self._nc = len(LEG_NAMES) + 1
+        self._sensors = d.sensordata[: self._nc + N_JOINTS]
+        self._record = np.zeros((0, self._nc + N_JOINTS))  # one row per physics step of a step()
+        self._ones = np.ones(0)
+        self._line_epoch = None  # the servo motor line's epoch loaded into the actuators
         self._trunk = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "trunk")
         self._feet = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{leg}_foot") for leg in LEG_NAMES])
         self._hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "hand")  # -1 on the block
@@ -344,30 +361,56 @@ class World:
         self.servos.torque_enable[:] = np.broadcast_to(np.asarray(enabled, dtype=bool), (N_JOINTS,))
 
     def step(self, dt: float = 0.01) -> None:
-        """Advance dt (rounded to whole physics steps); the servos tick every physics step."""
+        """Advance dt (rounded to whole physics steps); the servos tick every physics step.
+
+        Per physics step the servo firmware sets the drive voltage, MuJoCo applies the motor
+        line (an affine actuator with the servo model's coefficients) and steps, and one copy
+        records the contact and actuator-force sensors; the contacts, the heat and the torque
+        readout are booked from those rows after the batch. Bit for bit the per-tick
+        `ServoModel.tick` driving a torque motor (tests/hal/emulator/test_world_step.py)."""
         n = int(round(dt / self.timestep))
         if n < 1:
             raise ValueError(f"step: dt={dt} is shorter than the physics timestep {self.timestep}")
         servos, model, data = self.servos, self.model, self.data
         servos.latch()
-        tick, mj_step, maximum = servos.tick, mujoco.mj_step, np.maximum
-        q, qd, ctrl, sensors, contacts = self._q, self._qd, self._ctrl, self._sensors, self._contacts
-        gather = self._gather
-        contacts[:] = 0.0
+        if servos.motor_line()[3] != self._line_epoch:
+            self._load_motor_line()
+        if len(self._record) < n:
+            self._record = np.zeros((n, self._nc + N_JOINTS))
+            self._ones = np.ones(n)
+        record = self._record[:n]
+        drive, mj_step = servos.drive, mujoco.mj_step
+        q, qd, ctrl, sensors, gather = self._q, self._qd, self._ctrl, self._sensors, self._gather
         if gather is None:
-            for _ in range(n):
-                tick(q, qd, ctrl)
+            for k in range(n):
+                drive(q, qd, ctrl)
                 mj_step(model, data)
-                maximum(contacts, sensors, out=contacts)
+                record[k] = sensors
         else:
-            for _ in range(n):
+            for k in range(n):
                 gather()
-                tick(q, qd, ctrl)
+                drive(q, qd, ctrl)
                 mj_step(model, data)
-                maximum(contacts, sensors, out=contacts)
+                record[k] = sensors
+        # Contacts found per step, summed over the steps: > 0 = touched during this step().
+        np.dot(self._ones[:n], record[:, : self._nc], out=self._contacts)
+        servos.account(record[:, self._nc:])
         mujoco.mj_kinematics(model, data)  # poses of the final state, not of the last step's start
         self._refresh_state()
         servos.settle(n * self.timestep, q, qd)
+
+    def _load_motor_line(self) -> None:
+        """The servo model's motor line into the actuators: force = gain * ctrl + bias with
+        bias = -damping * velocity, clamped to +-cap where the servo caps its torque."""
+        gain, damping, cap, epoch = self.servos.motor_line()
+        m = self.model
+        m.actuator_gainprm[:, 0] = gain
+        m.actuator_biasprm[:, 2] = -damping
+        capped = np.isfinite(cap)
+        m.actuator_forcelimited[:] = capped
+        m.actuator_forcerange[:, 0] = np.where(capped, -cap, 0.0)
+        m.actuator_forcerange[:, 1] = np.where(capped, cap, 0.0)
+        self._line_epoch = epoch
 
     def lift(self, height: float) -> float:
         """Drill: a hand grips the trunk, picks it up `height` m at rest and holds it there, at

@@ -359,3 +359,38 @@ def test_registers_are_views_that_accept_assignment():
     out = np.zeros(4)
     model.tick(np.zeros(4), np.zeros(4), out)
     assert out[1] == pytest.approx(out[0] * 200 / 300)
+
+
+def test_drive_motor_line_and_account_are_tick_split_in_two():
+    """A plant that applies the motor line itself (the world) gets tick()'s torques, heat and
+    readouts to the last bit."""
+    ticked, split = servo(3), servo(3)
+    for model in (ticked, split):
+        model.torque_cap[:] = [np.inf, 0.4, np.inf]
+        model.moving_speed[:] = [0, 0, 100]
+        model.goal[:] = [goal_ticks(0.8), goal_ticks(-0.5), goal_ticks(0.3)]
+    plants = Plant(3), Plant(3)
+    tau = np.zeros(3)
+    u = np.zeros(3)
+    heated = np.zeros(3)
+    for _ in range(150):
+        ticked.latch()
+        split.latch()
+        gain, damping, cap, _ = split.motor_line()
+        applied = []
+        for _ in range(10):
+            ticked.tick(plants[0].q, plants[0].qd, tau)
+            plants[0].step(tau)
+            split.drive(plants[1].q, plants[1].qd, u)
+            line = np.clip(gain * u - damping * plants[1].qd, -cap, cap)
+            assert np.array_equal(line, tau)
+            plants[1].step(line)
+            applied.append(line)
+        split.account(np.array(applied))
+        ticked.settle(0.01, plants[0].q, plants[0].qd)
+        split.settle(0.01, plants[1].q, plants[1].qd)
+        assert np.array_equal(ticked.current, split.current)
+        heated = np.maximum(heated, split.current)
+    for name in ("current", "temperature", "present_load", "present_speed", "present_position", "torque"):
+        assert np.array_equal(getattr(ticked, name), getattr(split, name)), name
+    assert heated.min() > 0  # every servo drew current at some point

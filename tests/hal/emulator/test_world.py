@@ -254,6 +254,10 @@ def test_bench_reports_a_real_time_factor():
     assert result["real_time_factor"] > 0 and len(result["runs"]) == 2
     assert result["physics_timestep"] == 0.001 and result["joints"] == 18
     assert {"platform", "cpu_count", "python", "mujoco"} <= set(result["machine"])
+    profile = result["runs"][0]["mujoco"]  # where MuJoCo's own timers put the stepping
+    assert profile["step_us"] > profile["collision_us"] > 0 and profile["constraint_us"] > 0
+    assert 0 < profile["share_of_wall"] < 1
+    assert profile["contacts_per_step"] > 0 and profile["rows_per_step"] > profile["contacts_per_step"]
 
 
 # --- alarms in the world -----------------------------------------------------------------
