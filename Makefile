@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[sim,dev]' -c constraints.txt
+	$(PY) -m pip install --quiet -e '.[sim,view,dev]' -c constraints.txt
 	touch $(STAMP)
 
 demo: $(STAMP)

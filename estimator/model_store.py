@@ -30,6 +30,13 @@ CHECKSUM_KEY = "__checksum__"
 MAX_FILE_BYTES = 256 * 1024 * 1024  # far above any model we make; refuses absurd inputs early
 _DTYPES = {"<f8", "<i8", "|b1"}
 _ZIP_MAGIC = b"PK\x03\x04"
+# The values of provenance["levels_source"]: where a model's decision levels came from.
+#   robot-air-swings      swings in the air recorded on the robot itself (scarabd calibrate, and
+#                         `scarab calibrate` on the log it wrote)
+#   log-air-swings        swings in the air of a log from elsewhere (`scarab calibrate`)
+#   log-holdout           held-out windows of the training log (`scarab train`, the default)
+#   simulated-air-swings  swings in the air simulated on our world's block (`scarab train --air-swings N`)
+PROVENANCE_SOURCES = ("robot-air-swings", "log-air-swings", "log-holdout", "simulated-air-swings")
 
 
 class ModelFormatError(ValueError):
@@ -47,6 +54,15 @@ class StoredModel:
     params: dict[str, Any]
     libraries: dict[str, str]
     arrays: dict[str, np.ndarray] = field(repr=False)
+    # Where the model's parts came from, e.g. {"levels_source": "robot-air-swings", "date": ...}
+    # (docs/design/model-files.md, "Provenance"); {} for a file written before the key existed.
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def levels_source(self) -> str | None:
+        """Where the decision levels came from (PROVENANCE_SOURCES), None if the file does not say."""
+        source = self.provenance.get("levels_source")
+        return source if isinstance(source, str) else None
 
     def array(self, name: str, shape: tuple[int | None, ...], where: str = "model") -> np.ndarray:
         """The named array, checked against `shape` (None = any size on that axis)."""
@@ -106,8 +122,11 @@ def save_model(
     data_sha256: str | None = None,
     training: Mapping[str, Any] | None = None,
     params: Mapping[str, Any] | None = None,
+    provenance: Mapping[str, Any] | None = None,
 ) -> None:
-    """Write a model atomically (temporary file + rename)."""
+    """Write a model atomically (temporary file + rename). provenance: where its parts came
+    from (`levels_source` one of PROVENANCE_SOURCES, when given); written only when given, so a
+    model without one reads back as before."""
     arrays = {name: _normalise(name, a) for name, a in arrays.items()}
     for name in arrays:
         if name.startswith("__") or "/" in name or not name:
@@ -125,6 +144,12 @@ def save_model(
         "libraries": library_versions(),
         "arrays": {n: {"dtype": a.dtype.str, "shape": list(a.shape)} for n, a in sorted(arrays.items())},
     }
+    if provenance is not None:
+        provenance = dict(provenance)
+        source = provenance.get("levels_source")
+        if source is not None and source not in PROVENANCE_SOURCES:
+            raise ValueError(f"provenance: levels_source {source!r} is not one of {', '.join(PROVENANCE_SOURCES)}")
+        meta["provenance"] = provenance
     meta_json = _canonical(meta)
     checksum = _checksum(meta_json, arrays)
     payload = {
@@ -213,6 +238,7 @@ def parse_model(data: bytes, where: str = "model", kind: str | None = None) -> S
             params=_typed(meta, "params", dict),
             libraries=_typed(meta, "libraries", dict),
             arrays=raw,
+            provenance=_typed(meta, "provenance", dict) if "provenance" in meta else {},
         )
     except (KeyError, TypeError) as exc:
         raise ModelFormatError(f"{where}: metadata {exc.args[0]}") from None

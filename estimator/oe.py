@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import pickle
 from array import array
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from estimator.adaptation_worker import AdaptationSetup, AdaptationWorker, LegAd
 from estimator.freerun import N_FEATURES, GravityShape, LegModel
 from estimator.freerun_adapt import MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
 from estimator.oe_decision import (  # noqa: F401 (Calibration, FootLever: part of this module's API)
-    DRIFT_QUANTILE, H_SAFETY, R_MAX_SAFETY, Calibration, FootLever, default_lever, lever_scale,
+    DRIFT_QUANTILE, H_SAFETY, R_MAX_SAFETY, Calibration, FootLever, calibrate, default_lever, lever_scale,
     lever_signed, own_levels_job, upward_push,
 )
 from gait.contact import Estimate
@@ -91,6 +92,15 @@ class _LegState:
             return None
         return _SegmentPayload(self.goals[: 3 * end].tobytes(), self.meas[: 3 * end].tobytes(), *self._rest(end))
 
+    def whole_segment(self) -> FreeSegment | None:
+        """The whole record as a free segment, for a swing known to be free from start to end (a
+        swing in the air: `calibrate_on_swings`), or None if it never reached the lift-off
+        re-anchor."""
+        if self.goals is None:
+            return None
+        end = min(self.recorded, MAX_SAMPLES)
+        return _segment(self.goals[: 3 * end].tobytes(), self.meas[: 3 * end].tobytes(), *self._rest(end))
+
     def _rest(self, end: int) -> tuple:
         d = self.descent if self.descent is not None and 0 < self.descent < end else None
         return self.anchor[0], self.anchor[1], d
@@ -134,11 +144,17 @@ class _Prepickled:
         return pickle.loads, (self.blob,)
 
 
+# The training record's "calibration" of a model file without provenance -> its levels' source.
+_LEGACY_LEVELS_SOURCE = {"air-swing descents": "simulated-air-swings",
+                         "held-out random-target windows": "log-holdout"}
+
+
 class FreeRunModel:
-    """Parameters, gravity shape and calibration: what a model file holds."""
+    """Parameters, gravity shape, calibration and provenance: what a model file holds."""
 
     def __init__(self, params: np.ndarray, grav: GravityShape, calibration: Calibration | None,
-                 meta: dict | None = None, psi_rms: np.ndarray | None = None, leg: str | None = None):
+                 meta: dict | None = None, psi_rms: np.ndarray | None = None, leg: str | None = None,
+                 provenance: dict | None = None):
         if params.shape != (3, N_FEATURES) or not np.isfinite(params).all():
             raise ValueError(f"free-run parameters must be finite (3, {N_FEATURES})")
         self.params = params
@@ -148,6 +164,18 @@ class FreeRunModel:
         self.grav = grav
         self.calibration = calibration
         self.meta = dict(meta or {})
+        # where its parts came from: {"levels_source": one of model_store.PROVENANCE_SOURCES, ...}
+        self.provenance = dict(provenance or {})
+
+    @property
+    def levels_source(self) -> str | None:
+        """Where the decision levels came from (model_store.PROVENANCE_SOURCES). A file written
+        before provenance existed says it in its training record only: "air-swing descents"
+        there were simulated on our world's block, "held-out random-target windows" the log's."""
+        source = self.provenance.get("levels_source")
+        if source is None:
+            source = _LEGACY_LEVELS_SOURCE.get(self.meta.get("calibration"))
+        return source
 
     def save(self, path: str | Path, *, data_sha256: str | None = None) -> None:
         model_store.save_model(
@@ -157,6 +185,7 @@ class FreeRunModel:
             training=self.meta,
             params={"drift_quantile": DRIFT_QUANTILE, "h_safety": H_SAFETY,
                     "r_max_safety": R_MAX_SAFETY, "lift_off_ticks": LIFT_OFF_TICKS},
+            provenance=self.provenance or None,
         )
 
     @classmethod
@@ -175,7 +204,7 @@ class FreeRunModel:
         if (psi_rms < 0).any():
             raise model_store.ModelFormatError(f"{where}: psi_rms must be >= 0")
         return cls(s.array("params", (3, N_FEATURES), where), GravityShape(float(g[0]), float(g[1])),
-                   cal, s.training, psi_rms, s.leg)
+                   cal, s.training, psi_rms, s.leg, s.provenance)
 
     @classmethod
     def load(cls, path: str | Path) -> "FreeRunModel":
@@ -361,6 +390,106 @@ class FreeRunEstimator:
             if ad is not None and ad.busy:
                 ad.work()
         return Estimate(np.array(th), np.array(r), contact)
+
+
+# --- swings recorded in the air: calibrating a model on the robot's own free motion -------------
+
+NEVER = Calibration(np.zeros(3), np.full(3, np.inf), np.full(3, np.inf), np.zeros(3, dtype=bool))
+HOLDOUT_EVERY = 3  # every third swing is held out of the fit: the decision levels are set on those
+ADAPT_PASSES = 2  # times the fit swings are replayed through the adaptation
+
+
+@dataclass(frozen=True)
+class RecordedSwing:
+    """One swing in the air as a scarab-log v1 segment holds it: row k is the goal sent in tick k
+    and the position read in tick k, before that goal acted; from row `descent` on the goals
+    descend and the gait checks for contact (`gait.air_swings.AirSwing.descending`)."""
+
+    goals: np.ndarray  # (T, 3) rad
+    meas: np.ndarray  # (T, 3) rad
+    descent: int
+
+
+def replace_calibration(model: FreeRunModel, calibration: Calibration) -> FreeRunModel:
+    return FreeRunModel(model.params, model.grav, calibration, model.meta, model.psi_rms, model.leg, model.provenance)
+
+
+def replay_swing(model: FreeRunModel, swing: RecordedSwing, lever: FootLever | None = None):
+    """Run a recorded swing through the estimator exactly as the gait feeds it (row k's goal is
+    in force until row k + 1's measurement; no decision, no adaptation) -> (residuals expected -
+    measured over the descent (D, 3), their touchdown directions `FootLever.directions` (D, 3),
+    the swing's free segment from the lift-off re-anchor for the adaptation, or None)."""
+    lever = lever or default_lever()
+    probe = FreeRunEstimator(replace_calibration(model, NEVER), adapt=True, lever=lever)
+    probe.start_swing(0, swing.meas[0], swing.goals[0])
+    res, dirs = [], []
+    for k in range(len(swing.goals) - 1):
+        checking = k >= swing.descent
+        est = probe.update(0, swing.goals[k], swing.meas[k + 1], checking)
+        if checking:
+            res.append(est.error)
+            dirs.append(lever.directions(est.expected))
+    empty = np.zeros((0, 3))
+    return (np.array(res) if res else empty, np.array(dirs) if dirs else empty,
+            probe._legs[0].whole_segment())
+
+
+def descent_residuals(model: FreeRunModel, swings, lever: FootLever | None = None):
+    """Residuals and touchdown directions over the descent of each swing: what
+    `oe_decision.calibrate` takes."""
+    res, dirs = [], []
+    for swing in swings:
+        r, d, _ = replay_swing(model, swing, lever)
+        if len(r):
+            res.append(r)
+            dirs.append(d)
+    if not res:
+        raise ValueError("no swing descents: not swings in the air")
+    return res, dirs
+
+
+def split_swings(n: int, holdout_every: int = HOLDOUT_EVERY) -> tuple[list[int], list[int]]:
+    """(fit, held out) swing indices: every `holdout_every`-th swing held out, spread over the
+    whole recording (a servo that warms up or a leg that settles shows in both parts)."""
+    held = [i for i in range(n) if i % holdout_every == holdout_every - 1]
+    return [i for i in range(n) if i % holdout_every != holdout_every - 1], held
+
+
+@dataclass(frozen=True)
+class SwingCalibration:
+    model: FreeRunModel  # the adapted parameters and the levels set on the held-out swings
+    fit: list  # indices of the swings the parameters were adapted on
+    held_out: list  # indices of the swings the levels were set on
+    stats: dict  # adaptation counts, held-out descent RMS of the base and the adapted model
+
+
+def calibrate_on_swings(base: FreeRunModel, swings, lever: FootLever | None = None, *,
+                        holdout_every: int = HOLDOUT_EVERY, passes: int = ADAPT_PASSES) -> SwingCalibration:
+    """Calibrate `base` on one leg's swings in the air, with the robot half's own numpy fitting:
+    the online adaptation (`SwingReplayAdaptation`, the same bounds and acceptance rule) replays
+    the fit swings `passes` times from the base parameters; the decision levels are then
+    `calibrate`d on the held-out swings' descents, run by the adapted model that never saw them
+    (out of sample, as the trained levels are). The base's psi_rms and checked joints are kept."""
+    lever = lever or default_lever()
+    fit, held = split_swings(len(swings), holdout_every)
+    if not fit or not held:
+        raise ValueError(f"need at least {holdout_every} swings to fit on some and set the levels on others, got {len(swings)}")
+    segments = [seg for i in fit if (seg := replay_swing(base, swings[i], lever)[2]) is not None]
+    ad = SwingReplayAdaptation(LegModel(base.params, base.grav), base.psi_rms)
+    for _ in range(passes):
+        for seg in segments:
+            ad.submit(seg)
+            ad.finish()
+    adapted = FreeRunModel(np.array(ad.accepted.rows), base.grav, None, psi_rms=base.psi_rms, leg=base.leg)
+    res, dirs = descent_residuals(adapted, [swings[i] for i in held], lever)
+    checked = base.calibration.checked if base.calibration is not None else (False, True, True)
+    adapted.calibration = calibrate(res, dirs, checked)
+    base_res, _ = descent_residuals(base, [swings[i] for i in held], lever)
+    rms = lambda rs: np.sqrt(np.mean(np.concatenate(rs) ** 2, axis=0)).tolist()  # noqa: E731
+    stats = {**ad.stats, "segments": len(segments), "passes": passes,
+             "held_out_descent_samples": int(sum(len(r) for r in res)),
+             "held_out_rms_base": rms(base_res), "held_out_rms": rms(res)}
+    return SwingCalibration(adapted, fit, held, stats)
 
 
 def time_update(model: FreeRunModel, n: int = 2000, *, adapting: bool = True, repeats: int = 5,

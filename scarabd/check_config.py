@@ -47,6 +47,8 @@ def check(cfg: DaemonConfig) -> list[str]:
         for bus, path in sorted(ports.items()):
             _check_port(bus, path)
         done.append("serial ports " + ", ".join(f"{b}={p}" for b, p in sorted(ports.items())))
+    elif cfg.hal == "emulator":
+        done.append(f"hal emulator (no serial ports; the world {'in its own' if cfg.emulator_process else 'in this'} process)")
     else:
         done.append(f"hal {cfg.hal} (no serial ports)")
     if cfg.curve:

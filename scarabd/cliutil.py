@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import secrets
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -65,14 +65,23 @@ def check_output_path(path: str | Path | None) -> None:
 
 def write_json_atomic(path: str | Path, data: dict) -> None:
     """Write JSON through a temporary file and a rename, so no partial file is ever left."""
+    # Serialised first: data that is not JSON leaves no file behind and touches none.
+    write_text_atomic(path, json.dumps(data, indent=2, allow_nan=False, default=_plain) + "\n")
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write text through a temporary file and a rename (no partial file is ever left), with
+    the permissions a plain open() would give it (mkstemp's own are 0600)."""
     path = Path(path)
     if path.parent and not path.parent.exists():
         raise UserError(f"{path}: directory {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
+    # O_EXCL with mode 0666: the kernel applies the umask, as open() would; no umask call,
+    # which would change it for every thread of the process.
+    tmp = (path.parent or Path(".")) / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, allow_nan=False, default=_plain)
-            f.write("\n")
+            f.write(text)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

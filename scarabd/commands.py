@@ -77,13 +77,16 @@ class Request:
 
 # --- argument specs -----------------------------------------------------------------------------
 
-NUMBER, NAME = "number", "name"
+NUMBER, NAME, BOOL = "number", "name", "bool"
 REQUIRED = object()
 
 # legs: "all" or "LF,RM"; slot: active | shadow; budget_us: the guard's CPU budget per leg update
 # (absent: the daemon's configured `[estimator] budget_us`)
 ESTIMATOR_TARGET = (("legs", NAME, "all"), ("slot", NAME, "active"), ("budget_us", NUMBER, None))
 ESTIMATOR_SLOTS = ("active", "shadow")
+# calibrate: swings per leg, default and range (scarabd.calibration; docs/design/calibration.md):
+# 30 = 20 fitted + 10 held out for the levels, about a minute a leg; 10 leaves 3 held out
+CALIBRATE_SWINGS, CALIBRATE_SWINGS_RANGE = 30, (10, 200)
 
 COMMANDS: dict[str, tuple[tuple[str, str, Any], ...]] = {
     "status": (),
@@ -101,6 +104,11 @@ COMMANDS: dict[str, tuple[tuple[str, str, Any], ...]] = {
     "estimator_rearm": (("legs", NAME, "all"),),  # legs in fallback retry their model
     "reset": (),  # error -> inactive
     "inject": (("fault", NAME, REQUIRED), ("target", NAME, "all"), ("value", NUMBER, 0.0)),  # tests and drills
+    # scarabd.calibration: swings in the air on the robot, the oe model calibrated on them and loaded
+    # (swings per leg; out: absolute folder, None = under the daemon's state folder)
+    "calibrate": (("legs", NAME, "all"), ("swings", NUMBER, CALIBRATE_SWINGS), ("out", NAME, None),
+                  ("on_stand", BOOL, False), ("load", BOOL, True)),
+    "calibrate_abort": (),
     "shutdown": (),
 }
 
@@ -193,7 +201,11 @@ def _check_args(cmd: str, args: dict, rules: Rules, seq: int) -> dict:
             out[name] = default
             continue
         value = args[name]
-        if kind is NUMBER:
+        if kind is BOOL:
+            if not isinstance(value, bool):
+                raise CommandError(Code.BAD_ARGS, f"{cmd}.{name}: expected true or false, got {_describe(value)}", seq)
+            out[name] = value
+        elif kind is NUMBER:
             if not _is_number(value) or not math.isfinite(value):
                 raise CommandError(Code.BAD_ARGS, f"{cmd}.{name}: expected a finite number, got {_describe(value)}", seq)
             out[name] = float(value)
@@ -230,11 +242,35 @@ def _check_values(cmd: str, args: dict, rules: Rules, seq: int) -> None:
             rules.check_estimator(args["name"])
         except ValueError as exc:
             raise CommandError(Code.BAD_ARGS, str(exc), seq) from None
+    elif cmd == "calibrate":
+        _check_calibrate(args, seq)
     if cmd in ("estimator", "estimator_load"):
         if args["slot"] not in ESTIMATOR_SLOTS:
             raise CommandError(Code.BAD_ARGS, f"{cmd}.slot: expected active or shadow, got {_describe(args['slot'])}", seq)
         if args["budget_us"] is not None and not 10.0 <= args["budget_us"] <= 2000.0:
             raise CommandError(Code.OUT_OF_RANGE, f"{cmd}.budget_us={args['budget_us']:g} is outside 10-2000 us", seq)
+
+
+def _check_calibrate(args: dict, seq: int) -> None:
+    """Legs, swings and the output folder of `calibrate`, before the control loop sees it (the
+    folder is looked at here, off the control thread)."""
+    from scarabd.calibration import check_out_dir
+    from scarabd.estimator_slots import parse_legs
+
+    n = args["swings"]
+    lo, hi = CALIBRATE_SWINGS_RANGE
+    if n != int(n) or not lo <= n <= hi:
+        raise CommandError(Code.OUT_OF_RANGE, f"calibrate.swings={n:g}: expected a whole number of swings per leg, "
+                                              f"{lo}-{hi}", seq)
+    args["swings"] = int(n)
+    try:
+        args["leg_indices"] = parse_legs(args["legs"])
+    except ValueError as exc:
+        raise CommandError(Code.BAD_ARGS, f"calibrate.legs: {exc}", seq) from None
+    if args["out"] is not None:
+        problem = check_out_dir(args["out"])
+        if problem is not None:
+            raise CommandError(Code.BAD_ARGS, f"calibrate.out: {problem}", seq)
 
 
 # --- replies ---------------------------------------------------------------------------------------

@@ -69,6 +69,7 @@ class DaemonConfig:
     packet_timeout_ms: float | None = None  # dynamixel HAL; None = 2 x latency timer + 1 ms
     terrain: str = "flat"
     seed: int = 0
+    emulator_process: bool = True  # the emulator world in its own process (hal.emulator.world_process)
     command_endpoint: str = field(default_factory=default_command_endpoint)
     telemetry_endpoint: str = field(default_factory=default_telemetry_endpoint)
     allow_remote: bool = False
@@ -249,6 +250,7 @@ _KEYS: dict[str, dict[str, tuple[str, Callable, Callable]]] = {
         "seed": ("seed", _integer(0, 2**31 - 1), int),
         "ports": ("ports", _ports, lambda v: tuple(sorted(v.items()))),
         "packet_timeout_ms": ("packet_timeout_ms", _number(0.5, 50.0), float),
+        "emulator_process": ("emulator_process", _boolean, bool),
     },
     "endpoints": {
         "command": ("command_endpoint", _string, str),

@@ -1,4 +1,4 @@
-"""`scarabctl`: the command-line client of scarabd (commands, teleop, telemetry, record).
+"""`scarabctl`: the command-line client of scarabd (commands, teleop, telemetry, record, view).
 
 This module is the command line: arguments, CURVE keys, dispatch to the subcommands
 (scarabd.ctl_commands, scarabd.teleop), and the exit status. Requests and their retries are
@@ -6,7 +6,7 @@ scarabd.client's (re-exported here: `from scarabd.ctl import Client, DaemonUnava
 
 Exit status: 0 done (Ctrl-C or SIGTERM end a walk or telemetry so; a walk sends stop first),
 1 the daemon is not answering or refused the command, 2 usage errors, 130 interrupted
-elsewhere; `record` exits with the recorder's status.
+elsewhere; `record` and `view` exit with their process's status.
 """
 from __future__ import annotations
 
@@ -16,9 +16,10 @@ import signal
 import sys
 
 from scarabd.cliutil import DefaultsHelpFormatter
+from scarabd.ctl_calibrate import add_parser as add_calibrate_parser, cmd_calibrate
 from scarabd.client import Client, CommandFailed, DaemonUnavailable
 from scarabd.ctl_commands import (ESTIMATOR_ACTIONS, cmd_estimator, cmd_inject, cmd_keygen, cmd_named,
-                                  cmd_record, cmd_simple, cmd_status, cmd_telemetry, cmd_walk)
+                                  cmd_record, cmd_simple, cmd_status, cmd_telemetry, cmd_view, cmd_walk)
 from scarabd.endpoints import (COMMAND_SOCKET, ENV_COMMAND, ENV_TELEMETRY, TELEMETRY_SOCKET, client_endpoints,
                                search_dirs)
 from scarabd.telemetry import TOPICS, TOPIC_STATE
@@ -30,6 +31,8 @@ __all__ = ["Client", "CommandFailed", "DaemonUnavailable", "main", "parse_args"]
 CONNECTION_DEFAULTS = {"command_endpoint": None, "telemetry_endpoint": None, "timeout": 0.5, "retries": 3,
                        "server_key": None, "client_key": None}
 NO_DAEMON_COMMANDS = ("keygen",)  # subcommands that never talk to the daemon
+TELEMETRY_COMMANDS = ("telemetry", "record", "view")  # subcommands that only subscribe
+VIEW_HOST, VIEW_PORT = "127.0.0.1", 8765  # scarabd.view's defaults (not imported: it loads the kinematics)
 
 
 def parse_args(argv, env=None):
@@ -132,6 +135,19 @@ def _add_subcommands(sub: _Subcommands) -> None:
                      help=f"of {', '.join(TOPICS)} (default: tick status event)")
     rec.add_argument("--duration", type=float, default=None, metavar="S", help="seconds (default: until Ctrl-C)")
     rec.add_argument("--force", action="store_true", help="overwrite an existing FILE")
+    rec.add_argument("--no-foxglove", dest="foxglove", action="store_false",
+                     help="only the telemetry's channels, not also /tf, /scene, /pose, /joints and "
+                          "/robot_description in Foxglove's schemas")
+    rec.add_argument("--robot", metavar="FILE", default=None,
+                     help="robot description TOML of the Foxglove channels (default: the packaged SCARAB's)")
+    v = sub.add_parser("view", help="serve telemetry live to Foxglove over WebSocket (a separate view process; "
+                                    "the view extra: pip install '.[view]')")
+    v.add_argument("--host", default=VIEW_HOST, help="address to serve on (0.0.0.0: every interface)")
+    v.add_argument("--port", type=int, default=VIEW_PORT, help="WebSocket port (0: any free one)")
+    v.add_argument("--robot", metavar="FILE", default=None,
+                   help="robot description TOML (default: the packaged SCARAB's; "
+                        "give the daemon's if it runs another)")
+    v.add_argument("--wait", type=float, default=5.0, metavar="S", help="give up after S s without telemetry")
     for name, meta in (("gait", "tripod|wave|pentapod"), ("mode", "adaptive|regular")):
         g = sub.add_parser(name, help=f"select the {name} ({meta})")
         g.add_argument("name", metavar="NAME")
@@ -150,6 +166,7 @@ def _add_subcommands(sub: _Subcommands) -> None:
                                                   "what the daemon knows under \"faults\"")
     f.add_argument("--target", default="all", help="what the fault applies to (a leg, LF.femur, shadow, ...)")
     f.add_argument("--value", type=float, default=0.0, help="the fault's magnitude (seconds, degrees C, ...)")
+    add_calibrate_parser(sub)
     k = sub.add_parser("keygen", help="write a CURVE key pair NAME.key (public) and NAME.key_secret (0600)")
     k.add_argument("directory", metavar="DIR", help="where to write the two files (made, mode 0700, if missing)")
     k.add_argument("--name", default="client", help="file name stem (the daemon's: server)")
@@ -174,6 +191,10 @@ def _check(p: argparse.ArgumentParser, args) -> None:
             p.error("estimator: --kind goes with load")
     if args.command == "record" and args.duration is not None and not 0 < args.duration <= 7 * 86400:
         p.error("--duration must be in (0, 604800] s")
+    if args.command == "view" and not 0 <= args.port <= 65535:
+        p.error("--port must be in [0, 65535]")
+    if args.command == "view" and not 0 < args.wait <= 3600:
+        p.error("--wait must be in (0, 3600] s")
 
 
 def _interrupt(signum, frame):
@@ -202,21 +223,26 @@ def main(argv=None) -> int:
     except KeyFileError as exc:
         print(f"scarabctl: {exc}", file=sys.stderr)
         return 2
-    missing = args.endpoints.not_running("telemetry" if args.command in ("telemetry", "record") else "command")
+    missing = args.endpoints.not_running("telemetry" if args.command in TELEMETRY_COMMANDS else "command")
     if missing is not None:  # no address given, and no daemon in any place looked in
         print(f"scarabctl: {missing}", file=sys.stderr)
         return 1
-    # SIGTERM ends a walk like Ctrl-C does: through the `finally` that sends stop.
+    # SIGTERM ends a walk like Ctrl-C does: through the `finally` that sends stop. SIGINT is set
+    # too, not inherited: a shell starts a background job with SIGINT ignored, and `kill -INT`
+    # must still end a walk, a recording or a view (which pass it on to their process).
     signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     client = Client(args.command_endpoint, args.timeout, args.retries, curve=args.curve)
     handlers = {"status": cmd_status, "walk": cmd_walk, "teleop": cmd_teleop,
                 "gait": cmd_named, "mode": cmd_named, "estimator": cmd_estimator,
-                "inject": cmd_inject}
+                "inject": cmd_inject, "calibrate": cmd_calibrate}
     try:
         if args.command == "telemetry":
             return cmd_telemetry(args)
         if args.command == "record":
             return cmd_record(args)
+        if args.command == "view":
+            return cmd_view(args)
         return handlers.get(args.command, cmd_simple)(client, args)
     except DaemonUnavailable as exc:
         print(f"scarabctl: {exc}", file=sys.stderr)

@@ -162,8 +162,6 @@ def cmd_record(args) -> int:
     """Run the recorder (scarabd.recorder) as its own process and wait for it in the foreground:
     recording never shares this process's GIL or sockets, so teleop and recording do not
     disturb each other. Ctrl-C reaches both (one process group); SIGTERM is passed on."""
-    import subprocess
-
     cmd = [sys.executable, "-m", "scarabd.recorder", "--telemetry", args.telemetry, "--mcap", args.mcap]
     if args.topics:
         cmd += ["--topics", ",".join(args.topics)]
@@ -171,6 +169,28 @@ def cmd_record(args) -> int:
         cmd += ["--duration", repr(args.duration)]
     if args.force:
         cmd.append("--force")
+    if not args.foxglove:
+        cmd.append("--no-foxglove")
+    if args.robot:
+        cmd += ["--robot", args.robot]
+    return _run_child(cmd, args)
+
+
+def cmd_view(args) -> int:
+    """Run the Foxglove view (scarabd.view) as its own process, like the recorder: it serves the
+    telemetry over WebSocket until Ctrl-C or SIGTERM; never inside the daemon."""
+    cmd = [sys.executable, "-m", "scarabd.view", "--telemetry", args.telemetry, "--host", args.host,
+           "--port", str(args.port), "--wait", repr(args.wait)]
+    if args.robot:
+        cmd += ["--robot", args.robot]
+    return _run_child(cmd, args)
+
+
+def _run_child(cmd: list[str], args) -> int:
+    """Start a client process of ours and wait for it; its exit status is ours. Ctrl-C reaches
+    it too (one process group); SIGTERM (here a KeyboardInterrupt) is passed on as SIGINT."""
+    import subprocess
+
     # key *files*, never keys, on the command line (ps shows it); the environment is inherited
     for flag, value in (("--server-key", args.server_key), ("--client-key", args.client_key)):
         if value:
@@ -178,8 +198,8 @@ def cmd_record(args) -> int:
     proc = subprocess.Popen(cmd)
     while True:
         try:
-            return proc.wait()  # the recorder's status: 0 recorded, 1 no telemetry, 2 usage
-        except KeyboardInterrupt:  # ours; the recorder finishes its file on SIGINT
+            return proc.wait()  # the child's status: 0 done, 1 no telemetry, 2 usage
+        except KeyboardInterrupt:  # ours; the child finishes its work on SIGINT
             proc.send_signal(signal.SIGINT)
 
 

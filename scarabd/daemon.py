@@ -147,11 +147,13 @@ class Daemon:
             faults=fault_names(),
         )
         self.hal = open_hal(cfg.hal, robot, sit_joints, terrain=cfg.terrain, seed=cfg.seed,
-                            ports=dict(cfg.ports), packet_timeout_ms=cfg.packet_timeout_ms)
+                            ports=dict(cfg.ports), packet_timeout_ms=cfg.packet_timeout_ms,
+                            emulator_process=cfg.emulator_process)
         self.events = tel.EventQueue()
         self.sup = Supervisor(make_controller, self.hal.torque, self.events.post,
                               int(cfg.deadman_timeout * 1e9))
         self.sup.configure_safety(cfg.safety_config())  # scarabd.safety: the [safety] watches
+        self.sup.guard_policy, self.sup.hal_kind = cfg.guard_policy(), self.hal.kind  # what `calibrate` loads under
         self.sup.configure(held=self.hal.held_at_open)
         if cfg.fault_injection:
             self.sup.inject = lambda args: apply_fault(FaultContext(self.hal, self.sup, self.loop), args)

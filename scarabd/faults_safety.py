@@ -9,9 +9,11 @@
     inject flip                                          the robot is turned over where it is:
                                                          onto its back, or back onto its feet
 
-They act on the world behind `--hal emulator` (hal.emulator.realtime_hal.WorldRealtimeHAL); on other
-HALs they are refused with a clear error. Registered with scarabd.fault_injection via
-FAULT_MODULES; they run on the control thread at a tick boundary.
+They act on the world behind `--hal emulator` through its HAL's drill methods (kill, revive,
+lift, flip, set_temperature: hal.emulator.world_process.WorldProcessHAL, or in-process
+hal.emulator.realtime_hal.WorldRealtimeHAL); on other HALs they are refused with a clear error.
+Registered with scarabd.fault_injection via FAULT_MODULES; they run on the control thread at a
+tick boundary.
 """
 from __future__ import annotations
 
@@ -42,7 +44,7 @@ def _servo_overheat(ctx: FaultContext, args: dict) -> dict:
     celsius = float(args["value"])
     if not 20.0 <= celsius <= 80.0:
         raise ValueError(f"servo_overheat: --value is a temperature in C, expected 20-80, got {celsius:g}")
-    hal.world.servos.temperature[j] = celsius
+    hal.set_temperature(j, celsius)
     return {"joint": args["target"], "temperature_c": celsius, "ax12_shutdown_c": AX12_SHUTDOWN_C}
 
 
@@ -73,11 +75,11 @@ def _clear_dead_servos(ctx: FaultContext, target: str) -> list[str] | None:
 
 @fault("lift", "pick the robot up by --value m (0-0.5) and hold it in the air; 0 sets it down")
 def _lift(ctx: FaultContext, args: dict) -> dict:
-    world = _world_hal(ctx, "lift").world
+    hal = _world_hal(ctx, "lift")
     height = float(args["value"])
     if not 0.0 <= height <= MAX_LIFT_M:
         raise ValueError(f"lift: --value is the lift in m, expected 0-{MAX_LIFT_M:g}, got {height:g}")
-    force = world.lift(height)
+    force = hal.lift(height)
     if height == 0.0:
         return {"lifted_m": 0.0, "ctl_tick": ctx.supervisor.ctl.tick}
     return {"lifted_m": height, "force_n": round(force, 3), "ctl_tick": ctx.supervisor.ctl.tick}
@@ -85,6 +87,5 @@ def _lift(ctx: FaultContext, args: dict) -> dict:
 
 @fault("flip", "turn the robot over where it is: onto its back, or (flipped) back onto its feet")
 def _flip(ctx: FaultContext, args: dict) -> dict:
-    world = _world_hal(ctx, "flip").world
-    world.flip()
-    return {"upside_down": bool(world.trunk_rotation()[2, 2] < 0.0), "ctl_tick": ctx.supervisor.ctl.tick}
+    upside_down = _world_hal(ctx, "flip").flip()
+    return {"upside_down": upside_down, "ctl_tick": ctx.supervisor.ctl.tick}

@@ -11,13 +11,16 @@ After a restart the daemon comes up INACTIVE: walking always needs an explicit `
 While ACTIVE the safety watches (scarabd.safety) may hold the robot where it is, lifted or
 flipped (then at a reduced Torque Limit): `stand` and `walk` wait until its feet carry it
 again, and it stands up by itself when they do; tilted past the limit it stops walking until
-it is level (docs/design/trunk-safety.md).
+it is level (docs/design/trunk-safety.md). Lifted (or on its stand), `calibrate` swings one leg
+at a time in the air while the others hold (scarabd.calibration); any safety action or leaving
+ACTIVE ends it at once (docs/design/calibration.md).
 
 `Supervisor` is owned by the control thread. Its only side effects go through the injected
 `torque` callable and the `emit` event sink, so it is stepped in tests without a thread.
 """
 from __future__ import annotations
 
+import time
 from enum import Enum
 from typing import Any, Callable
 
@@ -26,6 +29,8 @@ import numpy as np
 from estimator.guarded import GuardPolicy
 from gait.controller import CommandRejected, Controller, FramePhase, LegState, RobotState
 from gait.robot import joint_name
+from scarabd.calibration import DEFAULT_SWINGS, CalibrationRequest, CalibrationRun, ProcessJobs, default_out_dir
+from scarabd.calibration import refusal as calibration_refusal
 from scarabd.safety import FEMUR, SafetyConfig, SafetyWatch
 from scarabd.estimator_slots import EstimatorSlots, parse_legs
 from scarabd.trunk_state import TrunkSensor
@@ -85,6 +90,13 @@ class Supervisor:
         self.health_temperature = np.full(18, np.nan)
         self.health_load = np.full(18, np.nan)
         self.health_shutdown = np.zeros(18, dtype=bool)
+        # `calibrate` (scarabd.calibration): the run, kept once finished for `status`; what its
+        # loaded models run under and where its jobs run (the daemon sets the first two).
+        self.calibration: CalibrationRun | None = None
+        self.guard_policy = GuardPolicy()
+        self.hal_kind = "unknown"
+        self.calibration_jobs = ProcessJobs
+        self._sample_age = None  # the tick's JointSample.age, from watch()
 
     def configure_safety(self, config: SafetyConfig) -> None:
         self.safety_config = config.check()
@@ -97,6 +109,8 @@ class Supervisor:
         self._emit("torque", enabled=enabled)
 
     def _enter(self, state: Lifecycle, **why) -> None:
+        if state is not Lifecycle.ACTIVE:
+            self._abort_calibration(f"lifecycle {state.value}")
         old, self.state = self.state, state
         self._emit("lifecycle", old=old.value, new=state.value, **why)
 
@@ -159,8 +173,15 @@ class Supervisor:
         handler = getattr(self, f"_cmd_{cmd}", None)
         if handler is None:
             raise CommandRejected(f"{cmd} is not a control-loop command")
-        if self.shutdown_requested and cmd in ("stand", "walk"):
+        if self.shutdown_requested and cmd in ("stand", "walk", "calibrate"):
             raise CommandRejected("the daemon is shutting down")
+        cal = self.calibration
+        if cal is not None and cal.moving:
+            if cmd in ("stand", "walk"):
+                raise CommandRejected(f"calibrating ({cal.phase.value}): {cmd} waits until it is done; "
+                                      "`scarabctl calibrate --abort` (or stop) ends it")
+            if cmd == "stop":  # the operator's stop: the leg goes back to its hold position, then it ends
+                cal.abort(self.ctl, "stop", return_home=True)
         return handler(args, rx_ns) or {}
 
     def _require(self, *states: Lifecycle) -> None:
@@ -254,6 +275,53 @@ class Supervisor:
         legs = args.get("leg_indices") or parse_legs(args.get("legs", "all"))
         return {**self._slots().rearm(legs), "ctl_tick": self.ctl.tick}
 
+    def _cmd_calibrate(self, args, rx_ns):
+        """Start a calibration (scarabd.calibration); the preconditions refuse with one line."""
+        legs = args.get("leg_indices") or parse_legs(args.get("legs", "all"))
+        cal = self.calibration
+        on_stand = bool(args.get("on_stand", False))
+        why = calibration_refusal(
+            lifecycle=self.state.value, torque=self.torque_on, robot_state=self.ctl.state, trunk=self.safety.trunk,
+            on_stand=on_stand, legs=legs, disabled_leg=self.ctl.disabled_leg, lost_joints=self.lost_joints,
+            running=cal is not None and not cal.finished)
+        if why is not None:
+            raise CommandRejected(why)
+        now = time.time()
+        request = CalibrationRequest(
+            legs=tuple(legs), swings=int(args.get("swings", DEFAULT_SWINGS)),
+            out_dir=args.get("out") or str(default_out_dir(now)), on_stand=on_stand, load=bool(args.get("load", True)),
+            support="lifted" if self.safety.lifted else "stand",
+            date=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(now)), hal=self.hal_kind)
+        self.calibration = CalibrationRun(request, self.ctl.robot, self.ctl.goals, self.calibration_jobs(),
+                                          self._emit, policy=self.guard_policy)
+        return {"calibrating": True, "legs": request.leg_names, "swings": request.swings, "out": request.out_dir,
+                "support": request.support, "load": request.load}
+
+    def _cmd_calibrate_abort(self, args, rx_ns):
+        cal = self.calibration
+        if cal is None or cal.finished:
+            raise CommandRejected("no calibration is running")
+        cal.abort(self.ctl, "calibrate --abort", return_home=True)
+        return {"phase": cal.phase.value}
+
+    def _abort_calibration(self, reason: str) -> None:
+        """A safety action or the lifecycle leaving ACTIVE ends a moving calibration at once:
+        the leg stops where it is, and whatever the controller does next starts from there."""
+        cal = self.calibration
+        if cal is not None and cal.moving:
+            cal.abort(self.ctl, reason)
+
+    def _step_calibration(self, measured) -> None:
+        cal = self.calibration
+        if cal is not None and not cal.finished:
+            may_move = (self.state is Lifecycle.ACTIVE and self.torque_on
+                        and self.ctl.state in (RobotState.HOLDING, RobotState.STANDING))
+            cal.step(self.ctl, measured, may_move, self._sample_age)
+
+    def calibration_status(self) -> dict | None:
+        cal = self.calibration
+        return None if cal is None else cal.snapshot()
+
     def _cmd_inject(self, args, rx_ns):
         if self.inject is None:
             raise CommandRejected("fault injection is off")
@@ -272,12 +340,15 @@ class Supervisor:
             self._adopt_pending = False
             self.ctl.adopt(measured)
         st = self.state
+        goals = None
         if st is Lifecycle.ACTIVE:
             self._check_deadman(now_ns)
-            return self.ctl.step(measured)
-        if st is Lifecycle.STOPPING:
-            return self._step_stopping(measured)
-        return None
+            goals = self.ctl.step(measured)
+        elif st is Lifecycle.STOPPING:
+            goals = self._step_stopping(measured)
+        if self.calibration is not None:  # writes the moving leg's goals into ctl.goals (= goals)
+            self._step_calibration(measured)
+        return goals
 
     def _check_deadman(self, now_ns: int) -> None:
         expires = self._walk_expires_ns
@@ -339,6 +410,7 @@ class Supervisor:
     def watch(self, sample) -> None:
         """Per tick, before the controller steps: stale data, the lifted robot and the trunk's
         state. O(1)."""
+        self._sample_age = sample.age  # a calibration marks the rows its leg was not read afresh
         if self.state is not Lifecycle.ACTIVE:
             return
         safety, ctl = self.safety, self.ctl
@@ -384,6 +456,8 @@ class Supervisor:
             self._act(self.safety.on_health(self.health_temperature, self.health_load, self.health_shutdown, dt))
 
     def _act(self, actions) -> None:
+        if actions:
+            self._abort_calibration(f"safety: {actions[0].kind}")
         for a in actions:
             fields = dict(a.fields)
             if a.kind in ("reduce_torque", "restore_torque"):

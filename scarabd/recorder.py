@@ -4,7 +4,10 @@ A separate process (`scarabctl record` spawns it; `python -m scarabd.recorder` r
 directly), so recording never shares a GIL or a socket with the daemon and cannot slow the
 control loop; a recorder that falls behind loses messages, and every hole in the tick sequence
 is counted and written as a `gap` message. Chunks are flushed and fsync'ed every
-`flush_interval` seconds, so a killed recorder loses at most the chunk in progress.
+`flush_interval` seconds, so a killed recorder loses at most the chunk in progress. Beside the
+telemetry's own channels it writes, unless --no-foxglove, each tick in Foxglove's well-known
+schemas (/tf, /scene, /pose, /joints, /robot_description: scarabd.foxglove_frames, the live
+view's messages), as JSON with their JSON Schemas: no Foxglove SDK here.
 
 Crash safety, channels and timestamps: docs/design/recorder.md.
 """
@@ -176,11 +179,33 @@ class TickSequence:
 # --- the MCAP file ------------------------------------------------------------------------------
 
 
+class FoxgloveChannels:
+    """What the recorder needs for the Foxglove channels: one robot's tick conversion
+    (scarabd.foxglove_frames) and its URDF (gait.urdf), for `--robot` (default: SCARAB's)."""
+
+    def __init__(self, robot):
+        from gait.urdf import robot_urdf
+        from scarabd.foxglove_frames import FoxgloveFrames
+
+        self.frames = FoxgloveFrames(robot)
+        self.urdf = robot_urdf(robot)
+
+    @classmethod
+    def load(cls, robot_path: str | None = None) -> "FoxgloveChannels":
+        """RobotConfigError (a ValueError) or OSError for a bad robot file."""
+        from gait.robot import load_robot
+
+        return cls(load_robot(robot_path))
+
+
 class McapRecording:
-    """An MCAP file being written: one JSON channel per topic, chunks flushed regularly."""
+    """An MCAP file being written: one JSON channel per topic, chunks flushed regularly; with
+    `foxglove`, also the Foxglove channels (CHANNELS of scarabd.foxglove_frames and
+    /robot_description), each with its well-known schema's name and JSON Schema."""
 
     def __init__(self, path: Path, topics, *, chunk_size: int = CHUNK_SIZE,
-                 flush_interval: float = FLUSH_INTERVAL_S, overwrite: bool = False, clock=time.monotonic):
+                 flush_interval: float = FLUSH_INTERVAL_S, overwrite: bool = False, clock=time.monotonic,
+                 foxglove: FoxgloveChannels | None = None):
         from mcap.writer import CompressionType, Writer
 
         self.path = path
@@ -198,6 +223,15 @@ class McapRecording:
                                           schema_document(_RECORDER_SCHEMA, "scarab recorder"))
         self._note_channel = self.writer.register_channel(RECORDER_CHANNEL, "json", sid)
         self.counts = {topic: 0 for topic in topics}
+        self.foxglove_channels: dict[str, int] = {}
+        if foxglove is not None:
+            from scarabd import foxglove_frames as fx
+
+            schema_ids = {name: self.writer.register_schema(name, "jsonschema", json.dumps(
+                fx.JSON_SCHEMAS[name], separators=(",", ":")).encode()) for name in fx.JSON_SCHEMAS}
+            for topic, name in {**fx.CHANNELS, fx.TOPIC_ROBOT_DESCRIPTION: fx.SCHEMA_STRING}.items():
+                self.foxglove_channels[topic] = self.writer.register_channel(topic, "json", schema_ids[name])
+                self.counts[topic] = 0
         self._last_flush = clock()
         self._last_log_time = 0
 
@@ -208,6 +242,19 @@ class McapRecording:
         self.writer.add_message(self.channels[topic], self._last_log_time, encode_json(msg),
                                 self._last_log_time, sequence)
         self.counts[topic] += 1
+
+    def add_foxglove(self, topic: str, msg: dict, sequence: int = 0) -> None:
+        """A Foxglove channel's message, at the log time of the telemetry message last added."""
+        from scarabd.foxglove_frames import encode
+
+        self.writer.add_message(self.foxglove_channels[topic], self._last_log_time, encode(topic, msg),
+                                self._last_log_time, sequence)
+        self.counts[topic] += 1
+
+    @property
+    def log_time(self) -> int:
+        """ns: the log time of the telemetry message last added (what its Foxglove messages carry)."""
+        return self._last_log_time
 
     def note(self, kind: str, **fields) -> None:
         msg = {"type": kind, "t": self._last_log_time / 1e9, **fields}
@@ -245,14 +292,43 @@ class Stop:
 
 
 class TelemetryRecorder:
-    """Telemetry messages -> the MCAP file, watching the tick sequence (no sockets here)."""
+    """Telemetry messages -> the MCAP file, watching the tick sequence (no sockets here). With
+    `foxglove`, each tick (the state topic's when tick is not recorded) is also written in the
+    Foxglove channels; a tick they cannot be made from is recorded as it came, warned about
+    once on `out` and counted (foxglove_skipped)."""
 
-    def __init__(self, rec: McapRecording):
+    def __init__(self, rec: McapRecording, foxglove: FoxgloveChannels | None = None, out=None):
         self.rec = rec
         self.seq = TickSequence()
         self.undecodable = 0
         self.daemon_exited = False
         self._started = False
+        self.foxglove = foxglove if rec.foxglove_channels else None
+        self._foxglove_topic = next((t for t in (TOPIC_TICK, TOPIC_STATE) if t in rec.channels), None)
+        self.foxglove_skipped = 0
+        self._out = out
+
+    def count_undecodable(self) -> None:
+        self.undecodable += 1
+
+    def _add_foxglove(self, body: dict, sequence: int) -> None:
+        from scarabd.foxglove_frames import TOPIC_ROBOT_DESCRIPTION, BadTick, robot_description
+
+        rec = self.rec
+        if not rec.counts[TOPIC_ROBOT_DESCRIPTION]:  # once, at the first tick's time
+            rec.add_foxglove(TOPIC_ROBOT_DESCRIPTION, robot_description(self.foxglove.urdf))
+        try:
+            messages = self.foxglove.frames.messages(body, stamp_ns=rec.log_time)
+        except Exception as exc:  # garbage from the socket must not end the recording
+            self.foxglove_skipped += 1
+            if self.foxglove_skipped == 1:
+                why = str(exc) if isinstance(exc, BadTick) else f"{type(exc).__name__}: {exc}"
+                print(f"scarabd-recorder: warning: tick {body.get('tick')!r:.20} not written to the Foxglove "
+                      f"channels ({why}); recorded as it came; further ones are counted in the summary",
+                      file=self._out or sys.stderr, flush=True)
+            return
+        for topic, msg in messages.items():
+            rec.add_foxglove(topic, msg, sequence)
 
     def handle(self, topic: str, body: dict) -> None:
         rec = self.rec
@@ -267,6 +343,8 @@ class TelemetryRecorder:
             rec.add(topic, body, tick & 0xFFFFFFFF)
         else:
             rec.add(topic, body)
+        if self.foxglove is not None and topic == self._foxglove_topic:
+            self._add_foxglove(body, tick & 0xFFFFFFFF if isinstance(tick, int) and not isinstance(tick, bool) else 0)
         if not self._started:  # at the first message's time, not at 0
             rec.note("start", ticks=0)
             self._started = True
@@ -280,31 +358,24 @@ class TelemetryRecorder:
         rec.note("stop", ticks=seq.count, missing_total=seq.missing, gaps=len(seq.gaps))
         rec.finish({**meta, "ticks": seq.count, "first_tick": seq.first, "last_tick": seq.last,
                     "missing_ticks": seq.missing, "gaps": len(seq.gaps), "daemon_restarts": seq.restarts,
-                    "undecodable": self.undecodable})
+                    "undecodable": self.undecodable,
+                    **({"foxglove_skipped": self.foxglove_skipped} if rec.foxglove_channels else {})})
+        skipped = f"; {self.foxglove_skipped} ticks not in the Foxglove channels" if self.foxglove_skipped else ""
         return (f"{rec.path}: {seq.count} ticks" + (f" ({seq.first}..{seq.last})" if seq.first is not None else "")
                 + f", {seq.missing} missing in {len(seq.gaps)} gaps; "
-                + ", ".join(f"{n} {t}" for t, n in rec.counts.items() if t != TOPIC_TICK))
+                + ", ".join(f"{n} {t}" for t, n in rec.counts.items() if t != TOPIC_TICK and not t.startswith("/"))
+                + (f"; Foxglove channels {', '.join(rec.foxglove_channels)}" if rec.foxglove_channels else "")
+                + skipped)
 
 
-def record(endpoint: str, path: Path, topics, *, duration: float | None = None, wait: float = 5.0,
-           flush_interval: float = FLUSH_INTERVAL_S, overwrite: bool = False, stop: Stop | None = None,
-           curve=None, out=None) -> int:
-    """Record until `duration`, a signal or the daemon's exit. Returns the exit status.
+def subscribe(endpoint: str, topics, *, curve=None, rcvhwm: int = RCVHWM):
+    """A SUB socket on the daemon's telemetry for these topics (the recorder's and the view's).
     curve: None, or (client KeyPair, server public key) for a CURVE-protected daemon."""
-    import msgpack
     import zmq
 
-    from scarabd.endpoints import ipc_path
-
-    stop = stop or Stop()
-    out = out or sys.stderr  # looked up now: a caller may have redirected it
-    sock_path = ipc_path(endpoint)
-    if sock_path is not None and not sock_path.exists():
-        print(f"scarabd-recorder: scarabd is not running (no socket at {sock_path})", file=out)
-        return 1
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.linger = 0
-    sub.rcvhwm = RCVHWM
+    sub.rcvhwm = rcvhwm
     if curve is not None:
         from scarabd.security import make_curve_client
 
@@ -312,31 +383,77 @@ def record(endpoint: str, path: Path, topics, *, duration: float | None = None, 
     sub.connect(endpoint)
     for topic in topics:
         sub.subscribe(topic.encode())
+    return sub
+
+
+def not_running(endpoint: str) -> str | None:
+    """Why there is surely no daemon at an ipc:// endpoint (no socket file), else None."""
+    from scarabd.endpoints import ipc_path
+
+    sock_path = ipc_path(endpoint)
+    if sock_path is not None and not sock_path.exists():
+        return f"scarabd is not running (no socket at {sock_path})"
+    return None
+
+
+def no_telemetry(endpoint: str, wait: float, curve) -> str:
+    hint = NO_REPLY_HINT if curve is None else CURVE_NO_REPLY_HINT
+    return f"no telemetry from {endpoint} within {wait:g} s; scarabd {hint}"
+
+
+DRAIN_LIMIT = 200  # messages per receive_all: 2 s of ticks, then the caller looks at its stop flag
+
+
+def receive_all(sub, handle, undecodable, limit: int = DRAIN_LIMIT) -> None:
+    """The messages queued on `sub` now, at most `limit`: handle(topic, body), or undecodable()
+    for what is not a scarab-telemetry/1 message. Bounded, so that a reader slower than the
+    telemetry (a busy host) still sees a signal between calls instead of draining forever."""
+    import msgpack
+    import zmq
+
+    for _ in range(limit):  # drain what is queued before looking at the clock again
+        try:
+            frames = sub.recv_multipart(zmq.NOBLOCK)
+        except zmq.Again:
+            return
+        msg = decode_message(frames, msgpack)
+        if msg is None:
+            undecodable()
+        else:
+            handle(*msg)
+
+
+def record(endpoint: str, path: Path, topics, *, duration: float | None = None, wait: float = 5.0,
+           flush_interval: float = FLUSH_INTERVAL_S, overwrite: bool = False, stop: Stop | None = None,
+           curve=None, out=None, foxglove: FoxgloveChannels | None = None) -> int:
+    """Record until `duration`, a signal or the daemon's exit. Returns the exit status.
+    curve: None, or (client KeyPair, server public key) for a CURVE-protected daemon.
+    foxglove: also write the Foxglove channels of each tick (None: only the telemetry's)."""
+    stop = stop or Stop()
+    out = out or sys.stderr  # looked up now: a caller may have redirected it
+    problem = not_running(endpoint)
+    if problem is not None:
+        print(f"scarabd-recorder: {problem}", file=out)
+        return 1
+    sub = subscribe(endpoint, topics, curve=curve)
     started_unix = time.time()
     reason = "duration"
     try:
         if not sub.poll(int(wait * 1000)):
-            hint = NO_REPLY_HINT if curve is None else CURVE_NO_REPLY_HINT
-            print(f"scarabd-recorder: no telemetry from {endpoint} within {wait:g} s; scarabd {hint}", file=out)
+            print(f"scarabd-recorder: {no_telemetry(endpoint, wait, curve)}", file=out)
             return 1
         # Only now, with telemetry flowing, is an old file replaced.
-        recorder = TelemetryRecorder(McapRecording(path, topics, flush_interval=flush_interval, overwrite=overwrite))
+        recording = McapRecording(path, topics, flush_interval=flush_interval, overwrite=overwrite,
+                                  foxglove=foxglove)
+        recorder = TelemetryRecorder(recording, foxglove=foxglove, out=out)
         end = None if duration is None else time.monotonic() + duration
-        print(f"scarabd-recorder: recording {', '.join(topics)} from {endpoint} to {path}", file=out, flush=True)
+        print(f"scarabd-recorder: recording {', '.join(topics)}" + (" and the Foxglove channels" if foxglove else "")
+              + f" from {endpoint} to {path}", file=out, flush=True)
         while not (stop.reason or recorder.daemon_exited or (end is not None and time.monotonic() >= end)):
             if not sub.poll(100):
                 recorder.rec.maybe_flush()  # quiet topics still reach the disk on time
                 continue
-            while True:  # drain what is queued before looking at the clock again
-                try:
-                    frames = sub.recv_multipart(zmq.NOBLOCK)
-                except zmq.Again:
-                    break
-                msg = _decode(frames, msgpack)
-                if msg is None:
-                    recorder.undecodable += 1
-                else:
-                    recorder.handle(*msg)
+            receive_all(sub, recorder.handle, recorder.count_undecodable)
         reason = stop.reason or ("daemon_exit" if recorder.daemon_exited else "duration")
     finally:
         sub.close()
@@ -346,7 +463,8 @@ def record(endpoint: str, path: Path, topics, *, duration: float | None = None, 
     return 0
 
 
-def _decode(frames, msgpack) -> tuple[str, dict] | None:
+def decode_message(frames, msgpack) -> tuple[str, dict] | None:
+    """[topic, msgpack map] -> (topic, body); None for what is not a scarab-telemetry/1 message."""
     if len(frames) != 2:
         return None
     try:
@@ -387,6 +505,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--flush-interval", type=float, default=FLUSH_INTERVAL_S, metavar="S",
                    help="close and fsync a chunk at least this often (what a crash can lose)")
     p.add_argument("--force", action="store_true", help="overwrite an existing FILE")
+    p.add_argument("--no-foxglove", dest="foxglove", action="store_false",
+                   help="only the telemetry's channels, not also /tf, /scene, /pose, /joints and "
+                        "/robot_description in Foxglove's schemas")
+    p.add_argument("--robot", metavar="FILE", default=None,
+                   help="robot description TOML of the Foxglove channels (default: the packaged SCARAB's)")
     p.add_argument("--server-key", metavar="FILE", default=None,
                    help="CURVE: the daemon's public key file (default: $SCARABD_SERVER_KEY, else no CURVE)")
     p.add_argument("--client-key", metavar="FILE", default=None,
@@ -416,13 +539,18 @@ def main(argv=None) -> int:
         if path.exists() and not args.force:
             raise UserError(f"{path}: exists (pass --force to overwrite)")
         curve = client_curve(args.server_key, args.client_key)
-    except (UserError, ValueError) as exc:  # ValueError: KeyFileError
+        foxglove = FoxgloveChannels.load(args.robot) if args.foxglove else None
+    except (UserError, ValueError) as exc:  # ValueError: KeyFileError, RobotConfigError
         print(f"scarabd-recorder: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the --robot file
+        print(f"scarabd-recorder: {args.robot}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     endpoint = client_endpoints(telemetry=args.telemetry).telemetry
     try:
         return record(endpoint, path, topics, duration=args.duration, wait=args.wait,
-                      flush_interval=args.flush_interval, overwrite=args.force, stop=stop, curve=curve)
+                      flush_interval=args.flush_interval, overwrite=args.force, stop=stop, curve=curve,
+                      foxglove=foxglove)
     except OSError as exc:  # disk full, file removed under us: what is on disk stays readable
         print(f"scarabd-recorder: {path}: {exc.strerror or exc}", file=sys.stderr)
         return 1

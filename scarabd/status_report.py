@@ -42,6 +42,7 @@ def status_report(d: Daemon) -> dict:
         "shutting_down": d.stopping,
         "robot": robot,
         "safety": sup.safety_state(),
+        "calibration": sup.calibration_status(),  # scarabd.calibration: the run in progress or the last one
         "estimator": estimator,
         "estimator_update_us": _update_cost(sup),
         # live, as the robot state: a status just after `walk` shows the walk it answered

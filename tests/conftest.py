@@ -273,3 +273,27 @@ def xl330_runs():
         meta = {k: r[k] for k in ("kp", "trajectory", "mass", "length", "vin", "motor", "dt")}
         runs.append(BamRun(r["file"], meta, np.arange(len(pos)) * r["dt"], goal, pos, np.ones(len(pos), bool)))
     return runs
+
+
+def process_report(pid: int) -> str:
+    """What a process that does not stop is doing, and its children: each one's command line,
+    state and signal masks (blocked / ignored / caught, hex), for a test's failure message."""
+    def one(p: int, depth: int) -> list[str]:
+        base = Path(f"/proc/{p}")
+        try:
+            status = dict(line.split(":\t", 1) for line in (base / "status").read_text().splitlines() if ":\t" in line)
+            cmd = (base / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            return [f"{'  ' * depth}{p}: gone"]
+        lines = [f"{'  ' * depth}{p} {status.get('State', '?').strip()} blk {status.get('SigBlk', '?').strip()} "
+                 f"ign {status.get('SigIgn', '?').strip()} cgt {status.get('SigCgt', '?').strip()}: {cmd[:160]}"]
+        for task in (base / "task").iterdir() if (base / "task").exists() else ():
+            try:
+                children = (task / "children").read_text().split()
+            except OSError:
+                children = []
+            for c in children:
+                lines += one(int(c), depth + 1)
+        return lines
+
+    return "\n".join(one(pid, 0))

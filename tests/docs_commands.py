@@ -60,6 +60,8 @@ RULES = (
     Rule(r"^make\b", Kind.LONG, "a make target: the demo, a walk or the test suite itself"),
     Rule(r"^scarabd\b", Kind.LONG, "the daemon serves until stopped"),
     Rule(r"^scarabctl\b.*\bteleop\b", Kind.LONG, "reads the keyboard"),
+    Rule(r"^scarabctl\b.*\bview\b", Kind.LONG, "serves Foxglove until Ctrl-C"),
+    Rule(r"^scarabctl\b.*\bcalibrate\b", Kind.LONG, "minutes, on a lifted robot (the docs' daemon is the mock)"),
     Rule(r"^scarabctl\b.*\bkeygen\b", Kind.CHEAP, "writes two key files"),
     Rule(r"^scarabctl\b", Kind.DAEMON, "talks to a running daemon"),
     Rule(r"^scarab emulate\b", Kind.LONG, "serves the emulated bus until Ctrl-C"),
@@ -67,7 +69,7 @@ RULES = (
     Rule(r"^scarab (bench|experiment)\b", Kind.LONG, "a benchmark or an experiment: minutes"),
     Rule(r"^scarab collect --dataset (?!T\d|triangle)", Kind.LONG,
          "a Table 3 dataset (~30 s) and the models trained on it (~1 min): kept out of the test suite"),
-    Rule(r"^scarab train\b.*--kind (oe|recommended)\b", Kind.SLOW, "oe training simulates air swings: 25-60 s"),
+    Rule(r"^scarab train\b.*--kind (oe|recommended)\b", Kind.SLOW, "oe training: a fit of the free-run model"),
     Rule(r"^scarab gap\b", Kind.SLOW, "a diagnosis: 10-30 s"),
     Rule(r"^python -m lab\.gap\.(withheld|speed|bench_study)\b", Kind.LONG, "a study: minutes"),
 )

@@ -51,6 +51,17 @@ def test_the_lab_tool_names_the_missing_extra_in_one_line(robot_venv):
     assert len(lines) == 1 and "lab extra" in lines[0] and "[sim]" in lines[0], r.stderr
 
 
+def test_the_view_names_its_extra_in_one_line_and_recordings_need_no_foxglove(robot_venv, tmp_path):
+    r = _run(robot_venv, "scarabctl", "--telemetry-endpoint", f"ipc://{tmp_path}/none.ipc", "view")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "view extra" in lines[0] and "[view]" in lines[0], r.stderr
+    probe = ("import importlib.util as u, scarabd.recorder, scarabd.foxglove_frames, gait.urdf\n"
+             "from scarabd.layouts import LAYOUT_PATH\n"
+             "print(u.find_spec('foxglove') is None, LAYOUT_PATH.is_file())")
+    r = _run(robot_venv, "python", "-c", probe)
+    assert r.returncode == 0 and r.stdout.split() == ["True", "True"], r.stderr
+
+
 def test_the_daemon_stands_and_sits_on_the_mock_without_mujoco(robot_venv, tmp_path):
     command, telemetry = f"ipc://{tmp_path}/c.ipc", f"ipc://{tmp_path}/t.ipc"
     ends = ["--command-endpoint", command, "--telemetry-endpoint", telemetry]

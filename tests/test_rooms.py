@@ -32,6 +32,9 @@ MAY_IMPORT = {
 THIRD_PARTY_EXTRA = {"gait": set(), "hal.emulator": {"mujoco"}}  # beyond the stdlib and numpy
 # (module, room) pairs allowed inside a function only: the daemon opens the emulator on request.
 LAZY_ALLOWED = {("scarabd.hal_backends", "hal.emulator")}
+# (module, third-party package) pairs allowed inside a function only: a workstation extra that
+# the module asks for when run (`scarabctl view`, the view extra), never at import time.
+LAZY_THIRD_PARTY = {("scarabd.view", "foxglove"), ("scarabd.layouts", "foxglove")}
 
 
 def room_of(module: str) -> str | None:
@@ -88,6 +91,8 @@ def violations(root: Path = REPO) -> list[str]:
                     continue
                 if top in THIRD_PARTY_EXTRA.get(room, set()):
                     continue
+                if (mod, top) in LAZY_THIRD_PARTY and not at_top:
+                    continue
                 if room == "gait" or (room in ROBOT_ROOMS and top not in ROBOT_THIRD_PARTY):
                     found.append(f"{where} (third-party {top} is not a robot dependency)")
     return found
@@ -104,12 +109,15 @@ def test_the_rule_catches_a_robot_module_reaching_into_the_lab(tmp_path):
     (tmp_path / "estimator" / "sneaky.py").write_text("def f():\n    from lab.logio import read_log\n")
     (tmp_path / "scarabd" / "sneaky.py").write_text("import mujoco\nfrom hal.emulator import world\n")
     (tmp_path / "gait" / "sneaky.py").write_text("import scipy.optimize\n")
+    (tmp_path / "scarabd" / "view.py").write_text("import foxglove\n")  # the view's extra, at import time
     found = [v for v in violations(tmp_path) if "sneaky" in v]
     assert any("estimator/sneaky.py:2" in v and "may not import lab" in v for v in found), found
     assert any("scarabd/sneaky.py:1" in v and "mujoco" in v for v in found), found
     assert any("scarabd/sneaky.py:2" in v and "may not import hal.emulator" in v for v in found), found
     assert any("gait/sneaky.py:1" in v and "scipy" in v for v in found), found
     assert len({v.split(' imports ')[0] for v in found}) == 4, found
+    assert [v for v in violations(tmp_path) if "view.py" in v] == [
+        "scarabd/view.py:1: scarabd.view imports foxglove (third-party foxglove is not a robot dependency)"]
 
 
 ROBOT_MODULES = sorted(
@@ -124,7 +132,7 @@ def test_the_daemons_modules_load_no_physics_plots_or_lab():
         "import importlib, sys\n"
         f"for m in {ROBOT_MODULES!r}: importlib.import_module(m)\n"
         "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
-        "('mujoco', 'matplotlib', 'sklearn', 'scipy', 'lab') or m.startswith('hal.emulator'))\n"
+        "('mujoco', 'matplotlib', 'sklearn', 'scipy', 'lab', 'foxglove') or m.startswith('hal.emulator'))\n"
         "print(' '.join(bad))\n"
     )
     r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO, timeout=120)

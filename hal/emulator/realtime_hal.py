@@ -3,6 +3,10 @@
 `write()` only stores the goals and `advance()` steps the world 10 ms (about 1 ms of CPU,
 timed as its own phase), so the loop's write phase measures what a write costs, not the
 physics. `pose()` is the simulator's ground truth, labelled so (SCARAB has no IMU).
+
+The drills (scarabd.faults_safety) act through `lift`, `flip` and `set_temperature`, the same
+methods the world-process HAL (hal.emulator.world_process) has, so no caller reaches into the
+world. `seated_world` is the world both build for the daemon.
 """
 from __future__ import annotations
 
@@ -10,6 +14,17 @@ import numpy as np
 
 from hal.emulator.lockstep_hal import WorldLockstepHAL
 from hal.interface import HAL, POSE_GROUND_TRUTH, HealthSource, JointSample, TrunkPose
+
+
+def seated_world(robot, sit_joints: np.ndarray, terrain: str = "flat", seed: int = 0):
+    """The daemon's world: `terrain` (hal.emulator.terrain names; ValueError if unknown), the
+    robot powered up seated, its trunk resting on the ground and the feet just touching it."""
+    from hal.emulator.terrain import parse_terrain
+    from hal.emulator.world import World
+
+    world = World(robot, terrain=parse_terrain(terrain, seed))
+    world.reset(sit_joints, body_height=robot.gait.sit_height + robot.foot_radius + 0.002)
+    return world
 
 
 class WorldRealtimeHAL(HAL):
@@ -60,6 +75,20 @@ class WorldRealtimeHAL(HAL):
 
     def revive(self, joint: int) -> bool:
         return self.lockstep.revive(joint)
+
+    def lift(self, height: float) -> float:
+        """Drill: a hand lifts the trunk `height` m and holds it (0: sets it down); -> the
+        weight it carries, N (World.lift)."""
+        return self.world.lift(height)
+
+    def flip(self) -> bool:
+        """Drill: turn the robot over where it is (World.flip); -> whether it is now upside down."""
+        self.world.flip()
+        return bool(self.world.trunk_rotation()[2, 2] < 0.0)
+
+    def set_temperature(self, joint: int, celsius: float) -> None:
+        """Drill: the servo of `joint` is this hot now (it then cools with the thermal model)."""
+        self.world.servos.temperature[joint] = celsius
 
     def pose(self) -> TrunkPose:
         w = self.world

@@ -7,11 +7,17 @@ stands up, then walks (forward and turning, the deadman refreshed as a client wo
 one core kept busy by a separate `while True: pass` process. Each configuration interleaves the
 host's floor (lab.bench.floor) with the daemon runs, floor, run, floor, ..., and the verdict is
 the daemon against the floor beside it, because this host's own floor moves 50x within minutes.
+`emulators` picks where the world steps: "own" (its own process, the daemon's default) and/or
+"in" (in-process, on the control thread); with both, each pair runs both, in alternating order,
+so the two see the same host.
 
 Metrics (microseconds): jitter = |wake-to-wake interval - 10 ms| over consecutive ticks;
 late = wake-up - deadline; per-phase wall time (read, control, write, world = stepping the
 MuJoCo world, post = the telemetry hand-off); controller CPU = thread CPU time of the
-controller step (gait + estimator + IK); overruns = ticks that ran past the next deadline.
+controller step (gait + estimator + IK); overruns = ticks that ran past the next deadline;
+control thread CPU = all of the control thread's CPU time per tick (the world's step too when it
+runs in-process); process CPU = the daemon process's, all threads, per tick; estimator updates =
+each leg's update cost (UpdateCost) at the end of the run.
 """
 from __future__ import annotations
 
@@ -19,6 +25,7 @@ import argparse
 import asyncio
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -35,7 +42,7 @@ def _busy_process() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
-async def _drive(daemon, task, seconds: float, out: dict) -> None:
+async def _drive(daemon, task, seconds: float, out: dict, attach=None) -> None:
     from gait.controller import RobotState
     from scarabd.estimator_slots import EstimatorSlots
 
@@ -48,18 +55,31 @@ async def _drive(daemon, task, seconds: float, out: dict) -> None:
     while sup.ctl.state is not RobotState.STANDING:
         await asyncio.sleep(0.02)
     await asyncio.sleep(0.3)
+    # a companion on the telemetry for the measured window (lab.bench.view: a live view)
+    attached = None if attach is None else attach(daemon.cfg.telemetry_endpoint)
+    if attached is not None:
+        await asyncio.to_thread(attached.__enter__)
     lim = daemon.rules.limits
     walk = {"vx": 0.7 * lim.vx, "vy": 0.0, "yaw_rate": 0.3 * lim.yaw_rate}
     st = loop.stats
+    thread_clock = time.pthread_getcpuclockid(loop._thread.ident)
     start, overruns0, skipped0 = st.count, st.overruns, st.skipped
+    cpu0, proc0 = time.clock_gettime_ns(thread_clock), _process_cpu_ns()
     pose0 = daemon.hal.pose()
     end_t = time.monotonic() + seconds
     while time.monotonic() < end_t:
         loop.submit("walk", walk, time.monotonic_ns())  # as a client would, every 100 ms
         await asyncio.sleep(0.1)
     end = st.count
+    if attached is not None:
+        await asyncio.to_thread(attached.__exit__, None, None, None)
+        out["view"] = attached.result()
+    cpu1, proc1 = time.clock_gettime_ns(thread_clock), _process_cpu_ns()
     pose1 = daemon.hal.pose()
     out.update(st.summary(start, end))
+    ticks = max(1, end - start)
+    out["control_thread_cpu_us_per_tick"] = (cpu1 - cpu0) / 1e3 / ticks
+    out["process_cpu_us_per_tick"] = (proc1 - proc0) / 1e3 / ticks
     out["overruns"] = st.overruns - overruns0
     out["skipped"] = st.skipped - skipped0
     out["max_consecutive_overruns"] = st.max_consecutive
@@ -69,7 +89,14 @@ async def _drive(daemon, task, seconds: float, out: dict) -> None:
     out["robot_state_at_end"] = sup.ctl.state.value
     slots = sup.ctl.estimator
     out["estimator_fallbacks"] = fallbacks_by_cause(slots.leg_report() if isinstance(slots, EstimatorSlots) else {})
+    out["estimator_update_us"] = slots.update_cost() if isinstance(slots, EstimatorSlots) else {}
+    out["late_world_steps"] = getattr(daemon.hal, "late_steps", None)
     daemon._stop.set()  # the normal shutdown: sit down, torque off
+
+
+def _process_cpu_ns() -> int:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return round((r.ru_utime + r.ru_stime) * 1e9)
 
 
 def fallbacks_by_cause(legs: dict) -> dict:
@@ -83,25 +110,29 @@ def fallbacks_by_cause(legs: dict) -> dict:
     return out
 
 
-def bench_loop(seconds: float, fifo: bool | None, hal: str = "emulator", spin_us: int | None = None) -> dict:
-    """One daemon run: `seconds` of walking; fifo True/False/None (= try). The caller keeps a
-    core busy for the `load` configurations (`run_config`)."""
+def bench_loop(seconds: float, fifo: bool | None, hal: str = "emulator", spin_us: int | None = None,
+               emulator: str = "own", attach=None) -> dict:
+    """One daemon run: `seconds` of walking; fifo True/False/None (= try); emulator "own" (the
+    world in its own process) or "in" (in-process). The caller keeps a core busy for the
+    `load` configurations (`run_config`). attach(telemetry_endpoint): a context manager
+    entered around the measured window, its result() recorded as "view"."""
     from scarabd.config import DaemonConfig
     from scarabd.daemon import Daemon
     from scarabd.logging_setup import configure_logging
 
     configure_logging("error")  # the bench reports overruns itself
-    out: dict = {"fifo_requested": fifo, "seconds": seconds, "hal": hal}
+    out: dict = {"fifo_requested": fifo, "seconds": seconds, "hal": hal,
+                 "emulator": emulator if hal == "emulator" else None}
     with tempfile.TemporaryDirectory(prefix="scarab-bench-") as tmp:
         base = DaemonConfig() if spin_us is None else replace(DaemonConfig(), spin_us=spin_us)
         out["spin_us"] = base.spin_us
-        cfg = replace(base, hal=hal, fifo=fifo,
+        cfg = replace(base, hal=hal, fifo=fifo, emulator_process=emulator == "own",
                       command_endpoint=f"ipc://{tmp}/c.ipc", telemetry_endpoint=f"ipc://{tmp}/t.ipc").check()
         daemon = Daemon(cfg, stats_capacity=int(seconds * 100) + 2000)
 
         async def main():
             task = asyncio.get_running_loop().create_task(daemon.run())
-            await _drive(daemon, task, seconds, out)
+            await _drive(daemon, task, seconds, out, attach)
             return await task
 
         code = asyncio.run(main())
@@ -113,10 +144,11 @@ def bench_loop(seconds: float, fifo: bool | None, hal: str = "emulator", spin_us
 
 
 def run_config(fifo: bool, load: bool, pairs: int, seconds: float, floor_seconds: float,
-               progress=None, hal: str = "emulator") -> list[dict]:
-    """floor, daemon, floor, daemon, ..., floor under one configuration (`pairs` daemon runs,
-    each between two floor windows): each run carries the floors measured right before and
-    right after it, so a slow spell of the host shows in the floor beside the run it hit."""
+               progress=None, hal: str = "emulator", emulators: tuple[str, ...] = ("own",)) -> list[dict]:
+    """floor, daemon, floor, daemon, ..., floor under one configuration (`pairs` daemon runs
+    per emulator, each between two floor windows; with several emulators each pair runs them
+    all, the order turned by one each pair): each run carries the floors measured right before
+    and right after it, so a slow spell of the host shows in the floor beside the run it hit."""
     from lab.bench.floor import run_floor
     from scarabd.config import DaemonConfig
 
@@ -126,14 +158,16 @@ def run_config(fifo: bool, load: bool, pairs: int, seconds: float, floor_seconds
     try:
         floors = [run_floor(floor_seconds, fifo, spin_us)]
         for i in range(pairs):
-            if progress:
-                progress(f"fifo={'on' if fifo else 'off'} load={'busy' if load else 'idle'}: run {i + 1}/{pairs}")
-            run = bench_loop(seconds, fifo=fifo, hal=hal)
-            floors.append(run_floor(floor_seconds, fifo, spin_us))
-            run.update(load="one busy process" if load else "idle", pair=i + 1,
-                       floor_before=floors[-2], floor_after=floors[-1])
-            run["host_floor"] = adjacent_floor(floors[-2], floors[-1])
-            runs.append(run)
+            for emulator in emulators[i % len(emulators):] + emulators[:i % len(emulators)]:
+                if progress:
+                    progress(f"fifo={'on' if fifo else 'off'} load={'busy' if load else 'idle'} "
+                             f"emulator={emulator}: run {i + 1}/{pairs}")
+                run = bench_loop(seconds, fifo=fifo, hal=hal, emulator=emulator)
+                floors.append(run_floor(floor_seconds, fifo, spin_us))
+                run.update(load="one busy process" if load else "idle", pair=i + 1,
+                           floor_before=floors[-2], floor_after=floors[-1])
+                run["host_floor"] = adjacent_floor(floors[-2], floors[-1])
+                runs.append(run)
     finally:
         if busy is not None:
             busy.kill()
@@ -186,7 +220,9 @@ def machine_info() -> dict:
 
 
 def _config_key(r: dict) -> str:
-    return f"fifo_{'on' if r.get('fifo') else 'off'}_{'load' if r['load'] != 'idle' else 'idle'}"
+    """fifo_on_idle ...; runs with the world in-process get `_in_process` after it."""
+    key = f"fifo_{'on' if r.get('fifo') else 'off'}_{'load' if r['load'] != 'idle' else 'idle'}"
+    return key + ("_in_process" if r.get("emulator") == "in" else "")
 
 
 def relative(r: dict) -> dict:
@@ -235,6 +271,10 @@ def summarize(runs: list[dict]) -> dict:
                 "jitter_over_floor_us": {q: med(("relative", "jitter_over_floor_us", q)) for q in ("p50", "p99")},
                 "overrun_rate": med(("relative", "overrun_rate")),
                 "floor_missed_deadline_rate": med(("relative", "floor_missed_deadline_rate")),
+                "control_thread_cpu_us_per_tick": med(("control_thread_cpu_us_per_tick",)),
+                "process_cpu_us_per_tick": med(("process_cpu_us_per_tick",)),
+                "phase_p99_us": {p: med(("phase_us", p, "p99")) for p in ("read", "world")},
+                "estimator_update_p99_us": _median([_worst_leg(r, "p99_us") for r in rs]),
             },
             "worst": {"jitter_p99_us": worst(("jitter_us", "p99")), "overruns": worst(("overruns",)),
                       "jitter_over_floor_p99_us": worst(("relative", "jitter_over_floor_us", "p99")),
@@ -242,6 +282,12 @@ def summarize(runs: list[dict]) -> dict:
             "estimator_fallbacks": fallbacks,  # legs in fallback at the end of its runs, summed
         }
     return out
+
+
+def _worst_leg(r: dict, stat: str):
+    """The largest `stat` of a run's per-leg estimator update costs, or None."""
+    vals = [c[stat] for c in (r.get("estimator_update_us") or {}).values() if c]
+    return max(vals) if vals else None
 
 
 def _median(vals):
@@ -279,8 +325,40 @@ def verdict(summary: dict) -> dict:
     return out
 
 
+def markdown_table(result: dict) -> str:
+    """The README's table of a `scarab-bench-loop/2` result: per configuration the medians over
+    its runs, each next to the floor measured beside it, and the verdict."""
+    def us(v):
+        return "-" if v is None else f"{v:.0f}"
+
+    def pct(v):
+        return "-" if v is None else f"{100 * v:.2f} %"
+
+    rows = ["| configuration | runs | jitter p99 | adjacent floor p99 | over floor | overruns | floor missed "
+            "| controller CPU p50 / p99 / max | budget fallbacks | verdict |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for key, s in result["summary"].items():
+        m, v = s["median"], result["verdict"].get(key)
+        cpu = m["control_cpu_us"]
+        over = m["jitter_over_floor_us"]["p99"]
+        fallbacks = sum(n for c, n in s["estimator_fallbacks"].items() if c in ("budget", "hard_limit"))
+        judged = "-" if v is None else ("pass" if all(v[k] for k in v if k != "provisional") else "FAIL") + (
+            " (provisional)" if v and v["provisional"] else "")
+        rows.append(f"| {key.replace('_', ' ')} | {s['runs']} | {us(m['jitter_us']['p99'])} us "
+                    f"| {us(m['host_floor_jitter_us']['p99'])} us | {'-' if over is None else f'{over:+.0f}'} us "
+                    f"| {pct(m['overrun_rate'])} | {pct(m['floor_missed_deadline_rate'])} "
+                    f"| {us(cpu['p50'])} / {us(cpu['p99'])} / {us(cpu['max'])} us | {fallbacks} | {judged} |")
+    load = " → ".join("/".join(f"{x:.1f}" for x in result[k]) for k in ("load_before", "load_after") if result.get(k))
+    rows.append("")
+    rows.append(f"Medians over {result.get('pairs')} runs of {result.get('seconds_per_run'):g} s per configuration, "
+                f"each between floor windows of {result.get('host_floor_seconds_per_run'):g} s; "
+                f"{result['machine'].get('cpus')} CPUs ({result['machine'].get('cpu')}), load average {load}.")
+    return "\n".join(rows) + "\n"
+
+
 CONFIGS = {"fifo_off_idle": (False, False), "fifo_off_load": (False, True),
            "fifo_on_idle": (True, False), "fifo_on_load": (True, True)}
+EMULATORS = ("own", "in")  # the world in its own process (the daemon's default), in-process
 
 
 def default_floor_seconds(seconds: float) -> float:
@@ -289,19 +367,20 @@ def default_floor_seconds(seconds: float) -> float:
 
 
 def run_all(seconds: float = 60.0, progress=None, pairs: int = MIN_PAIRS, floor_seconds: float | None = None,
-            configs: tuple[str, ...] = tuple(CONFIGS)) -> dict:
+            configs: tuple[str, ...] = tuple(CONFIGS), emulators: tuple[str, ...] = ("own",)) -> dict:
     """Each configuration (SCHED_FIFO off/on x idle/one busy core) as floor, daemon, floor, ...
-    with `pairs` daemon runs of `seconds` of walking and floor windows of `floor_seconds`
-    (default: a third of a run, at most 20 s) between them."""
+    with `pairs` daemon runs (per emulator: EMULATORS) of `seconds` of walking and floor
+    windows of `floor_seconds` (default: a third of a run, at most 20 s) between them."""
     if floor_seconds is None:
         floor_seconds = default_floor_seconds(seconds)
     load_before = os.getloadavg()
     runs = []
     for key in configs:
         fifo, load = CONFIGS[key]
-        runs += run_config(fifo, load, pairs, seconds, floor_seconds, progress)
+        runs += run_config(fifo, load, pairs, seconds, floor_seconds, progress, emulators=emulators)
     summary = summarize(runs)
     return {"schema": SCHEMA, "machine": machine_info(), "seconds_per_run": seconds, "pairs": pairs,
+            "emulators": list(emulators),
             "host_floor_seconds_per_run": floor_seconds, "load_before": load_before, "load_after": os.getloadavg(),
             "targets": TARGETS, "runs": runs, "summary": summary, "verdict": verdict(summary)}
 
@@ -313,10 +392,12 @@ def format_row(r: dict) -> str:
         v = d.get(k)
         return "-" if v is None else f"{v:.0f}"
 
-    return (f"fifo {'on ' if r.get('fifo') else 'off'} {r['load']:16s} jitter p50/p99/p99.9/max "
+    emulator = {"own": "world own ", "in": "world in  "}.get(r.get("emulator"), "")
+    return (f"fifo {'on ' if r.get('fifo') else 'off'} {r['load']:16s} {emulator}jitter p50/p99/p99.9/max "
             f"{f(j, 'p50')}/{f(j, 'p99')}/{f(j, 'p999')}/{f(j, 'max')} us  late p99 {f(late, 'p99')}  "
             f"overruns {r.get('overruns')}  ctl cpu p50/p99/max {f(cpu, 'p50')}/{f(cpu, 'p99')}/{f(cpu, 'max')}  "
-            f"world p50 {f(ph.get('world', {}), 'p50')} us  adjacent floor jitter p99 "
+            f"world p50 {f(ph.get('world', {}), 'p50')} us  thread cpu {f(r, 'control_thread_cpu_us_per_tick')} "
+            f"us/tick  adjacent floor jitter p99 "
             f"{f(r.get('host_floor', {}).get('jitter_us', {}), 'p99')} us, missed "
             f"{100 * (r.get('host_floor', {}).get('missed_deadline_rate') or 0):.2f} %")
 
@@ -329,10 +410,12 @@ def main(argv=None) -> int:
     p.add_argument("--pairs", type=int, default=MIN_PAIRS)
     p.add_argument("--floor-seconds", type=float, default=None)
     p.add_argument("--config", action="append", choices=tuple(CONFIGS))
+    p.add_argument("--emulator", action="append", choices=EMULATORS)
     p.add_argument("--json", metavar="PATH")
     args = p.parse_args(argv)
     result = run_all(args.seconds, progress=lambda s: print(f"bench loop: {s}", file=sys.stderr, flush=True),
-                     pairs=args.pairs, floor_seconds=args.floor_seconds, configs=tuple(args.config or CONFIGS))
+                     pairs=args.pairs, floor_seconds=args.floor_seconds, configs=tuple(args.config or CONFIGS),
+                     emulators=tuple(args.emulator or ("own",)))
     for r in result["runs"]:
         print(format_row(r))
     if args.json:

@@ -1,10 +1,15 @@
 """`scarab train | detect`: train an estimator model on contact-free logs, run one over a log.
 
-  scarab train LOG... --kind KIND [--history N] [--leg LF] -o MODEL [--json PATH]
+  scarab train LOG... --kind KIND [--history N] [--leg LF] [--air-swings N] -o MODEL [--json PATH]
   scarab detect LOG --estimator SPEC [--leg LF] [--sum-threshold RAD] [--restart-every N] --json PATH
 
 Handlers raise UserError for bad input (one line, exit 2); outputs are written only once
 everything has been computed, each through a temporary file and a rename.
+
+`train --kind oe` sets the decision levels on held-out windows of the log itself (the model's
+provenance says `log-holdout`); our simulated world enters only when asked, with --air-swings N
+(swings in the air simulated on its block: `simulated-air-swings`). Levels from the robot's own
+swings in the air come from `scarabctl calibrate` or `scarab calibrate` (docs/design/calibration.md).
 """
 from __future__ import annotations
 
@@ -18,7 +23,9 @@ from scarabd.cliutil import Progress, UserError, write_json_atomic
 DETECT_SCHEMA = "scarab-detect/1"
 TRAIN_SCHEMA = "scarab-train/1"
 TRAINABLE = ("dynamic", "linear", "poly", "relu", "oe")
-DEFAULT_AIR_SWINGS = 60  # ~80 s of motion: enough descents for the decision's 99 % quantile
+# Never our world unless asked: the levels come from held-out windows of the log. (60 simulated
+# swings, ~80 s of motion, gave the shipped model's levels: estimator/models/README.md.)
+DEFAULT_AIR_SWINGS = 0
 MAX_AIR_SWINGS = 2000
 
 
@@ -29,10 +36,11 @@ def register(sub) -> None:
     t.add_argument("--history", type=int, default=None, help="regressor history size n (default 5)")
     t.add_argument("--hidden", type=int, default=None, help="ReLU hidden layer size (default 100)")
     t.add_argument("--leg", help="the leg to train on, for logs of several legs")
-    t.add_argument("--seed", type=int, default=0, help="ReLU initialisation seed; oe: the air swings' seed")
+    t.add_argument("--seed", type=int, default=0, help="ReLU initialisation seed; oe: the simulated air swings' seed")
     t.add_argument("--air-swings", type=int, default=None, metavar="N",
-                   help=f"oe: calibrate the decision on N of the gait's swings in the air, simulated on the "
-                        f"block for the log's leg (default {DEFAULT_AIR_SWINGS}; 0: on held-out windows of the log)")
+                   help="oe: also fit on, and set the decision levels on, N of the gait's swings in the air "
+                        "SIMULATED in our world, on its block, for the log's leg (default 0: never our world; the "
+                        "levels come from held-out windows of the log. The robot's own swings: scarabctl calibrate)")
     t.add_argument("-o", "--output", required=True, metavar="MODEL")
     t.add_argument("--json", metavar="PATH", help="write a scarab-train/1 summary")
     t.set_defaults(func=cmd_train)
@@ -111,6 +119,7 @@ def _fit(kind: str, log, history: int, hidden: int, seed: int, air_swings: int =
         cal = model.calibration
         return (lambda path: model.save(path, data_sha256=data)), {
             "leg": leg, "history": None, "data_sha256": data, "training": model.meta,
+            "levels_source": model.levels_source, "provenance": model.provenance,
             "decision": {"drift": cal.drift.tolist(), "cusum_h": cal.cusum_h.tolist(), "r_max": cal.r_max.tolist()}}
     else:
         model = train_regressor(log, kind, history, hidden=hidden, random_state=seed)
@@ -120,8 +129,9 @@ def _fit(kind: str, log, history: int, hidden: int, seed: int, air_swings: int =
 
 
 def _train_oe(log, leg: str, air_swings: int, seed: int):
-    """The free-run model, its decision calibrated on `air_swings` swings in the air of `leg`
-    (simulated on the block, the seed's Fig. 10b protocol), with progress on stderr."""
+    """The free-run model, its decision calibrated on held-out windows of the log, or, with
+    `air_swings`, on that many swings in the air of `leg` simulated on our world's block (the
+    seed's Fig. 10b protocol); progress on stderr. The model's provenance says which."""
     from lab.training.air_calibration import collect_air_swings
     from lab.training.freerun_fit import train_free_run
 
@@ -135,6 +145,9 @@ def _train_oe(log, leg: str, air_swings: int, seed: int):
     model = train_free_run(log, robot, air_swings=air, leg=leg, progress=bar)
     bar.done()
     model.leg = leg
+    model.provenance = {"levels_source": "simulated-air-swings" if air_swings else "log-holdout",
+                        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "leg": leg,
+                        "air_swings": air_swings, **({"air_swings_seed": seed} if air_swings else {})}
     return model
 
 
@@ -183,8 +196,9 @@ def cmd_train(args) -> int:
     except (OSError, ValueError) as exc:
         raise UserError(f"-o {args.output}: {exc}") from None
     decision = "; ".join(f"{k} {', '.join(f'{v:.4g}' for v in vs)}" for k, vs in summary["decision"].items())
+    levels = f" (levels: {summary['levels_source']})" if summary.get("levels_source") else ""
     print(f"trained {kind} on {len(log)} rows of {summary['leg'] or 'the plant'} in {seconds:.1f} s; "
-          f"{decision} -> {args.output}")
+          f"{decision}{levels} -> {args.output}")
     if args.json:
         write_json_atomic(args.json, {
             "schema": TRAIN_SCHEMA, "kind": kind, "requested_kind": args.kind, "output": str(args.output),

@@ -1,6 +1,9 @@
 """`scarab gap TARGET [--reference REF] [--plant leg|PLANT.toml] [--json PATH] [--report DIR]`:
 the sim-to-real gap diagnosis (issue 7; lab/gap/, docs/gap.md).
 
+`scarab gap ax12a-step [--realdata DIR] [--json PATH] [--doc MD --figure PNG] [--robot-out TOML]`:
+our AX-12 against a real AX-12A's step responses, its constants calibrated (lab/gap/ax12a_step.py).
+
 Bad input (unreadable or malformed logs, missing joints, too short, no motion, an unknown plant)
 is one line on stderr and exit status 2; outputs are written only when everything is computed."""
 from __future__ import annotations
@@ -12,13 +15,41 @@ from scarabd.cliutil import Progress, UserError, check_output_path, write_json_a
 
 def register(sub) -> None:
     g = sub.add_parser("gap", help="diagnose the sim-to-real gap of a log: where, which effect, how far it shrinks")
-    g.add_argument("target", metavar="TARGET", help="scarab-log v1 of the robot (or bench) to diagnose")
+    g.add_argument("target", metavar="TARGET",
+                   help="scarab-log v1 of the robot (or bench) to diagnose; or ax12a-step: our AX-12 against a "
+                        "real AX-12A's step responses (the options below marked ax12a-step)")
     g.add_argument("--reference", metavar="REF", help="a lab log of the same mechanism to calibrate the plant on first")
     g.add_argument("--plant", default="leg", help="leg (a SCARAB leg on its block, default) or a bench PLANT.toml")
     g.add_argument("--leg", help="leg plant: which leg (default: the log's leg, else LF)")
     g.add_argument("--json", metavar="PATH", help="write the scarab-gap/1 result")
     g.add_argument("--report", metavar="DIR", help="write report.md and PNGs into DIR")
+    g.add_argument("--realdata", metavar="DIR", help="ax12a-step: the folder of the AX12A_*.csv recordings "
+                   "(default: $SCARAB_REALDATA/ax12a-step, else shared/realdata/ax12a-step beside the checkout)")
+    g.add_argument("--doc", metavar="MD", help="ax12a-step: write the results section into this markdown file")
+    g.add_argument("--figure", metavar="PNG", help="ax12a-step: write the real-against-model plot here")
+    g.add_argument("--robot-out", metavar="TOML", help="ax12a-step: write the calibrated robot description here")
     g.set_defaults(func=cmd_gap)
+
+
+AX12A_STEP = "ax12a-step"
+_AX12A_OPTIONS = ("realdata", "doc", "figure", "robot_out")
+
+
+def cmd_ax12a_step(args) -> int:
+    from lab.gap.ax12a_step import run_command
+
+    for name in ("reference", "leg", "report"):
+        if getattr(args, name):
+            raise UserError(f"--{name} does not apply to {AX12A_STEP}")
+    if args.plant != "leg":
+        raise UserError(f"--plant does not apply to {AX12A_STEP}")
+    progress = Progress(AX12A_STEP)
+    try:
+        _, lines = run_command(args.realdata, args.json, args.doc, args.figure, args.robot_out, progress)
+    finally:
+        progress.done()
+    print("\n".join(lines))
+    return 0
 
 
 def _read(path: str, what: str):
@@ -66,6 +97,12 @@ def make_plant(spec: str, target, leg: str | None):
 def cmd_gap(args) -> int:
     from lab.gap.checks import GapInputError
     from lab.gap.diagnose import diagnose
+
+    if args.target == AX12A_STEP:
+        return cmd_ax12a_step(args)
+    given = [f"--{n.replace('_', '-')}" for n in _AX12A_OPTIONS if getattr(args, n) is not None]
+    if given:
+        raise UserError(f"{', '.join(given)}: only with TARGET {AX12A_STEP}")
 
     check_output_path(args.json)
     if args.report:

@@ -2,6 +2,7 @@
 
     scarab log export FILE.mcap --csv OUT        a telemetry recording of scarabctl record
     scarab log import bam RUN.json ... -o OUT    Rhoban BAM pendulum-bench runs (lab.gap.bam)
+    scarab log import wizard FILE.csv ... -o OUT Dynamixel Wizard position-step exports (lab.gap.wizard_csv)
 """
 from __future__ import annotations
 
@@ -31,6 +32,17 @@ def _cmd_export(args) -> int:
 
 
 def _cmd_import(args) -> int:
+    if args.format == "wizard":
+        from lab.gap.wizard_csv import WizardFormatError, import_recordings
+
+        try:
+            print(import_recordings(args.runs, args.output, args.period, args.goal, args.before, args.after))
+        except WizardFormatError as exc:
+            raise UserError(str(exc)) from None
+        return 0
+    for option in ("goal", "before", "after"):
+        if getattr(args, option) is not None:
+            raise UserError(f"--{option}: only for wizard recordings")
     from lab.gap.bam import BamFormatError, import_runs
 
     try:
@@ -48,9 +60,17 @@ def register(sub) -> None:
     e.add_argument("--csv", required=True, metavar="OUT", help="the scarab-log v1 file to write")
     e.set_defaults(func=_cmd_export)
     i = lsub.add_parser("import", help="convert logs recorded elsewhere to scarab-log v1")
-    i.add_argument("format", choices=["bam"], help="bam: Rhoban BAM pendulum runs (JSON, processed or raw)")
+    i.add_argument("format", choices=["bam", "wizard"],
+                   help="bam: Rhoban BAM pendulum runs (JSON, processed or raw); wizard: Dynamixel Wizard graph "
+                        "exports (CSV) of a Present Position step")
     i.add_argument("runs", nargs="+", metavar="RUN", help="run files, recorded one after another")
     i.add_argument("-o", "--output", required=True, metavar="OUT", help="the scarab-log v1 file to write")
     i.add_argument("--period", type=float, default=None,
-                   help="resample onto this step in s (default: the runs' own dt; 0.005 for raw runs)")
+                   help="resample onto this step in s (default: the runs' own dt; 0.005 for raw runs and wizard)")
+    i.add_argument("--goal", type=int, default=None, metavar="TICKS",
+                   help="wizard: the step's goal in ticks (default: estimated, the settled value plus the compliance error)")
+    i.add_argument("--before", type=float, default=None, metavar="S",
+                   help="wizard: keep only S seconds of rest before each run's motion (default: all of it)")
+    i.add_argument("--after", type=float, default=None, metavar="S",
+                   help="wizard: keep only S seconds after each run's motion start (default: all of it)")
     i.set_defaults(func=_cmd_import)

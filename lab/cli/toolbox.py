@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 from scarabd.cliutil import DefaultsArgumentParser, Progress, UserError, check_output_path, write_json_atomic
@@ -75,21 +76,36 @@ def _cmd_bench(args) -> int:
             "terrains": per_terrain,
             "machine": per_terrain["flat"].get("machine"),
         }
+    elif args.what == "loop" and args.from_json:
+        from lab.bench.loop import markdown_table
+
+        try:
+            with open(args.from_json) as f:
+                earlier = json.load(f)
+            if not isinstance(earlier, dict) or earlier.get("schema") != "scarab-bench-loop/2":
+                raise ValueError("its schema is not scarab-bench-loop/2")
+            table = markdown_table(earlier)
+        except OSError as exc:
+            raise UserError(f"--from-json {args.from_json}: {exc.strerror or exc}") from None
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise UserError(f"--from-json {args.from_json}: not a bench loop result: {exc}") from None
+        print(table, end="")
+        return 0
     elif args.what == "loop":
-        from lab.bench.loop import CONFIGS, MIN_PAIRS, default_floor_seconds, format_row, run_all
+        from lab.bench.loop import CONFIGS, MIN_PAIRS, default_floor_seconds, format_row, markdown_table, run_all
 
         check_output_path(args.json)
         _require_range("--seconds", args.seconds, 5.0, 3600.0)
         _require_range("--pairs", args.pairs, 1, 20)
         if args.floor_seconds is not None:
             _require_range("--floor-seconds", args.floor_seconds, 1.0, 600.0)
-        configs = tuple(args.config or CONFIGS)
+        configs, emulators = tuple(args.config or CONFIGS), tuple(args.emulator or ("own",))
         floor_s = default_floor_seconds(args.seconds) if args.floor_seconds is None else args.floor_seconds
-        total_min = len(configs) * (args.pairs * (args.seconds + 8.0) + (args.pairs + 1) * floor_s) / 60.0
+        total_min = len(configs) * len(emulators) * (args.pairs * (args.seconds + 8.0) + (args.pairs + 1) * floor_s) / 60.0
         print(f"bench loop: {len(configs)} configuration(s) x {args.pairs} run(s) of {args.seconds:g} s between "
               f"floors of {floor_s:g} s: about {total_min:.0f} min", file=sys.stderr)
         result = run_all(args.seconds, progress=lambda line: print(line, file=sys.stderr), pairs=args.pairs,
-                         floor_seconds=args.floor_seconds, configs=configs)
+                         floor_seconds=args.floor_seconds, configs=configs, emulators=emulators)
         for run in result["runs"]:
             print(format_row(run))
         for key, s in result["summary"].items():
@@ -104,6 +120,29 @@ def _cmd_bench(args) -> int:
                   f"{s['estimator_fallbacks'] or 'none'}"
                   + ("" if v is None else f"; verdict {'pass' if all(v[k] for k in v if k != 'provisional') else 'FAIL'}"
                      + (f" (provisional: fewer than {MIN_PAIRS} runs)" if v["provisional"] else "")))
+        print()
+        print(markdown_table(result), end="")
+    elif args.what == "view":
+        from lab.bench.view import format_row, run as run_view_bench
+
+        check_output_path(args.json)
+        _require_range("--seconds", args.seconds, 5.0, 3600.0)
+        _require_range("--pairs", args.pairs, 1, 20)
+        try:
+            import foxglove  # noqa: F401
+            import websockets  # noqa: F401
+        except ImportError:
+            raise UserError("bench view: needs the view extra (foxglove-sdk, websockets): pip install -e '.[view]'") from None
+        print(f"bench view: {args.pairs} pair(s) of {args.seconds:g} s runs, without and with a view attached: "
+              f"about {args.pairs * 2 * (args.seconds + 10.0) / 60.0:.0f} min", file=sys.stderr)
+        result = run_view_bench(args.seconds, args.pairs, progress=lambda line: print(f"bench view: {line}", file=sys.stderr))
+        for run in result["runs"]:
+            print(format_row(run))
+        v = result["verdict"]
+        rate = lambda x: "-" if x is None else f"{100 * x:.2f} %"  # noqa: E731
+        print(f"view: least delivered {rate(v['delivered_fraction_min'])} of ticks (target >= 95 %); overruns "
+              f"{rate(v['overrun_rate_with'])} of ticks with the view, {rate(v['overrun_rate_without'])} without "
+              f"(allowance +0.10 %); verdict {'pass' if v['ok'] else 'FAIL'}")
     elif args.what == "controller":
         from estimator.model_store import ModelFormatError
         from estimator.registry import EstimatorSpecError, make_estimator
@@ -151,7 +190,7 @@ def _cmd_bench(args) -> int:
 # Modules that add their own subcommands: each has `register(subparsers)`, and its handlers
 # raise UserError for bad input. Imported lazily so `scarab walk` does not load sklearn.
 SUBCOMMAND_MODULES = ("lab.cli.emulate", "lab.cli.collect", "lab.cli.estimators", "lab.cli.experiment",
-                      "lab.cli.log", "lab.cli.gap")
+                      "lab.cli.log", "lab.cli.gap", "lab.cli.export", "lab.cli.calibrate")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -178,22 +217,26 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=_cmd_walk)
 
     b = sub.add_parser("bench", help="benchmarks that write JSON")
-    b.add_argument("what", choices=["world", "loop", "bus", "soak", "controller"])
+    b.add_argument("what", choices=["world", "loop", "bus", "soak", "controller", "view"])
     b.add_argument("--seconds", type=float, default=20.0,
-                   help="world: simulated seconds per run; loop: seconds of walking per run (60 for the verdict); "
-                        "controller: seconds of walking recorded and replayed")
+                   help="world: simulated seconds per run; loop, view: seconds of walking per run (60 for the loop's "
+                        "verdict); controller: seconds of walking recorded and replayed")
     b.add_argument("--repeat", type=int, default=3,
                    help="controller: replays of the recording; each tick's least CPU time over them is judged (default 3)")
     b.add_argument("--pairs", type=int, default=3,
                    help="loop: daemon runs per configuration, each between two host-floor windows (default 3, "
-                        "the fewest the verdict counts)")
+                        "the fewest the verdict counts); view: pairs of runs without and with a view attached")
     b.add_argument("--config", action="append", choices=["fifo_off_idle", "fifo_off_load", "fifo_on_idle", "fifo_on_load"],
                    help="loop: run only this configuration (repeatable; default all four)")
+    b.add_argument("--emulator", action="append", choices=["own", "in"],
+                   help="loop: the world in its own process (own, the default) or in-process (in); both: alternated")
     b.add_argument("--estimator", default="recommended", help="controller: KIND or KIND:MODEL_FILE (default: recommended)")
     b.add_argument("--terrain", choices=["flat", "steps", "rough"], default="rough",
                    help="controller: the terrain of the recorded walk (default rough)")
     b.add_argument("--paced", action="store_true",
                    help="controller: replay on 10 ms deadlines, as the daemon ticks (default: back to back)")
+    b.add_argument("--from-json", metavar="PATH",
+                   help="loop: print the markdown table of an earlier run's JSON (the README's), without running")
     b.add_argument("--floor-seconds", type=float, default=None,
                    help="loop: seconds of each window of a bare deadline sleeper (the host's own jitter), "
                         "before and after every run (default: a third of a run, at most 20 s)")

@@ -1,9 +1,14 @@
 """A single-joint bench plant for `scarab gap`: a position servo swinging a mass on an arm.
 
 Described by a small TOML file (`lab/gap/plants/xl330-pendulum.toml` is the XL-330 of the
-Rhoban BAM pendulum bench); `load_bench_plant(path)` returns a `Plant` (lab/gap/plant.py).
+Rhoban BAM pendulum bench, `lab/gap/plants/ax12a-horn.toml` an AX-12A turning its horn);
+`load_bench_plant(path)` returns a `Plant` (lab/gap/plant.py).
 Physics: the servo model of BAM (Duclusaud et al., arXiv:2410.08650), all segments at once.
-The P gain `kp` comes from each segment's log header; the TOML's kp is the fallback. Nominal
+The TOML's [servo] `firmware` chooses how the servo turns position error into duty:
+`p-duty` (default, BAM's servos: duty = kp * error_gain * error) or `ax12-compliance` (the
+AX-12's compliance curve of the integer error of its 10-bit reading, margin/slope/punch/torque
+limit, hal.emulator.servo_model.compliance_duty: the world's own curve).
+With p-duty the P gain `kp` comes from each segment's log header; the TOML's kp is the fallback. Nominal
 model = Coulomb + viscous friction (BAM's M1), calibrated on kt, R, armature, coulomb and
 viscous; effects at site `arm` (`delay` at `all`): DESIGN 5.3 plus `stribeck_friction` and
 `load_friction`.
@@ -30,6 +35,8 @@ MAX_SPEED = 100.0  # rad/s, a numerical guard only
 MAX_SEEN_LOGS = 8
 _CALIBRATION_UNITS = {"kt": "N.m/A", "R": "ohm", "armature": "kg.m^2", "coulomb": "N.m", "viscous": "N.m.s/rad"}
 _CALIBRATION_NAMES = tuple(_CALIBRATION_UNITS)
+FIRMWARES = ("p-duty", "ax12-compliance")
+AX12_FACTORY_COMPLIANCE = (1, 32, 32, 1023)  # margin (ticks), slope (ticks), punch, torque limit
 
 
 class BenchPlantError(ValueError):
@@ -81,6 +88,8 @@ class BenchPlant:
     arm_mass: float
     calibration: tuple[ParamSpec, ...]
     resolution: float = 2 * math.pi / 4096  # rad per encoder count (read by the diagnosis)
+    firmware: str = "p-duty"  # one of FIRMWARES
+    compliance: tuple[int, int, int, int] = AX12_FACTORY_COMPLIANCE  # ax12-compliance: margin, slope, punch, TL
     # Logs seen by check_log: (their set array, their header). Segments carry no header when
     # the framework cuts them without copying the log's meta into Segment.info, so the P-gain
     # of a segment is found through the log array its `set` is a view of.
@@ -96,14 +105,24 @@ class BenchPlant:
     def effect_sites(self) -> tuple[EffectSite, ...]:
         return _effect_sites(self.joint, self.mass, self.length, self.arm_mass)
 
+    @property
+    def compliance_firmware(self) -> bool:
+        return self.firmware == "ax12-compliance"
+
     def describe(self) -> str:
-        return (f"bench plant {self.name}: servo (kp register from each log, else {self.kp:g}; "
-                f"{self.vin:g} V) swinging {self.mass:g} kg at {self.length:g} m, "
+        if self.compliance_firmware:
+            margin, slope, punch, tl = self.compliance
+            servo = f"AX-12 compliance firmware (margin {margin}, slope {slope}, punch {punch}, torque limit {tl}"
+        else:
+            servo = f"servo (kp register from each log, else {self.kp:g}"
+        return (f"bench plant {self.name}: {servo}; {self.vin:g} V) swinging {self.mass:g} kg at {self.length:g} m, "
                 f"{self.substeps} steps per {self.period:g} s sample")
 
     def check_log(self, log) -> list[str]:
         if log.joints != self.joints:
             raise GapInputError(f"the log's joints {','.join(log.joints)} are not this bench plant's ({self.joint})")
+        if self.compliance_firmware:  # no P-gain register: the compliance settings are the plant's
+            return []
         if "kp_by_time" in log.meta:
             try:
                 parse_kp_by_time(log.meta["kp_by_time"])
@@ -262,12 +281,23 @@ def _delayed(goal: np.ndarray, shift: np.ndarray) -> np.ndarray:
     return (1 - frac) * np.take_along_axis(goal, i0, 1) + frac * np.take_along_axis(goal, i1, 1)
 
 
+def _compliance_curve(plant: BenchPlant) -> np.ndarray:
+    """Duty for every integer error -1023..1023 of the AX-12 firmware (index error + 1023)."""
+    from hal.emulator.servo_model import compliance_duty
+
+    margin, slope, punch, tl = plant.compliance
+    return compliance_duty(np.arange(-1023, 1024), margin, margin, slope, slope, punch, tl)
+
+
 def _rollout(goal, q0, dq0, kp, p: Mapping[str, np.ndarray], plant: BenchPlant) -> np.ndarray:
     """Free-run replay of B rows at once; returns the measured angle y, (B, N)."""
     b_count, n = goal.shape
     h = plant.period / plant.substeps
     g_eff = _delayed(goal, p["delay"] / plant.period)
     pgain = p["gain"] * kp * plant.error_gain
+    curve = _compliance_curve(plant) if plant.compliance_firmware else None
+    if curve is not None:
+        gain, res = p["gain"], plant.resolution
     kt_r = p["kt"] / p["R"]
     drive = kt_r * plant.vin
     emf = p["kt"] * kt_r
@@ -302,7 +332,11 @@ def _rollout(goal, q0, dq0, kp, p: Mapping[str, np.ndarray], plant: BenchPlant) 
                 y = q - half_play * np.tanh(tau_m / BACKLASH_TORQUE_SCALE)
             else:
                 y = q
-            duty = np.clip(pgain * (target - y), -max_duty, max_duty)
+            if curve is None:
+                duty = np.clip(pgain * (target - y), -max_duty, max_duty)
+            else:  # the integer error of the 10-bit reading through the compliance curve
+                error = np.floor(target / res + 0.5) - np.floor(y / res + 0.5)
+                duty = np.clip(gain * curve[np.clip(error, -1023, 1023).astype(np.int64) + 1023], -max_duty, max_duty)
             tau_m = drive * duty - emf * dq
             if has_tlim:
                 tau_m = np.clip(tau_m, -tlim, tlim)
@@ -375,17 +409,35 @@ def parse_bench_plant(doc: Mapping, where: str) -> BenchPlant:
     extra = set(cal) - set(_CALIBRATION_NAMES)
     if extra:
         raise BenchPlantError(f"{where}: [calibration] unknown key(s) {', '.join(sorted(extra))}")
+    firmware = servo.get("firmware", "p-duty")
+    if firmware not in FIRMWARES:
+        raise BenchPlantError(f"{where}: [servo] firmware must be one of {', '.join(FIRMWARES)}, got {firmware!r}")
+    compliance = AX12_FACTORY_COMPLIANCE
+    if firmware == "ax12-compliance":
+        compliance = tuple(_register(servo, key, default, lo, hi, where) for key, default, lo, hi in
+                           (("compliance_margin", 1, 0, 254), ("compliance_slope", 32, 1, 254),
+                            ("punch", 32, 0, 1023), ("torque_limit", 1023, 0, 1023)))
+    p_duty = firmware == "p-duty"
     return BenchPlant(
         name=str(name), joint=joint, period=_number(plant, "period", f"{where} [plant]"),
-        substeps=substeps, kp=_number(servo, "kp", f"{where} [servo]"),
-        error_gain=_number(servo, "error_gain", f"{where} [servo]"),
+        substeps=substeps, kp=_number(servo, "kp", f"{where} [servo]", default=None if p_duty else 1.0),
+        error_gain=_number(servo, "error_gain", f"{where} [servo]", default=None if p_duty else 1.0),
         max_duty=_number(servo, "max_duty", f"{where} [servo]", default=1.0),
         vin=_number(servo, "vin", f"{where} [servo]"),
         mass=_number(load, "mass", f"{where} [load]"), length=_number(load, "length", f"{where} [load]"),
         arm_mass=_arm_mass(load, where),
         calibration=tuple(specs),
         resolution=_number(servo, "resolution", f"{where} [servo]", default=2 * math.pi / 4096),
+        firmware=firmware, compliance=compliance,
     )
+
+
+def _register(table: Mapping, key: str, default: int, lo: int, hi: int, where: str) -> int:
+    """An AX-12 control-table value of the [servo] table (an integer in [lo, hi])."""
+    v = table.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise BenchPlantError(f"{where}: [servo] {key} must be an integer in [{lo}, {hi}], got {v!r}")
+    return v
 
 
 def load_bench_plant(path: str | Path) -> BenchPlant:

@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from lab.logio import JointLog
-from estimator.oe import FreeRunEstimator, FreeRunModel
+from estimator.oe import FreeRunModel, RecordedSwing
+from estimator.oe import descent_residuals as oe_descent_residuals
 from estimator.oe_decision import Calibration, FootLever, calibrate
 from gait.air_swings import plan_air_swings
 from gait.kinematics import robot_kinematics
@@ -78,30 +79,12 @@ def descent_residuals(model: FreeRunModel, log: JointLog, robot: Robot, leg: str
     """Residuals (expected - measured) and touchdown directions (`FootLever.directions` of the
     model's positions) over the descent of each swing, what `calibrate` takes; computed by the
     estimator itself (no adaptation, no decision) fed the log row by row as the gait feeds it:
-    row k's goal is in force until row k + 1's measurement."""
-    lever = lever or FootLever.from_robot(robot)
-    probe = FreeRunEstimator(replace_calibration(model, NEVER), adapt=False, lever=lever)
-    res, dirs = [], []
-    for a, d, b in swing_descents(log, robot, leg):
-        probe.start_swing(0, log.meas[a], log.set[a])
-        r_swing, s_swing = [], []
-        for k in range(a, b - 1):
-            est = probe.update(0, log.set[k], log.meas[k + 1], checking=k >= d)
-            if k >= d:
-                r_swing.append(est.error)
-                s_swing.append(lever.directions(est.expected))
-        res.append(np.array(r_swing))
-        dirs.append(np.array(s_swing))
-    if not res:
+    row k's goal is in force until row k + 1's measurement (`estimator.oe.descent_residuals`,
+    which the daemon's calibration uses on the robot's own swings)."""
+    swings = [RecordedSwing(log.set[a:b], log.meas[a:b], d - a) for a, d, b in swing_descents(log, robot, leg)]
+    if not swings:
         raise ValueError("no swing descents in the log: not an air-swing log")
-    return res, dirs
-
-
-NEVER = Calibration(np.zeros(3), np.full(3, np.inf), np.full(3, np.inf), np.zeros(3, dtype=bool))
-
-
-def replace_calibration(model: FreeRunModel, calibration: Calibration) -> FreeRunModel:
-    return FreeRunModel(model.params, model.grav, calibration, model.meta, model.psi_rms, model.leg)
+    return oe_descent_residuals(model, swings, lever or FootLever.from_robot(robot))
 
 
 def calibrate_on_air_swings(model: FreeRunModel, log: JointLog, robot: Robot, leg: str) -> Calibration:

@@ -6,7 +6,7 @@ The plant here is a free-run model itself (freerun.step with known parameters), 
 changed" is exact: a spring shows as a position coefficient and a bias on the femur."""
 import numpy as np
 
-from lab.training.air_calibration import NEVER, replace_calibration
+from estimator.oe import NEVER, replace_calibration
 from estimator.freerun import GravityShape, LegModel, step
 from estimator.freerun_adapt import (DESCENT_WEIGHT, MAX_GUARDED, FreeSegment, SwingReplayAdaptation,
                                      free_run_sse)

@@ -45,7 +45,7 @@ def test_free_run_fit_recovers_a_known_system():
 
 def test_a_blocked_joint_keeps_its_residual_where_a_one_step_model_forgets_it():
     model = FreeRunModel(TRUE, GRAV, None)
-    from lab.training.air_calibration import NEVER, replace_calibration
+    from estimator.oe import NEVER, replace_calibration
 
     est = FreeRunEstimator(replace_calibration(model, NEVER), adapt=False)
     goals = np.linspace([0.0, 0.4, 0.0], [0.0, -0.2, 0.3], 80)

@@ -7,7 +7,7 @@ import pytest
 
 
 from estimator import registry
-from lab.training.air_calibration import NEVER, replace_calibration
+from estimator.oe import NEVER, replace_calibration
 from estimator.freerun import GravityShape, step
 from estimator.oe import LIFT_OFF_TICKS, FreeRunEstimator, FreeRunModel, time_update
 from estimator.oe_decision import Calibration

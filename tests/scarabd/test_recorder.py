@@ -20,7 +20,7 @@ from lab.mcap_export import compact_tick, export_log, read_recording, ticks_to_r
 from scarabd.recorder import McapRecording, TickSequence
 from scarabd.telemetry import json_safe
 
-from conftest import VENV_BIN
+from conftest import VENV_BIN, process_report
 
 
 def _tick(k: int, t0: float = 0.0) -> dict:
@@ -200,6 +200,71 @@ def test_garbage_and_empty_files_are_one_line_and_exit_2_without_output(tmp_path
     assert r.returncode == 2 and r.stderr == f"scarab log: {tmp_path / 'g.mcap'}: not an MCAP file\n"
 
 
+# --- the Foxglove channels ---------------------------------------------------------------------------------
+
+FOXGLOVE_SCHEMAS = {"/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate",
+                    "/pose": "foxglove.PoseInFrame", "/joints": "scarab.Joints",
+                    "/robot_description": "std_msgs/String"}
+
+
+def _walking_tick(k: int) -> dict:
+    """_tick with what a walking daemon's tick has besides: pose, estimator, estimates."""
+    msg = _tick(k)
+    for i, leg in enumerate(msg["legs"].values()):
+        leg.update(state="stance" if i % 2 else "swing_down", contact=i == 2, expected=[0.0, 0.5, -0.2],
+                   error=[0.0, -0.01, 0.0])
+    msg["pose"] = {"source": "simulator_ground_truth", "position": [0.001 * k, 0.0, 0.09], "yaw": 0.1, "tilt": 0.0}
+    msg["estimator"] = {"name": "oe", "active": {n: "oe" for n in LEG_NAMES}, "fallback": {n: None for n in LEG_NAMES}}
+    return msg
+
+
+def test_the_foxglove_channels_are_written_in_the_well_known_schemas_and_a_bad_tick_is_counted(tmp_path):
+    import io
+
+    from mcap.reader import make_reader
+
+    from gait.link_frames import link_names
+    from gait.robot import load_robot
+    from scarabd.foxglove_frames import JSON_SCHEMAS
+    from scarabd.recorder import FoxgloveChannels, TelemetryRecorder
+
+    fox = FoxgloveChannels.load()
+    out = io.StringIO()
+    rec = TelemetryRecorder(McapRecording(tmp_path / "r.mcap", ("tick", "event"), foxglove=fox), foxglove=fox, out=out)
+    for k in range(10, 20):
+        rec.handle("tick", _walking_tick(k))
+    rec.handle("tick", {"type": "tick", "t": 0.2, "tick": 20, "legs": "garbage"})  # recorded, not in /tf
+    rec.handle("tick", {"type": "tick", "t": 0.21, "tick": 21})
+    rec.handle("tick", {**_walking_tick(22), "a_key_from_the_future": [1, 2]})  # fine: unknown keys are ignored
+    line = rec.finish({"stopped_by": "test"})
+    assert out.getvalue().count("\n") == 1 and "tick 20 not written to the Foxglove channels" in out.getvalue()
+    assert "legs: expected a map" in out.getvalue() and "2 ticks not in the Foxglove channels" in line
+
+    names = list(link_names(load_robot()))
+    with open(tmp_path / "r.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        by_topic = {c.topic: c for c in summary.channels.values()}
+        for topic, name in FOXGLOVE_SCHEMAS.items():
+            schema = summary.schemas[by_topic[topic].schema_id]
+            assert (schema.name, schema.encoding, by_topic[topic].message_encoding) == (name, "jsonschema", "json")
+            assert json.loads(schema.data) == JSON_SCHEMAS[name]
+        counts = summary.statistics.channel_message_counts
+        assert counts[by_topic["/scarab/tick"].id] == 13 and counts[by_topic["/tf"].id] == 11
+        assert counts[by_topic["/robot_description"].id] == 1
+        tf = [(m.log_time, m.sequence, json.loads(m.data)) for _, _, m in reader.iter_messages(["/tf"])]
+        assert [s for _, s, _ in tf] == [*range(10, 20), 22]
+        for log_time, _, msg in tf:  # the message's time is its log time, the tick's t
+            assert [t["child_frame_id"] for t in msg["transforms"]] == names
+            stamp = msg["transforms"][0]["timestamp"]
+            assert stamp["sec"] * 10**9 + stamp["nsec"] == log_time
+        assert tf[0][0] == 100_000_000
+        (_, _, first), = reader.iter_messages(["/robot_description"])
+        assert first.log_time == 100_000_000 and "<robot" in json.loads(first.data)["data"]
+        meta = next(reader.iter_metadata()).metadata
+    assert meta["foxglove_skipped"] == "2"
+
+
 # --- the recorder process against the daemon ----------------------------------------------------------
 
 
@@ -212,6 +277,18 @@ def _wait_recording(proc):
     """Until the recorder says it records (it has its first message and the file is open)."""
     line = proc.stderr.readline()
     assert "recording" in line, line + proc.stderr.read()
+
+
+def _stop_ctl(ctl) -> None:
+    """After a failed assert: stop scarabctl and, through its SIGINT, the recorder it spawned
+    (killing scarabctl alone would leave the recorder running, writing to a deleted tmp dir)."""
+    if ctl.poll() is None:
+        ctl.send_signal(signal.SIGINT)
+        try:
+            ctl.wait(30)
+        except subprocess.TimeoutExpired:
+            ctl.kill()
+            ctl.wait(10)
 
 
 def _sniff(sub, until: float) -> set[int]:
@@ -228,14 +305,20 @@ def test_a_recording_made_during_a_walk_exports_with_every_tick(daemon, subscrib
     # Through scarabctl: it spawns the recorder, and passes our SIGINT on to it.
     ctl = subprocess.Popen([str(VENV_BIN / "scarabctl"), "--telemetry-endpoint", daemon.telemetry,
                             "record", "--mcap", str(mcap)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    _wait_recording(ctl)
-    sniffer = subscribe(daemon.telemetry, ("tick",))  # an independent witness of what was published
-    with walk_refresher(daemon.command, vx=lim["vx"]) as walker:
-        published = _sniff(sniffer, time.monotonic() + 3.0)
-        assert daemon.status()["robot"]["state"] == "walking"
-    assert not walker.errors
-    ctl.send_signal(signal.SIGINT)
-    _, err = ctl.communicate(timeout=30)
+    try:
+        _wait_recording(ctl)
+        sniffer = subscribe(daemon.telemetry, ("tick",))  # an independent witness of what was published
+        with walk_refresher(daemon.command, vx=lim["vx"]) as walker:
+            published = _sniff(sniffer, time.monotonic() + 3.0)
+            assert daemon.status()["robot"]["state"] == "walking"
+        assert not walker.errors
+        ctl.send_signal(signal.SIGINT)
+        try:
+            _, err = ctl.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            raise AssertionError("scarabctl record did not stop on SIGINT:\n" + process_report(ctl.pid)) from None
+    finally:
+        _stop_ctl(ctl)
     assert ctl.returncode == 0, err
     assert "stopped by SIGINT" in err
 
@@ -306,3 +389,78 @@ def test_recorder_refuses_to_overwrite_and_says_when_there_is_no_daemon(tmp_path
                         "record", "--mcap", str(tmp_path / "new.mcap")], capture_output=True, text=True, timeout=30)
     assert r.returncode == 1 and r.stderr.count("\n") == 1 and "not running" in r.stderr
     assert not (tmp_path / "new.mcap").exists()
+
+
+@pytest.mark.slow
+def test_a_10_s_walk_recorded_holds_every_links_transform_at_100_hz(daemon, walk_refresher, tmp_path):
+    """The issue's proof: scarabctl record --mcap writes Foxglove's schemas beside the telemetry,
+    and /tf holds every link's transform for >= 95 % of the ticks of a 10 s walk."""
+    from mcap.reader import make_reader
+
+    from gait.link_frames import link_names
+    from gait.robot import load_robot
+
+    lim = daemon.stand()["limits"]
+    mcap = tmp_path / "walk.mcap"
+    with walk_refresher(daemon.command, vx=lim["vx"]) as walker:
+        r = subprocess.run([str(VENV_BIN / "scarabctl"), "--telemetry-endpoint", daemon.telemetry, "record",
+                            "--mcap", str(mcap), "--duration", "10"], capture_output=True, text=True, timeout=60)
+    assert not walker.errors and r.returncode == 0, r.stderr
+    assert "and the Foxglove channels" in r.stderr
+
+    names = list(link_names(load_robot()))
+    with open(mcap, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        by_topic = {c.topic: c for c in summary.channels.values()}
+        for topic, name in FOXGLOVE_SCHEMAS.items():
+            schema = summary.schemas[by_topic[topic].schema_id]
+            assert (schema.name, schema.encoding, by_topic[topic].message_encoding) == (name, "jsonschema", "json")
+        ticks = [m.sequence for _, _, m in reader.iter_messages(["/scarab/tick"])]
+        tf = [(m.log_time, m.sequence, json.loads(m.data)) for _, _, m in reader.iter_messages(["/tf"])]
+        scenes = sum(1 for _ in reader.iter_messages(["/scene"]))
+    span = ticks[-1] - ticks[0] + 1
+    assert span >= 950  # 10 s at 100 Hz
+    assert len({s for _, s, _ in tf}) >= 0.95 * span and [s for _, s, _ in tf] == ticks
+    for _, _, msg in tf:
+        assert [t["child_frame_id"] for t in msg["transforms"]] == names
+    dt = np.diff([t for t, _, _ in tf]) / 1e9
+    assert np.median(dt) == pytest.approx(0.01, abs=1e-3)
+    rate = (len(tf) - 1) / ((tf[-1][0] - tf[0][0]) / 1e9)
+    assert rate >= 95.0
+    size = mcap.stat().st_size
+    print(f"{len(tf)} /tf messages over {span} ticks ({rate:.1f} Hz), {scenes} scene updates, "
+          f"{size / 1e6:.2f} MB = {size / 1e6 * 6000 / span:.1f} MB/min")
+
+
+def test_a_reader_slower_than_the_telemetry_still_gets_back_to_its_stop_flag():
+    """A busy host can make the recorder (or the view) slower than the ticks: its drain of the
+    queue ends after a bounded number of messages, so a SIGINT is seen, never drained past."""
+    from scarabd.recorder import DRAIN_LIMIT, receive_all
+
+    class EndlessQueue:  # a subscription that always has another message
+        def recv_multipart(self, flags=0):
+            return [b"tick", msgpack.packb({"schema": "scarab-telemetry/1", "type": "tick", "tick": 1})]
+
+    handled = []
+    receive_all(EndlessQueue(), lambda topic, body: handled.append(topic), lambda: None)
+    assert len(handled) == DRAIN_LIMIT
+
+
+def test_scarabctl_record_started_as_a_background_job_still_stops_on_sigint(daemon, tmp_path):
+    """A shell starts a background job with SIGINT ignored, and children inherit that; scarabctl
+    sets its own SIGINT handling, so `kill -INT` still ends the recording it runs."""
+    ignore_sigint = lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)  # noqa: E731 (as `cmd &` in sh)
+    ctl = subprocess.Popen([str(VENV_BIN / "scarabctl"), "--telemetry-endpoint", daemon.telemetry,
+                            "record", "--mcap", str(tmp_path / "bg.mcap")],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=ignore_sigint)
+    try:
+        _wait_recording(ctl)
+        ctl.send_signal(signal.SIGINT)
+        try:
+            _, err = ctl.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            raise AssertionError("scarabctl record did not stop on SIGINT:\n" + process_report(ctl.pid)) from None
+    finally:
+        _stop_ctl(ctl)
+    assert ctl.returncode == 0 and "stopped by SIGINT" in err, err

@@ -223,7 +223,7 @@ class Lockstep:
         from scarabd.telemetry import EventQueue
 
         make = lambda: Controller(ROBOT, make_estimator("threshold", ROBOT))  # noqa: E731
-        self.hal = open_hal("emulator", ROBOT, make().sit_joints(), terrain=terrain)
+        self.hal = open_hal("emulator", ROBOT, make().sit_joints(), terrain=terrain, emulator_process=False)
         self.events = EventQueue(maxlen=100_000)
         self.sup = Supervisor(make, self.hal.torque, self.events.post, int(0.5e9))
         self.sup.configure_safety(SafetyConfig(**safety))

@@ -34,7 +34,7 @@ class WorldRun:
         from scarabd.telemetry import EventQueue
 
         make = lambda: Controller(ROBOT, make_estimator("threshold", ROBOT))  # noqa: E731
-        self.hal = open_hal("emulator", ROBOT, make().sit_joints(), terrain=terrain)
+        self.hal = open_hal("emulator", ROBOT, make().sit_joints(), terrain=terrain, emulator_process=False)
         self.world = self.hal.world
         if at is not None:  # seated there, then picked up and set down on the ground
             x, y, yaw = at
