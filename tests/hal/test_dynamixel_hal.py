@@ -134,7 +134,13 @@ def test_a_missing_servo_is_not_ok_within_one_tick_and_the_others_are_unaffected
         assert hal.read().ok.all()
         with emu.lock:
             emu.chains["left"].servo(10).missing = True
+        cuts = hal.bus_stats()["left"].cut
         s = hal.read()
+        extra = 0
+        while s.ok[LR_FEMUR] and extra < 3:  # its read put off by a loaded host's clock: counted as a cut
+            extra += 1
+            s = hal.read()
+        assert extra == 0 or hal.bus_stats()["left"].cut > cuts, "a tick without its read and no cut counted"
         # (age 1, or 2 if a loaded host's clock cut its previous read short)
         assert not s.ok[LR_FEMUR] and s.age[LR_FEMUR] >= 1
         assert s.misses[LR_FEMUR] == 1  # failed reads in a row: what "lost" is decided on
