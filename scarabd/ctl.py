@@ -23,6 +23,7 @@ from scarabd.ctl_commands import (ESTIMATOR_ACTIONS, cmd_estimator, cmd_inject, 
 from scarabd.endpoints import (COMMAND_SOCKET, ENV_COMMAND, ENV_TELEMETRY, TELEMETRY_SOCKET, client_endpoints,
                                search_dirs)
 from scarabd.telemetry import TOPICS, TOPIC_STATE
+from scarabd.view_options import add_options as add_view_options, option_problem as view_option_problem
 from scarabd.teleop import cmd_teleop
 
 __all__ = ["Client", "CommandFailed", "DaemonUnavailable", "main", "parse_args"]
@@ -32,7 +33,6 @@ CONNECTION_DEFAULTS = {"command_endpoint": None, "telemetry_endpoint": None, "ti
                        "server_key": None, "client_key": None}
 NO_DAEMON_COMMANDS = ("keygen",)  # subcommands that never talk to the daemon
 TELEMETRY_COMMANDS = ("telemetry", "record", "view")  # subcommands that only subscribe
-VIEW_HOST, VIEW_PORT = "127.0.0.1", 8765  # scarabd.view's defaults (not imported: it loads the kinematics)
 
 
 def parse_args(argv, env=None):
@@ -142,12 +142,7 @@ def _add_subcommands(sub: _Subcommands) -> None:
                      help="robot description TOML of the Foxglove channels (default: the packaged SCARAB's)")
     v = sub.add_parser("view", help="serve telemetry live to Foxglove over WebSocket (a separate view process; "
                                     "the view extra: pip install '.[view]')")
-    v.add_argument("--host", default=VIEW_HOST, help="address to serve on (0.0.0.0: every interface)")
-    v.add_argument("--port", type=int, default=VIEW_PORT, help="WebSocket port (0: any free one)")
-    v.add_argument("--robot", metavar="FILE", default=None,
-                   help="robot description TOML (default: the packaged SCARAB's; "
-                        "give the daemon's if it runs another)")
-    v.add_argument("--wait", type=float, default=5.0, metavar="S", help="give up after S s without telemetry")
+    add_view_options(v)
     for name, meta in (("gait", "tripod|wave|pentapod"), ("mode", "adaptive|regular")):
         g = sub.add_parser(name, help=f"select the {name} ({meta})")
         g.add_argument("name", metavar="NAME")
@@ -191,10 +186,8 @@ def _check(p: argparse.ArgumentParser, args) -> None:
             p.error("estimator: --kind goes with load")
     if args.command == "record" and args.duration is not None and not 0 < args.duration <= 7 * 86400:
         p.error("--duration must be in (0, 604800] s")
-    if args.command == "view" and not 0 <= args.port <= 65535:
-        p.error("--port must be in [0, 65535]")
-    if args.command == "view" and not 0 < args.wait <= 3600:
-        p.error("--wait must be in (0, 3600] s")
+    if args.command == "view" and (problem := view_option_problem(args)) is not None:
+        p.error(problem)
 
 
 def _interrupt(signum, frame):

@@ -27,8 +27,8 @@ from scarabd.foxglove_frames import (CHANNELS, JSON_SCHEMAS, ROBOT_DESCRIPTION_U
                                      TOPIC_ROBOT_DESCRIPTION, TOPIC_SCENE, FoxgloveFrames, encode, robot_description)
 from scarabd.recorder import Stop, TickSequence, no_telemetry, not_running, receive_all, subscribe
 from scarabd.telemetry import TOPIC_EVENT, TOPIC_TICK
+from scarabd.view_options import add_options, option_problem
 
-DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 8765
 RCVHWM = 500  # ticks (5 s) queued in zmq before the oldest are dropped
 MISSING_EXTRA = ("scarabd-view: the Foxglove SDK (foxglove-sdk) is not installed; "
                  "install the view extra: pip install 'scarabd[view]' (from a checkout: pip install -e '.[view]')")
@@ -214,16 +214,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def add_options(p) -> None:
-    """The view's own options, shared with `scarabctl view`."""
-    p.add_argument("--host", default=DEFAULT_HOST, help="address to serve on (0.0.0.0: every interface)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help="WebSocket port (0: any free one)")
-    p.add_argument("--robot", metavar="FILE", default=None,
-                   help="robot description TOML (default: the packaged SCARAB's; "
-                        "give the daemon's if it runs another)")
-    p.add_argument("--wait", type=float, default=5.0, metavar="S", help="give up after S s without telemetry")
-
-
 def main(argv=None) -> int:
     from scarabd.endpoints import client_endpoints
     from scarabd.security import client_curve
@@ -240,10 +230,9 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
     try:
-        if not 0 <= args.port <= 65535:
-            raise UserError(f"--port {args.port}: must be in [0, 65535]")
-        if not 0 < args.wait <= 3600:
-            raise UserError("--wait must be in (0, 3600] s")
+        problem = option_problem(args)
+        if problem is not None:
+            raise UserError(problem)
         curve = client_curve(args.server_key, args.client_key)
         robot = load_robot(args.robot)
     except (UserError, ValueError) as exc:  # ValueError: KeyFileError, RobotConfigError

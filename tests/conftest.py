@@ -297,3 +297,29 @@ def process_report(pid: int) -> str:
         return lines
 
     return "\n".join(one(pid, 0))
+
+
+def interrupt_and_wait(proc: subprocess.Popen, timeout: float = 30) -> str:
+    """SIGINT to `proc`, then its stderr once it has ended; AssertionError with a process report
+    (`process_report`) when it has not ended within `timeout` s."""
+    import signal
+
+    proc.send_signal(signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        raise AssertionError(f"{proc.args[:4]} did not stop on SIGINT:\n{process_report(proc.pid)}") from None
+    return err
+
+
+def quat_to_matrix(q):
+    """The rotation matrix of a unit quaternion (x, y, z, w), written out independently of
+    gait.link_frames for the tests that check it."""
+    import numpy as np
+
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])

@@ -10,6 +10,8 @@ from gait.link_frames import (LINK_BASE, LinkFrames, LinkTransform, base_poses, 
                               link_transforms, quat_rotate)
 from gait.robot import LEG_NAMES, N_JOINTS, Link, load_robot
 
+from conftest import quat_to_matrix
+
 ROBOT = load_robot()
 
 
@@ -28,15 +30,6 @@ def rot_about_minus_y(a):
     """Rotation by a about -y: x tilts up toward +z for a > 0."""
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, 0, -s], [0, 1.0, 0], [s, 0, c]])
-
-
-def quat_to_matrix(q):
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 def test_link_names_are_base_then_each_legs_four_links_in_leg_order():

@@ -12,6 +12,8 @@ from gait.link_frames import LINK_BASE, base_poses, link_names
 from gait.robot import JOINT_NAMES, LEG_NAMES, N_JOINTS, Link, load_robot
 from gait.urdf import AXES, LINK_RADIUS, robot_urdf
 
+from conftest import quat_to_matrix
+
 mujoco = pytest.importorskip("mujoco")
 
 ROBOT = load_robot()
@@ -52,15 +54,6 @@ def set_joint_angles(model, data, q):
     for name, value in zip(JOINTS, q):
         data.qpos[model.jnt_qposadr[joint(model, name)]] = value
     mujoco.mj_kinematics(model, data)
-
-
-def quat_to_matrix(q):
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 def check_fk_agreement(robot, model, samples, seed):

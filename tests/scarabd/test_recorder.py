@@ -20,7 +20,7 @@ from lab.mcap_export import compact_tick, export_log, read_recording, ticks_to_r
 from scarabd.recorder import McapRecording, TickSequence
 from scarabd.telemetry import json_safe
 
-from conftest import VENV_BIN, process_report
+from conftest import VENV_BIN, interrupt_and_wait
 
 
 def _tick(k: int, t0: float = 0.0) -> dict:
@@ -312,11 +312,7 @@ def test_a_recording_made_during_a_walk_exports_with_every_tick(daemon, subscrib
             published = _sniff(sniffer, time.monotonic() + 3.0)
             assert daemon.status()["robot"]["state"] == "walking"
         assert not walker.errors
-        ctl.send_signal(signal.SIGINT)
-        try:
-            _, err = ctl.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            raise AssertionError("scarabctl record did not stop on SIGINT:\n" + process_report(ctl.pid)) from None
+        err = interrupt_and_wait(ctl)
     finally:
         _stop_ctl(ctl)
     assert ctl.returncode == 0, err
@@ -456,11 +452,7 @@ def test_scarabctl_record_started_as_a_background_job_still_stops_on_sigint(daem
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=ignore_sigint)
     try:
         _wait_recording(ctl)
-        ctl.send_signal(signal.SIGINT)
-        try:
-            _, err = ctl.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            raise AssertionError("scarabctl record did not stop on SIGINT:\n" + process_report(ctl.pid)) from None
+        err = interrupt_and_wait(ctl)
     finally:
         _stop_ctl(ctl)
     assert ctl.returncode == 0 and "stopped by SIGINT" in err, err

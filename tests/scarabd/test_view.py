@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import re
-import signal
 import subprocess
 import sys
 import threading
@@ -22,7 +21,7 @@ from gait.link_frames import link_names
 from gait.robot import LEG_NAMES, load_robot
 from scarabd import foxglove_frames as fx
 
-from conftest import VENV_BIN, process_report
+from conftest import VENV_BIN, interrupt_and_wait
 
 pytest.importorskip("foxglove", reason="the view extra (foxglove-sdk) is not installed")
 pytest.importorskip("websockets.sync.client")
@@ -43,14 +42,11 @@ def _view(telemetry: str, *extra: str) -> subprocess.Popen:
 
 
 def _stop(proc, timeout: float = 30) -> str:
-    proc.send_signal(signal.SIGINT)
     try:
-        _, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        report = process_report(proc.pid)
+        return interrupt_and_wait(proc, timeout)
+    except AssertionError:
         proc.kill()
-        raise AssertionError(f"{proc.args[:4]} did not stop on SIGINT:\n{report}") from None
-    return err
+        raise
 
 
 # --- without a daemon -----------------------------------------------------------------------------
@@ -72,11 +68,12 @@ def test_scarabctl_the_recorder_and_the_view_module_never_import_foxglove_by_the
 
 
 def test_scarabctl_view_takes_the_views_own_defaults():
-    from scarabd import view
+    from scarabd import view, view_options
     from scarabd.ctl import parse_args
 
     args = parse_args(["view"], {})
-    assert (args.host, args.port, args.wait, args.robot) == (view.DEFAULT_HOST, view.DEFAULT_PORT, 5.0, None)
+    assert (args.host, args.port, args.wait, args.robot) == (view_options.DEFAULT_HOST, view_options.DEFAULT_PORT,
+                                                            5.0, None)
     defaults = view.build_parser().parse_args([])
     assert (defaults.host, defaults.port, defaults.wait) == (args.host, args.port, args.wait)
 
