@@ -6,7 +6,8 @@ estimator ran it, through a recursive prediction-error update of a candidate cop
 parameters (descent samples weighing DESCENT_WEIGHT), spread over later `update` calls. The
 candidate stays within BOUND_RAD of the trained model and is accepted only if it is no worse than
 the trained model on its segment and on the last accepted one, nor far worse than the accepted
-model there (HELD_OUT_SLACK; waived after MAX_GUARDED refusals: the leg changed). The accepted
+model there (HELD_OUT_SLACK); both held-out tests are waived after MAX_GUARDED refusals in a row
+(the leg changed: the old segment no longer describes it). The accepted
 models' held-out descents give the leg its own decision levels. Why: docs/design/online-adaptation.md.
 """
 from __future__ import annotations
@@ -47,10 +48,16 @@ class FreeSegment:
     meas: tuple  # T x 3 floats
     anchor_th: tuple  # 3 floats: the position the run was re-anchored on before tick 0
     anchor_w: tuple  # 3 floats: the model velocity it kept
-    descent: int | None  # index of the first descent tick (re-anchored on meas[descent - 1])
+    descent: int | None  # index of the first descent tick (re-anchored there, on descent_th)
+    # the position the live run was re-anchored on at the descent (None: meas[descent - 1]); the
+    # live estimator's anchor is spike-robust (`oe.robust_anchor`), so the replay takes it as run
+    descent_th: tuple | None = None
 
     def __len__(self) -> int:
         return len(self.goals)
+
+    def descent_anchor(self) -> list:
+        return list(self.descent_th) if self.descent_th is not None else list(self.meas[self.descent - 1])
 
 
 def free_run_sse(model: LegModel, seg: FreeSegment, descent_out: list | None = None,
@@ -64,7 +71,7 @@ def free_run_sse(model: LegModel, seg: FreeSegment, descent_out: list | None = N
     weight = 1.0
     for k in range(len(seg)):
         if k == seg.descent:
-            th = list(seg.meas[k - 1])
+            th = seg.descent_anchor()
             weight = descent_weight
         v = model.velocities(model.regressors(th, w, seg.goals[k]))
         y = seg.meas[k]
@@ -117,7 +124,7 @@ class SwingReplayAdaptation:
         self.pending: FreeSegment | None = None
         self._job = None
         self._credit = 0.0
-        self.stats = {"accepted": 0, "refused": 0, "guarded": 0, "dropped": 0, "steps": 0}
+        self.stats = {"accepted": 0, "refused": 0, "guarded": 0, "stale": 0, "changes": 0, "dropped": 0, "steps": 0}
         self.last_decision: dict | None = None
         self.levels_job = levels_job
         self.descents: list = []  # held-out free descents of accepted models, newest last
@@ -184,7 +191,7 @@ class SwingReplayAdaptation:
         th, w = list(seg.anchor_th), list(seg.anchor_w)
         for k in range(len(seg)):
             if k == seg.descent:
-                th = list(seg.meas[k - 1])
+                th = seg.descent_anchor()
                 rpe.reset_position_sensitivity()
             u, y = seg.goals[k], seg.meas[k]
             phis = cand.regressors(th, w, u)
@@ -209,13 +216,25 @@ class SwingReplayAdaptation:
         if ok and self.held_out is not None:
             yield from _judge(cand, self.held_out, sse, "candidate_held_out", held_out_descent)
             yield from _judge(self.trained, self.held_out, sse, "trained_held_out")
-            ok = sse["candidate_held_out"] <= sse["trained_held_out"] + tie * len(self.held_out)
-            if ok and sse["candidate_held_out"] > HELD_OUT_SLACK * self.held_out_sse:
+            beats_trained = sse["candidate_held_out"] <= sse["trained_held_out"] + tie * len(self.held_out)
+            # Worse than the trained model on the older segment, where the trained model itself
+            # does far better than on the newest one (by more than HELD_OUT_SLACK per sample): a leg
+            # that changed since, or a contact the newest segment holds. Far worse there than the
+            # accepted model: the same. Either is held back; after MAX_GUARDED in a row the next
+            # one is let in (a leg that changed makes every candidate lose on the old segment). A
+            # candidate that only fitted noise, on a leg the trained model still describes, is
+            # refused with nothing counted.
+            stale = (not beats_trained and sse["trained"] * len(self.held_out)
+                     > HELD_OUT_SLACK * sse["trained_held_out"] * len(seg))
+            if stale or (beats_trained and sse["candidate_held_out"] > HELD_OUT_SLACK * self.held_out_sse):
                 self._guarded += 1
-                self.stats["guarded"] += 1
+                self.stats["stale" if stale else "guarded"] += 1
                 ok = self._guarded > MAX_GUARDED
+            else:
+                ok = beats_trained
         self.last_decision = {"accepted": ok, **sse}
         if ok:
+            changed = self._guarded > MAX_GUARDED
             self._guarded = 0
             self.accepted = cand
             self.p = rpe.p
@@ -223,7 +242,15 @@ class SwingReplayAdaptation:
             self.held_out_sse = sse["candidate"]
             self.stats["accepted"] += 1
             self.stats["steps"] += len(seg)
-            if self.levels_job is not None and held_out_descent:
+            if changed:
+                # The leg changed: the covariance restarts from the prior, so the adaptation
+                # follows as fast as on a fresh leg, and the own levels, set on the leg as it was,
+                # are dropped (the trained ones again until new descents hold LEVEL_SAMPLES).
+                self.stats["changes"] += 1
+                self.p = self.p_prior.copy()
+                self.descents = []
+                self.own_levels = None
+            elif self.levels_job is not None and held_out_descent:
                 yield from self._update_levels(held_out_descent)
         else:
             self.stats["refused"] += 1

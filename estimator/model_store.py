@@ -13,15 +13,15 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import platform
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+
+from hal import files
 
 FORMAT = "scarab-model"
 VERSION = 1
@@ -123,10 +123,13 @@ def save_model(
     training: Mapping[str, Any] | None = None,
     params: Mapping[str, Any] | None = None,
     provenance: Mapping[str, Any] | None = None,
+    libraries: Mapping[str, str] | None = None,
 ) -> None:
-    """Write a model atomically (temporary file + rename). provenance: where its parts came
-    from (`levels_source` one of PROVENANCE_SOURCES, when given); written only when given, so a
-    model without one reads back as before."""
+    """Write a model atomically (hal.files: a temporary file beside it, fsynced, renamed; the
+    permissions open() would give). provenance: where its parts came from (`levels_source` one
+    of PROVENANCE_SOURCES, when given); written only when given, so a model without one reads
+    back as before. libraries: the versions that made it (default: this process's; a file
+    rewritten with its parameters unchanged keeps the ones it was made with)."""
     arrays = {name: _normalise(name, a) for name, a in arrays.items()}
     for name in arrays:
         if name.startswith("__") or "/" in name or not name:
@@ -141,7 +144,7 @@ def save_model(
         "data_sha256": data_sha256,
         "training": dict(training or {}),
         "params": dict(params or {}),
-        "libraries": library_versions(),
+        "libraries": dict(library_versions() if libraries is None else libraries),
         "arrays": {n: {"dtype": a.dtype.str, "shape": list(a.shape)} for n, a in sorted(arrays.items())},
     }
     if provenance is not None:
@@ -160,16 +163,8 @@ def save_model(
     path = Path(path)
     if not path.parent.is_dir():
         raise FileNotFoundError(f"{path}: directory {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with files.atomic_open(path) as f:  # whole or not at all, fsynced (hal.files)
+        np.savez(f, **payload)
 
 
 def load_model(path: str | Path, kind: str | None = None) -> StoredModel:

@@ -24,8 +24,9 @@ from estimator.adaptation_worker import AdaptationSetup, AdaptationWorker, LegAd
 from estimator.freerun import N_FEATURES, GravityShape, LegModel
 from estimator.freerun_adapt import MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
 from estimator.oe_decision import (  # noqa: F401 (Calibration, FootLever: part of this module's API)
-    DRIFT_QUANTILE, H_SAFETY, R_MAX_SAFETY, Calibration, FootLever, calibrate, default_lever, lever_scale,
-    lever_signed, own_levels_job, upward_push,
+    DRIFT_QUANTILE, H_SAFETY, R_MAX_SAFETY, Calibration, FootLever, calibrate, confirm_step, default_lever,
+    lever_scale, lever_signed, lever_signed_reach, own_levels_job, spike_in, upward_push, upward_push_reach,
+    widening,
 )
 from gait.contact import Estimate
 from gait.robot import JOINT_NAMES
@@ -33,6 +34,12 @@ from gait.robot import JOINT_NAMES
 KIND = "oe"
 _ESTIMATOR_IDS = itertools.count()  # keys of a worker's legs: ids of live objects get reused
 LIFT_OFF_TICKS = 25  # swing ticks before the first re-anchor: the foot is still unloading
+# Descent ticks a joint must read beyond its free levels the way no contact turns it (in all,
+# not a one-tick spike) before the push test is off for the rest of the swing. A bump's edge turns the tibia so too,
+# but its push shows within 3 ticks of that (tests/estimator/test_oe_own_levels.py, a push twice
+# as much inward as up); a leg whose model no longer fits shows it for tens of ticks (rubber(t)
+# after a change, contact benchmark: median 8 ticks before the push test's false alarm).
+PUSH_MISMATCH_TICKS = 4
 
 
 class _LegState:
@@ -40,15 +47,39 @@ class _LegState:
     swing's record for adaptation is kept in flat float arrays (three values per tick), so a
     tick adds no object for the garbage collector to trace."""
 
-    __slots__ = ("th", "w", "last_measured", "cusum", "push_cusum", "ticks", "checking",
-                 "goals", "meas", "anchor", "descent", "detected", "handed_over")
+    __slots__ = ("th", "w", "last_measured", "r1", "r2", "r3", "cusum", "cusum0", "over1", "over2",
+                 "x1", "x2", "x3", "s1", "s2", "s3", "pend", "ref", "reach1", "free", "free_cusum", "off_ticks", "base", "levels",
+                 "widening", "push_off", "contact", "spike_seen", "ticks", "checking", "goals", "meas",
+                 "anchor", "descent", "descent_th", "detected", "handed_over")
 
     def __init__(self, measured: list[float]):
         self.th = list(measured)
         self.w = [0.0, 0.0, 0.0]
         self.last_measured = list(measured)
-        self.cusum = [0.0, 0.0, 0.0]
-        self.push_cusum = 0.0
+        self.r1 = self.r2 = self.r3 = None  # the last three residuals: the anchors' spike test
+        # the decision, per channel (coxa, femur, tibia, upward push): `oe_decision.confirm_step`
+        self.cusum = [0.0, 0.0, 0.0, 0.0]
+        self.cusum0 = [0.0, 0.0, 0.0, 0.0]
+        self.over1 = [False, False, False, False]
+        self.over2 = [False, False, False, False]
+        self.x1 = [0.0, 0.0, 0.0, 0.0]
+        self.x2 = [0.0, 0.0, 0.0, 0.0]
+        self.x3 = [0.0, 0.0, 0.0, 0.0]
+        self.pend = [0, 0, 0, 0]  # the last sample jumped out of reach: 1, and showed a contact: 2
+        self.ref = [0.0, 0.0, 0.0, 0.0]  # the sample before it
+        self.reach1 = [0.0, 0.0, 0.0, 0.0]  # the reach it jumped out of
+        self.s1 = [0.0, 0.0, 0.0, 0.0]
+        self.s2 = [0.0, 0.0, 0.0, 0.0]
+        self.s3 = [0.0, 0.0, 0.0, 0.0]
+        self.free = [0.0, 0.0, 0.0, 0.0]  # largest contact-way sample of the free descent
+        self.free_cusum = [0.0, 0.0, 0.0, 0.0]  # and its largest CUSUM
+        self.off_ticks = 0  # descent ticks a joint read off its model the way no contact turns it
+        self.base = None  # (drift, h, r_max, push) the swing's levels, as the model has them
+        self.levels = None  # the same, widened (`oe_decision.widening`): what the descent decides on
+        self.widening = 1.0
+        self.push_off = False  # the push test suspended: the descent showed the model does not fit
+        self.contact = False
+        self.spike_seen = False  # a one-tick reading spike was seen in this swing
         self.ticks = 0
         self.checking = False
         # the swing's record for adaptation (from the lift-off re-anchor on)
@@ -56,6 +87,7 @@ class _LegState:
         self.meas: array | None = None
         self.anchor: tuple | None = None
         self.descent: int | None = None
+        self.descent_th: tuple | None = None  # the position the descent was re-anchored on
         self.detected: int | None = None
         self.handed_over = False  # its free segment went to the adaptation worker
 
@@ -103,7 +135,39 @@ class _LegState:
 
     def _rest(self, end: int) -> tuple:
         d = self.descent if self.descent is not None and 0 < self.descent < end else None
-        return self.anchor[0], self.anchor[1], d
+        return self.anchor[0], self.anchor[1], d, None if d is None else self.descent_th
+
+    def mismatch(self) -> float | None:
+        """This swing's free descent for `oe_decision.widening` at the leg's next swing: how far
+        beyond what its levels were set on it went, its largest contact-way sample over r_max /
+        R_MAX_SAFETY and its largest CUSUM over h / H_SAFETY (on the levels it decided on, so a
+        widened swing that still went beyond them widens the next one further), worst channel;
+        None if it never descended or detected nothing (a missed contact could be anywhere in it)."""
+        if self.base is None or not self.contact:
+            return None
+        drift, h, r_max, push = self.levels
+        free = 0.0
+        for c in range(3):
+            free = max(free, R_MAX_SAFETY * self.free[c] / r_max[c], H_SAFETY * self.free_cusum[c] / h[c])
+        if push is not None:
+            free = max(free, R_MAX_SAFETY * self.free[3] / push[2], H_SAFETY * self.free_cusum[3] / push[1])
+        return free * self.widening
+
+
+def _med3(a: float, b: float, c: float) -> float:
+    return max(min(a, b), min(max(a, b), c))
+
+
+def robust_anchor(th: list, r1: list | None, r2: list | None, r3: list | None, measured: list) -> list:
+    """The position to re-anchor the free run on: the last measurement, unless it is a one-tick
+    spike. Each of the last three measurements, carried forward by the model's own motion since
+    (th - r: the model's position less its residual then), estimates where the joint is; their
+    median is the last measurement within the 1-tick resolution on free motion, and ignores any
+    one of them. Why: a spike in the anchor sample shifts the whole descent's residual, a step
+    that no persistence test can tell from a contact. None of the residuals yet: `measured`."""
+    if r3 is None:
+        return list(measured)
+    return [th[j] - _med3(r1[j], r2[j], r3[j]) for j in range(3)]
 
 
 def _rows(buffer: bytes) -> tuple:
@@ -113,8 +177,9 @@ def _rows(buffer: bytes) -> tuple:
     return tuple(zip(a[0::3], a[1::3], a[2::3]))
 
 
-def _segment(goals: bytes, meas: bytes, anchor_th: tuple, anchor_w: tuple, descent: int | None) -> FreeSegment:
-    return FreeSegment(_rows(goals), _rows(meas), anchor_th, anchor_w, descent)
+def _segment(goals: bytes, meas: bytes, anchor_th: tuple, anchor_w: tuple, descent: int | None,
+             descent_th: tuple | None = None) -> FreeSegment:
+    return FreeSegment(_rows(goals), _rows(meas), anchor_th, anchor_w, descent, descent_th)
 
 
 class _SegmentPayload:
@@ -235,6 +300,8 @@ class FreeRunEstimator:
         self._lever = lever
         cal = model.calibration
         self._trained_levels = (cal.drift.tolist(), cal.cusum_h.tolist(), cal.r_max.tolist())
+        self._last: dict[int, float] = {}  # per leg: its last detected swing's free-descent mismatch
+        self._spiky: set[int] = set()  # legs whose readings have spiked: they decide on two samples
         self._levels: dict[int, tuple] = {}  # per leg, once its adaptation has own levels
         self._push: dict[int, tuple] = {}  # per leg, with them: (drift, h, r_max) of the push test
         self._checked = [j for j in range(3) if cal.checked[j]]
@@ -263,10 +330,43 @@ class FreeRunEstimator:
         self._adapt.clear()
         self._levels.clear()
         self._push.clear()
+        self._last.clear()
+        self._spiky.clear()
 
     def levels(self, leg: int) -> tuple:
-        """(drift, h, r_max) per joint the decision of `leg` uses now."""
+        """(drift, h, r_max) per joint the decision of `leg` uses now, as its model has them (its
+        descent widens them by `widening(leg)`)."""
         return self._levels.get(leg, self._trained_levels)
+
+    def widening(self, leg: int) -> float:
+        """The factor on the levels of `leg`'s current descent (`oe_decision.widening`); 1.0
+        before its descent began."""
+        st = self._legs.get(leg)
+        return 1.0 if st is None else st.widening
+
+    def push_suspended(self, leg: int) -> bool:
+        """Whether the push test of `leg`'s current descent is off: the descent showed a residual
+        the way no contact turns a joint, beyond its free levels (the model does not fit)."""
+        st = self._legs.get(leg)
+        return st is not None and st.push_off
+
+    def decision_levels(self, leg: int) -> tuple | None:
+        """(drift, h, r_max, push levels or None) the current descent of `leg` decides on, widened;
+        None before its descent began."""
+        st = self._legs.get(leg)
+        return None if st is None else st.levels
+
+    def _descent_levels(self, leg: int, st: _LegState) -> tuple:
+        """At a descent's first tick: the swing's levels, widened by how far the leg is off its
+        model (`oe_decision.widening`)."""
+        drift, h, r_max = self._levels.get(leg, self._trained_levels)
+        push = self._push.get(leg)
+        st.base = (drift, h, r_max, push)
+        w = st.widening = widening(self._last.get(leg))
+        if w == 1.0:
+            return st.base
+        return ([w * v for v in drift], [w * v for v in h], [w * v for v in r_max],
+                None if push is None else (w * push[0], w * push[1], w * push[2]))
 
     def push_levels(self, leg: int) -> tuple | None:
         """(drift, h, r_max) of the `upward_push` test of `leg`, or None: not tested (a leg on
@@ -297,6 +397,9 @@ class FreeRunEstimator:
             self._levels[leg] = (drift, h, r_max)
             if self._push_checked:
                 self._push[leg] = push
+        else:  # none yet, or dropped: the leg changed (`freerun_adapt`), the trained levels again
+            self._levels.pop(leg, None)
+            self._push.pop(leg, None)
 
     def _hand_over(self, leg: int, st: _LegState) -> None:
         """The swing's free segment to the adaptation worker, once: at the detection (then it is
@@ -321,8 +424,10 @@ class FreeRunEstimator:
             self._install(leg, state.own_levels)
 
     def start_swing(self, leg: int, measured: np.ndarray, goal: np.ndarray) -> None:
+        prev = self._legs.get(leg)
+        if prev is not None:
+            self._last[leg] = prev.mismatch()
         if self.adapt:
-            prev = self._legs.get(leg)
             if self._worker is not None:
                 self._start_swing_offloaded(leg, prev)
             else:
@@ -346,13 +451,15 @@ class FreeRunEstimator:
         if st.ticks == LIFT_OFF_TICKS or (checking and not st.checking):
             # Re-anchor the position on the last measurement known to be free of contact: once
             # the foot has unloaded (the lift-off transient of a loaded leg is not in the model)
-            # and when the descent begins. The velocity stays the model's own: no measured
-            # derivative (10-bit, noisy) enters the free run.
-            st.th = list(st.last_measured)
+            # and when the descent begins; not on a one-tick spike (`robust_anchor`). The
+            # velocity stays the model's own: no measured derivative (10-bit, noisy) enters the
+            # free run.
+            st.th = robust_anchor(st.th, st.r1, st.r2, st.r3, st.last_measured)
             if self.adapt and st.ticks == LIFT_OFF_TICKS:
                 st.goals, st.meas, st.anchor = array("d"), array("d"), (tuple(st.th), tuple(st.w))
             if checking and not st.checking and st.goals is not None:
                 st.descent = st.recorded
+                st.descent_th = tuple(st.th)
         st.checking = checking
         if st.goals is not None and st.detected is None and len(st.goals) <= 3 * (MAX_SAMPLES + MARGIN):
             st.goals.extend(u)
@@ -363,24 +470,39 @@ class FreeRunEstimator:
         r = [th[0] - y[0], th[1] - y[1], th[2] - y[2]]
         st.ticks += 1
         st.last_measured = y
+        if st.ticks > LIFT_OFF_TICKS + 2 and not st.spike_seen and spike_in(st.r1, st.r2, r, v):
+            st.spike_seen = True  # the lift-off transient (before the re-anchor) is no spike
+        st.r3, st.r2, st.r1 = st.r2, st.r1, r
         contact = False
         if checking:
-            drift, h, r_max = self._levels.get(leg, self._trained_levels)
-            cusum = st.cusum
-            d = lever_signed(r, th, self._lf, self._a_f, self._a_t)
+            lv = st.levels
+            if lv is None:  # the descent's first tick
+                lv = st.levels = self._descent_levels(leg, st)
+            drift, h, r_max, push = lv
+            if st.spike_seen:
+                self._spiky.add(leg)
+            persist = leg in self._spiky
+            d = lever_signed_reach(r, v, th, self._lf, self._a_f, self._a_t)
             for j in self._checked:
-                dj = d[j]
-                c = cusum[j] + dj - drift[j]
-                cusum[j] = c if c > 0.0 else 0.0
-                if c > h[j] or dj > r_max[j]:
+                if confirm_step(st, j, d[j], d[j + 3], drift[j], h[j], r_max[j], persist):
                     contact = True
-            push = self._push.get(leg)
-            if push is not None:
-                p = upward_push(r, th, self._a_f, self._a_t)
-                c = st.push_cusum + p - push[0]
-                st.push_cusum = c if c > 0.0 else 0.0
-                if c > push[1] or p > push[2]:
+            if push is not None and not st.push_off:
+                p, reach = upward_push_reach(r, v, th, self._a_f, self._a_t)
+                if confirm_step(st, 3, p, reach, push[0], push[1], push[2], persist):
                     contact = True
+                # The push reads both joints as one force, which only holds where the model fits
+                # the leg: once this descent has shown a joint's residual the way no contact turns
+                # it, beyond the largest free one its levels were set on, on PUSH_MISMATCH_TICKS
+                # ticks (a bump's edge turns the tibia so too, but its push shows sooner), the
+                # push test is off for the rest of the swing (docs/design/oe-estimator.md,
+                # "A leg suddenly off its model").
+                base_r_max = st.base[2]
+                if R_MAX_SAFETY * d[1] < -base_r_max[1] or R_MAX_SAFETY * d[2] < -base_r_max[2]:
+                    st.off_ticks += 1
+                    if st.off_ticks >= PUSH_MISMATCH_TICKS:
+                        st.push_off = True
+            if contact:
+                st.contact = True
             if contact and st.goals is not None and st.detected is None:
                 st.detected = st.recorded - 1
                 if self._worker is not None and self.adapt:

@@ -151,6 +151,151 @@ def lever_signed(r, th, lf_scale: float, a_f: float, a_t: float) -> tuple:
             -r[2] * (1.0 if lt > 1.0 else (-1.0 if lt < -1.0 else lt)))
 
 
+# --- the per-tick decision: a contact must persist, and a leg off its model decides wider ------------
+
+def confirm_step(st, c: int, x: float, reach: float, drift: float, h: float, r_max: float,
+                 persist: bool = False) -> bool:
+    """One sample x of decision channel c (0-2: a joint's directional residual, 3: the upward
+    push) through the one-sided CUSUM; True if it shows a contact. In floats, O(1), on the leg's
+    state `st` (lists of four: cusum, cusum0, x1, x2, x3, s1, s2, s3, over1, over2, pend, ref,
+    reach1, free, free_cusum).
+
+    A contact is the CUSUM over h, or a sample above r_max, as before, on samples that are not
+    one-tick spikes. reach: how far this channel can move in one tick without a spike, what a
+    full stop of the joint adds in a tick (the model's own per-tick motion along the lever, plus
+    one tick of reading resolution; `lever_signed_reach`). A sample that left the last one by
+    more than that (a bus glitch, a potentiometer spike) decides nothing until the next: if the
+    next is back, nearer the one before it, the sample was a spike and leaves the CUSUM as if it
+    had not come; if not, what it showed stands, a tick late. A sample alone on the other side
+    of the drift from both its neighbours (a spike within reach, up or down) is likewise taken
+    back once the next comes. persist (a leg whose readings have spiked): a decision resting on
+    one sample over the drift waits for the next to be over it too, so that no spike, however
+    small, is a touchdown by itself. What the free descent keeps for the next swing's widening
+    (free, free_cusum: the largest sample and CUSUM, MARGIN + 1 ticks behind) leaves spikes out.
+    Why: a touchdown keeps pushing the error one way at the speed the joint moved, a spike
+    returns (docs/design/oe-estimator.md, "Spikes")."""
+    s = st.cusum[c]
+    x1 = st.x1[c]
+    tol = reach
+    fire = False
+    pend = st.pend[c]
+    if pend == 3:  # the last sample alone showed a contact: it stands if this one is over the drift too
+        st.pend[c] = 0
+        fire = x > drift
+    elif pend:  # the last sample jumped out of reach
+        st.pend[c] = 0
+        ref = st.ref[c]
+        back = x - ref
+        if back < 0.0:
+            back = -back
+        stay = x - x1
+        if stay < 0.0:
+            stay = -stay
+        tol = st.reach1[c] + reach  # two ticks of motion since the sample before it
+        if back <= tol and back < stay:  # and this one is back, nearer the one before: a spike
+            s = st.s1[c] = st.cusum0[c]  # gone from the CUSUM, and from what the free descent keeps
+            x1 = st.x1[c] = ref
+            st.over1[c] = st.over2[c]
+            st.over2[c] = False
+        else:
+            tol = reach
+            if pend == 2:
+                fire = True  # it stayed: the contact it showed stands, a tick late
+    over = x > drift
+    if over != st.over1[c] and over == st.over2[c]:
+        # the last sample, alone on the other side of the drift from both its neighbours (a
+        # spike within reach, up or down), is taken back: as if it had not come
+        s = st.s1[c] = st.cusum0[c]
+        x1 = st.x1[c] = st.x2[c]
+        st.over1[c] = over
+    st.cusum0[c] = s
+    v = s + x - drift
+    s = st.cusum[c] = v if v > 0.0 else 0.0
+    shows = over and (s > h or x > r_max)
+    jump = x - x1
+    if jump > tol or -jump > tol:  # out of reach of the last sample: the next one decides
+        st.pend[c] = 2 if shows else 1
+        st.ref[c] = x1
+        st.reach1[c] = reach
+    elif shows:
+        if persist and not st.over1[c]:
+            st.pend[c] = 3  # resting on this sample alone: the next decides
+        else:
+            fire = True
+    # the free descent's largest sample, MARGIN + 1 ticks behind (`freerun_adapt`: the ticks
+    # before a detection that may already hold the contact are not free)
+    x3 = st.x3[c]
+    if x3 > st.free[c]:
+        st.free[c] = x3
+    st.x3[c] = st.x2[c]
+    st.x2[c] = x1
+    st.x1[c] = x
+    s3 = st.s3[c]  # and its largest CUSUM, as far behind
+    if s3 > st.free_cusum[c]:
+        st.free_cusum[c] = s3
+    st.s3[c] = st.s2[c]
+    st.s2[c] = st.s1[c]
+    st.s1[c] = s
+    st.over2[c] = st.over1[c]
+    st.over1[c] = over
+    return fire
+
+
+def spike_in(r1, r2, r, w) -> bool:
+    """Whether the previous tick's residual r1 was a one-tick reading spike: it left r2 by more
+    than the joint moved in a tick plus twice the reading's resolution (|w| + 2 ticks: a reading
+    flickers by a tick either way), and r is back, within two such reaches of r2 and nearer it
+    than r1 (a step that stays is no spike: a joint breaking free of its dead band). Joint by
+    joint, in floats."""
+    for j in range(3):
+        reach = (w[j] if w[j] > 0.0 else -w[j]) + 2.0 * RAD_PER_TICK
+        a = r1[j] - r2[j]
+        b = r[j] - r2[j]
+        b = b if b > 0.0 else -b
+        c = r[j] - r1[j]
+        c = c if c > 0.0 else -c
+        if (a > reach or -a > reach) and b <= 2.0 * reach and b < c:
+            return True
+    return False
+
+
+def widening(last_free: float | None) -> float:
+    """The factor on a swing's decision levels (drift, h, r_max alike), >= 1: how far beyond what
+    its levels were set on the leg's last free descent went (`_LegState.mismatch`: its largest
+    contact-way sample over r_max / R_MAX_SAFETY, its largest CUSUM over h / H_SAFETY, worst
+    channel). None (nothing detected last time: a missed contact could be anywhere in it): 1.
+    The levels scale as the residual does, and come back to 1 once a swing run by the adapted
+    model stays within them. docs/design/oe-estimator.md, "A leg suddenly off its model"."""
+    return last_free if last_free is not None and last_free > 1.0 else 1.0
+
+
+def lever_signed_reach(r, w, th, lf_scale: float, a_f: float, a_t: float) -> tuple:
+    """`lever_signed` and, per joint, how far that value can move in one tick without a spike
+    (`confirm_step`): |w| along the same clipped lever (what a full stop of the joint adds in a
+    tick), plus one tick of reading resolution. w: the model's per-tick velocity."""
+    s12 = math.sin(th[1] + th[2])
+    lf = lf_scale * (a_f * math.cos(th[1]) + a_t * s12)
+    lt = s12 / LEVER_FULL
+    lf = 1.0 if lf > 1.0 else (-1.0 if lf < -1.0 else lf)
+    lt = 1.0 if lt > 1.0 else (-1.0 if lt < -1.0 else lt)
+    return (abs(r[0]), -r[1] * lf, -r[2] * lt,
+            abs(w[0]) + RAD_PER_TICK, abs(w[1] * lf) + RAD_PER_TICK, abs(w[2] * lt) + RAD_PER_TICK)
+
+
+def upward_push_reach(r, w, th, a_f: float, a_t: float) -> tuple:
+    """(`upward_push`, how far it can move in one tick without a spike): the push that a full stop
+    of both joints adds in a tick (|w| each, with the worse sign), plus one tick of reading
+    resolution on each."""
+    ct = math.cos(th[2])
+    if abs(ct) < COS_TIBIA_MIN:
+        return 0.0, RAD_PER_TICK
+    cft = math.cos(th[1] + th[2])
+    kf = -cft / ct
+    kt = -(a_f * math.sin(th[1]) / a_t - cft) / ct
+    return (r[1] * kf + r[2] * kt,
+            abs(kf) * (abs(w[1]) + RAD_PER_TICK) + abs(kt) * (abs(w[2]) + RAD_PER_TICK))
+
+
 def _quantile(values: list[float], q: float) -> float:
     """np.quantile's default (linear) estimate, in floats (no numpy call on the per-tick path);
     a high quantile needs only the largest few values, not a full sort."""

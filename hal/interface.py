@@ -7,8 +7,10 @@ tibia), radians in the DESIGN section 4 convention; ticks never leave `hal/`.
 
 Backends: `hal.dynamixel_hal.DynamixelHAL` (the real bus, or the wire-level emulator on a pty),
 `hal.mirror.MirrorHAL` (ideal servos, no physics), and in the lab half
-`hal.emulator.lockstep_hal.WorldLockstepHAL` (the physics world stepped with each write) and
-`hal.emulator.realtime_hal.WorldRealtimeHAL` (the world stepped by `advance()`, for the daemon).
+`hal.emulator.lockstep_hal.WorldLockstepHAL` (the physics world stepped with each write),
+`hal.emulator.realtime_hal.WorldRealtimeHAL` (the world stepped by `advance()` on the control
+thread) and `hal.emulator.world_process.WorldProcessHAL` (that world in a process of its own,
+stepping while the loop sleeps: the daemon's `--hal emulator` by default).
 """
 from __future__ import annotations
 

@@ -18,7 +18,7 @@ import math
 import os
 import re
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -32,6 +32,7 @@ from gait.collection import (
 from gait.kinematics import LegKinematics, robot_kinematics
 from gait.robot import JOINT_NAMES, LEG_NAMES, Robot, load_robot
 from hal.emulator.effects import Effect, format_effect, parse_effect
+from hal.emulator.world_variant import WorldVariant
 from hal.emulator.terrain import MjcfFragment
 from hal.emulator.world import BLOCK_HEIGHT, LINK_RADIUS, World, standing_pose
 
@@ -146,6 +147,7 @@ class DatasetSpec:
     cycles: int = 1
     seed: int = 0
     description: str = ""
+    variant: WorldVariant | None = None  # the world's structures beyond the robot (a test reality)
 
     def __post_init__(self):
         if self.behaviour not in ("random", "circle", "triangle"):
@@ -165,6 +167,8 @@ class DatasetSpec:
         """Content hash: the spec (minus its description), the robot, the generator version."""
         d = asdict(self)
         d.pop("description")
+        if d["variant"] is None:
+            d.pop("variant")  # keys of plain-world specs stay as they were
         blob = json.dumps({"spec": d, "robot": repr(robot), "version": GENERATOR_VERSION}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()
 
@@ -216,7 +220,7 @@ def collect(spec: DatasetSpec, robot: Robot | None = None,
     """Run the spec's behaviour in the world on the block; the recorded rows as a JointLog."""
     robot = robot or load_robot()
     beh, fixture = build(spec, robot)
-    world = World(robot, terrain=fixture, block=True, effects=parse_effects(spec.effects, robot))
+    world = World(robot, terrain=fixture, block=True, effects=parse_effects(spec.effects, robot), variant=spec.variant)
     world.reset(beh.initial_joints(), BLOCK_HEIGHT)
     leg, n = beh.leg, len(beh)
     cols = slice(3 * leg, 3 * leg + 3)
@@ -244,6 +248,8 @@ def collect(spec: DatasetSpec, robot: Robot | None = None,
         meta["effects"] = ";".join(format_effect(e) for e in parse_effects(spec.effects, robot))
     if spec.obstacle:
         meta["obstacle"] = spec.obstacle
+    if spec.variant is not None and not spec.variant.is_default:
+        meta["world_variant"] = json.dumps(spec.variant.as_dict(), separators=(",", ":"))
     return JointLog(meta, np.arange(rows) * PERIOD, np.full(rows, spec.leg, dtype="<U2"), JOINT_NAMES,
                     set_q, meas_q, contact)
 
@@ -360,13 +366,22 @@ def _collect_to(spec: DatasetSpec, robot: Robot, path: str) -> str:
 
 @dataclass
 class DatasetCache:
-    """Datasets generated on demand into `root`, named by their content hash."""
+    """Datasets generated on demand into `root`, named by their content hash. With `world`
+    (anything with `.robot` and `.variant`: a test reality), every dataset is made in that
+    world instead of ours; `robot` stays the one the tools are told about."""
 
     root: Path = field(default_factory=default_cache_dir)
     robot: Robot = field(default_factory=load_robot)
+    world: object | None = None
+
+    def _in_world(self, spec: DatasetSpec) -> tuple[DatasetSpec, Robot]:
+        if self.world is None:
+            return spec, self.robot
+        return replace(spec, variant=self.world.variant), self.world.robot
 
     def path(self, spec: DatasetSpec) -> Path:
-        return Path(self.root) / spec.file_name(self.robot)
+        s, robot = self._in_world(spec)
+        return Path(self.root) / s.file_name(robot)
 
     def ensure(self, specs: Iterable[DatasetSpec], jobs: int = 1,
                progress: Callable[[float], None] | None = None) -> None:
@@ -377,7 +392,7 @@ class DatasetCache:
         Path(self.root).mkdir(parents=True, exist_ok=True)
         if jobs <= 1 or len(missing) == 1:
             for i, s in enumerate(missing):
-                _collect_to(s, self.robot, str(self.path(s)))
+                _collect_to(*self._in_world(s), str(self.path(s)))
                 if progress:
                     progress((i + 1) / len(missing))
             return
@@ -385,7 +400,7 @@ class DatasetCache:
 
         # spawn: a clean interpreter per worker (MuJoCo and BLAS threads do not survive fork well)
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(_collect_to, s, self.robot, str(self.path(s))) for s in missing]
+            futures = [pool.submit(_collect_to, *self._in_world(s), str(self.path(s))) for s in missing]
             for i, f in enumerate(futures):
                 f.result()
                 if progress:

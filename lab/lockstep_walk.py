@@ -75,10 +75,14 @@ def walk_in_world(
     history: int = 256,
     record_goals: bool = False,
     progress: Callable[[float], None] | None = None,
+    world_robot: Robot | None = None,
+    variant=None,
 ) -> LockstepWalk:
     """speed None = the fastest the gait allows; max_time(vx) = seconds of walking allowed at the
-    clamped forward speed vx (default: three times the nominal time, plus 10 s)."""
-    world = World(robot, terrain=parse_terrain(terrain, seed), effects=effects)
+    clamped forward speed vx (default: three times the nominal time, plus 10 s). The controller
+    is told `robot`; the world is built from `world_robot` (default: the same) and `variant`
+    (a test reality's structures), as a real robot differs from its description."""
+    world = World(world_robot or robot, terrain=parse_terrain(terrain, seed), effects=effects, variant=variant)
     ctl = Controller(robot, estimator, gait=gait, mode=mode, swing=swing, history=history)
     hal = WorldLockstepHAL(world)
     goals_log: list = []

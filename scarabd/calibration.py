@@ -24,7 +24,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -40,6 +39,7 @@ from gait.leg_stepper import LegState
 from gait.modes import RobotState
 from gait.robot import JOINT_NAMES, LEG_NAMES
 from gait.trajectory import interpolate_by_step
+from hal import files
 from scarabd.commands import CALIBRATE_SWINGS, CALIBRATE_SWINGS_RANGE
 
 SCHEMA = "scarab-calibration/1"
@@ -604,9 +604,9 @@ class CalibrationRun:
 
 def write_air_swing_log(path: Path, meta: dict, programs: list[LegProgram]) -> str:
     """The recorded swings as scarab-log v1 (DESIGN 5.1), with an extra `descending` column (the
-    gait checks for contact on that row; readers ignore unknown columns), written through a
-    temporary file and a rename. -> the data's sha256 as `lab.logio.JointLog.sha256` computes it,
-    so a model can name the log it came from."""
+    gait checks for contact on that row; readers ignore unknown columns), written whole or not
+    at all (hal.files.atomic_open). -> the data's sha256 as `lab.logio.JointLog.sha256` computes
+    it, so a model can name the log it came from."""
     for key, value in meta.items():  # the header's own rule: values run to the next ' key='
         text = str(value)
         if "\n" in text or "=" in text:
@@ -618,21 +618,12 @@ def write_air_swing_log(path: Path, meta: dict, programs: list[LegProgram]) -> s
     legs = [LEG_NAMES[p.leg] for p in programs for _ in range(len(p.t))]
     desc = np.concatenate([p.descending[p.row >= 0] for p in programs])
     stale = np.concatenate([p.stale for p in programs])
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(header + "\n" + ",".join(LOG_COLUMNS) + "\n")
-            for k in range(len(t)):
-                f.write(",".join([repr(float(t[k])), legs[k], *(repr(float(v)) for v in set_q[k]),
-                                  *(repr(float(v)) for v in meas[k]), "1" if desc[k] else "0",
-                                  "1" if stale[k] else "0"]) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with files.atomic_open(path, text=True) as f:  # whole or not at all, fsynced (hal.files)
+        f.write(header + "\n" + ",".join(LOG_COLUMNS) + "\n")
+        for k in range(len(t)):
+            f.write(",".join([repr(float(t[k])), legs[k], *(repr(float(v)) for v in set_q[k]),
+                              *(repr(float(v)) for v in meas[k]), "1" if desc[k] else "0",
+                              "1" if stale[k] else "0"]) + "\n")
     h = hashlib.sha256((",".join(JOINT_NAMES) + "\n").encode())
     for a in (t, set_q, meas):
         h.update(np.ascontiguousarray(a, dtype="<f8").tobytes())
@@ -641,15 +632,7 @@ def write_air_swing_log(path: Path, meta: dict, programs: list[LegProgram]) -> s
 
 
 def _write_json(path: Path, doc: dict) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(doc, f, indent=2, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    files.write_text_atomic(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
 
 
 def _levels(cal) -> dict:

@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import secrets
 import sys
 import time
 from pathlib import Path
+
+from hal import files
 
 
 class UserError(Exception):
@@ -70,22 +71,12 @@ def write_json_atomic(path: str | Path, data: dict) -> None:
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write text through a temporary file and a rename (no partial file is ever left), with
-    the permissions a plain open() would give it (mkstemp's own are 0600)."""
+    """Write text whole or not at all (hal.files: a temporary file beside it, fsynced, renamed,
+    the folder fsynced), with the permissions a plain open() would give it."""
     path = Path(path)
     if path.parent and not path.parent.exists():
         raise UserError(f"{path}: directory {path.parent} does not exist")
-    # O_EXCL with mode 0666: the kernel applies the umask, as open() would; no umask call,
-    # which would change it for every thread of the process.
-    tmp = (path.parent or Path(".")) / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    files.write_text_atomic(path, text)
 
 
 def _plain(obj):

@@ -15,7 +15,7 @@ import msgpack
 import zmq
 
 from scarabd.client import CURVE_NO_REPLY_HINT, NO_REPLY_HINT, WALK_RESEND_S, Client, CommandFailed, DaemonUnavailable
-from scarabd.ctl_format import format_message, format_status
+from scarabd.ctl_format import SIMULATED_LEVELS, format_message, format_status
 from scarabd.endpoints import ipc_problem
 from scarabd.fault_injection import CLEAR
 from scarabd.telemetry import TOPIC_STATE, json_safe
@@ -75,7 +75,22 @@ def cmd_estimator(client: Client, args) -> int:
         r = client.call("estimator", name=_absolute_spec(args.name), **target)
     print(f"estimator {args.name}: ok  {slot} {r.get('estimator')} on {','.join(r.get('legs') or [])}  "
           f"active {r.get('active')}  shadow {r.get('shadow')}")
+    if slot == "active":
+        _note_simulated_levels(client, r.get("legs") or [])
     return 0
+
+
+def _note_simulated_levels(client: Client, legs) -> None:
+    """On stderr, a note when the model just put on `legs` has decision levels simulated in
+    our world (its file's provenance, as the status reports it): the robot's own are not."""
+    try:
+        report = (client.call("status").get("estimator") or {}).get("legs") or {}
+    except (CommandFailed, DaemonUnavailable):
+        return  # the load is done; the note is only a note
+    simulated = [leg for leg in legs if (report.get(leg) or {}).get("levels") == SIMULATED_LEVELS]
+    if simulated:
+        print(f"scarabctl: note: its decision levels on {','.join(simulated)} were simulated in our world, not "
+              "measured on this robot; `scarabctl calibrate` sets them on the robot", file=sys.stderr)
 
 
 def cmd_inject(client: Client, args) -> int:

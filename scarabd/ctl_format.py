@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 
+SIMULATED_LEVELS = "simulated-air-swings"  # estimator.model_store.PROVENANCE_SOURCES: our world's, not the robot's
+
 
 def _f(v, fmt="+.3f") -> str:
     return "-" if v is None else format(v, fmt)
@@ -28,6 +30,7 @@ def format_status(s: dict) -> str:
     ]
     lines += safety_lines(s.get("safety") or {})
     lines += estimator_lines(s.get("estimator") or {})
+    lines.append(calibration_line(s.get("calibration")))
     if pose:
         p = pose["position"]
         lines.append(f"pose     x {_f(p[0])} y {_f(p[1])} z {_f(p[2])} m  yaw {_f(math.degrees(pose['yaw']), '+.1f')} deg  ({pose['source']})")
@@ -56,8 +59,9 @@ def safety_lines(safety: dict) -> list[str]:
 
 def estimator_lines(est: dict) -> list[str]:
     """One line per leg that is not running its model (a fallback: since when, why) or whose
-    model carries an injected fault, then the way back, and one line for a shadow; none when
-    every leg runs its model unharmed."""
+    model carries an injected fault, then the way back; one line naming the legs whose model's
+    decision levels were simulated in our world (the shipped model's), and one for a shadow;
+    none when every leg runs its own model unharmed."""
     lines = []
     legs = est.get("legs") or {}
     for name, leg in legs.items():
@@ -83,9 +87,51 @@ def estimator_lines(est: dict) -> list[str]:
             ways.append("retry the model: scarabctl estimator rearm")
         if ways:
             lines.append("estimator " + "; ".join(ways))
+    simulated = [name for name, leg in legs.items() if leg.get("levels") == SIMULATED_LEVELS]
+    if simulated:
+        on = "every leg" if len(simulated) == len(legs) == 6 else ",".join(simulated)
+        lines.append(f"estimator levels of {on} simulated in our world, not measured on this robot: "
+                     "scarabctl calibrate sets them on the robot")
     if est.get("shadow"):
         lines.append(f"shadow   {est['shadow']} on {','.join(est.get('shadow_legs') or [])}")
     return lines
+
+
+def calibration_line(cal: dict | None) -> str:
+    """The `calibrate` run (scarabd.calibration's snapshot): idle, where it is, or how the last
+    one ended: done (where the models went, which legs took them), aborted or failed (why)."""
+    if not cal:
+        return "calibrate idle"
+    phase, legs, n = cal.get("phase"), cal.get("legs") or [], cal.get("swings")
+    out = cal.get("out")
+    if phase == "planning":
+        return f"calibrate planning {','.join(legs)}, {n} swings each ({cal.get('support')})  -> {out}"
+    if phase == "swinging":
+        leg, done = cal.get("leg"), cal.get("leg_swings_done") or 0
+        which = f"leg {legs.index(leg) + 1} of {len(legs)}, " if leg in legs else ""
+        return (f"calibrate running  leg {leg} swing {min(done + 1, n or done + 1)}/{n}  "
+                f"({which}{100 * (cal.get('progress') or 0):.0f} % of all swings)  -> {out}")
+    if phase == "returning":
+        return f"calibrate aborting  leg {cal.get('leg')} back to its hold position ({cal.get('reason')})"
+    if phase == "fitting":
+        return f"calibrate fitting {','.join(legs)} off the control loop  -> {out}"
+    if phase == "done":
+        r = cal.get("result") or {}
+        models = r.get("models") or {}
+        loaded = cal.get("loaded") or []
+        where = r.get("out") or out
+        if models and all(str(path) == f"{where}/oe-{leg}.model" for leg, path in models.items()):
+            went = f"{where}/oe-LEG.model for {','.join(models)}"
+        else:
+            went = ", ".join(str(path) for path in models.values()) or "none"
+        took = f"loaded on {','.join(loaded)}" if loaded else "not loaded"
+        error = f"  ({r['load_error']})" if r.get("load_error") else ""
+        return f"calibrate done  models {went}  {took}{error}"
+    if phase == "aborted":
+        return f"calibrate aborted: {cal.get('reason')} ({cal.get('swings_done') or 0} swings done; nothing loaded)"
+    if phase == "failed":
+        return f"calibrate failed: {cal.get('reason')}"
+    return f"calibrate {phase}"
 
 
 def format_tick(m: dict) -> str:

@@ -218,8 +218,11 @@ class EstimatorSlots:
         "model": the active slot's (what a re-arm retries), "budget_us", "hard_limit_us": its
         guard's, "fallback": None or {"cause" (CAUSES), "reason", "since_ns" (this object's
         clock; None if it fell back before it came here), "rearmed" (back on the model at its
-        next swing)}, "injected": the fault injected into its model, or None}. Read off the
-        control thread: each field is one read, a report taken during a tick may mix two."""
+        next swing)}, "injected": the fault injected into its model, or None, "levels": where
+        its model's decision levels came from (model_store.PROVENANCE_SOURCES: `simulated-air-
+        swings` is our world's, not the robot's), or None (no model file, or it does not say)}.
+        Read off the control thread: each field is one read, a report taken during a tick may
+        mix two."""
         out = {}
         for k, g in enumerate(self.active):
             reason = g.reasons[k]
@@ -229,7 +232,7 @@ class EstimatorSlots:
             out[LEG_NAMES[k]] = {
                 "estimator": g.fallback.name if reason is not None else g.name, "model": g.name,
                 "budget_us": g.policy.budget_ns / 1e3, "hard_limit_us": g.policy.hard_ns / 1e3,
-                "fallback": fallback, "injected": self._injected(g, k)}
+                "fallback": fallback, "injected": self._injected(g, k), "levels": self._levels_source(g, k)}
         return out
 
     def update_cost(self) -> dict:
@@ -276,6 +279,17 @@ class EstimatorSlots:
         answers `injected_fault(leg)`: scarabd.faults_estimator), else None."""
         probe = getattr(guard.inner, "injected_fault", None)
         return probe(leg) if probe is not None else None
+
+    @staticmethod
+    def _levels_source(guard: GuardedEstimator, leg: int) -> str | None:
+        """Where the decision levels of the guard's model on `leg` came from: the model's
+        `levels_source` (FreeRunModel), through a per-leg router; None if it has none."""
+        inner = guard.inner
+        legs = getattr(inner, "estimators", None)  # estimator.registry.PerLegEstimator
+        if legs is not None:
+            inner = legs[leg]
+        source = getattr(getattr(inner, "model", None), "levels_source", None)
+        return source if isinstance(source, str) else None
 
     def _guard(self, estimator: ContactEstimator, policy: GuardPolicy) -> GuardedEstimator:
         if isinstance(estimator, GuardedEstimator):

@@ -29,7 +29,7 @@ MAX_STALL_S = 5.0
 
 @dataclass
 class FaultContext:
-    hal: Any  # the daemon's HAL (WorldLockstepHAL-backed, dynamixel, ...)
+    hal: Any  # the daemon's HAL: WorldProcessHAL (--hal emulator) or WorldRealtimeHAL, DynamixelHAL, MirrorHAL
     supervisor: Any  # scarabd.lifecycle.Supervisor (its .ctl is the controller)
     loop: Any  # scarabd.loop.ControlLoop
 

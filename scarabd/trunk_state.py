@@ -9,7 +9,11 @@ weight (`TrunkReading.support` along body +z, `load` its size, `tilt` its angle 
   * support +0.8 to +0.95 (the legs' own weight is not modelled): the feet carry the robot
     from below, and the force's direction is where "up" is: the trunk's tilt;
   * -0.3 to -0.7: the ground presses the knees toward the trunk's underside: it lies on its
-    back (flipped);
+    back (flipped). A robot at rest on its back lies on three or more knees (or on its trunk,
+    and its legs read unloaded), so flipped also needs the third most pressed leg to carry its
+    even share of the threshold (`TrunkReading.third_pressed`): a rubber band pulling a hanging
+    femur down bends it as the ground pressing that knee would, but on one leg (or two), and
+    the lifted robot with it stays unloaded;
   * -0.4 to +0.2: nothing but the legs' own weight bends them: lifted, or lying on its trunk
     (the two read alike; scarabd.safety's `lifted` watch decides then).
 
@@ -29,6 +33,11 @@ from gait.robot import Robot
 from hal.ax12 import MAX_TICK, RAD_PER_TICK, quantize_slope
 
 DATASHEET_VOLTAGE = 12.0  # V at which the robot description's stall torque is given
+# A robot at rest on its back lies on at least three knees (three points not on a line), or on
+# its trunk: flipped needs this many legs pressed, each by at least its even share of the
+# threshold (limits.flipped / 6). One or two legs pulled by something else (a rubber band on a
+# hanging femur) are not the ground. Measured: docs/design/trunk-safety.md ("A rubber band").
+PRESSED_LEGS = 3
 TICKS_PER_RAD = 1.0 / RAD_PER_TICK
 
 
@@ -46,11 +55,22 @@ class TrunkReading(NamedTuple):
     tilt: float  # rad, its angle to body +z: where "up" is, while the feet carry the robot
     belly_clearance: float  # m, belly height above the lowest foot's sole (< 0: no foot below it)
     legs: int  # legs on the ground that were summed
+    # the PRESSED_LEGS-th most pressed leg's part of `support` (the third lowest), same unit;
+    # +inf with fewer legs summed. None: an even spread, support / legs (a reading made by hand)
+    third_pressed: float | None = None
+
+    @property
+    def third_leg(self) -> float:
+        if self.third_pressed is not None:
+            return self.third_pressed
+        return self.support / self.legs if self.legs >= PRESSED_LEGS else math.inf
 
     def as_fields(self) -> dict:
         """What an event reports: rounded plain floats."""
+        third = self.third_leg
         return {"support": round(self.support, 3), "load": round(self.load, 3), "tilt_rad": round(self.tilt, 3),
-                "belly_clearance_m": round(self.belly_clearance, 4), "legs": self.legs}
+                "belly_clearance_m": round(self.belly_clearance, 4), "legs": self.legs,
+                "third_pressed": round(third, 3) if math.isfinite(third) else None}
 
 
 @dataclass(frozen=True)
@@ -65,7 +85,7 @@ class TrunkLimits:
 
 def classify(reading: TrunkReading, limits: TrunkLimits) -> TrunkState:
     """The trunk state one reading shows (the watch debounces it over time)."""
-    if reading.support <= limits.flipped:
+    if reading.support <= limits.flipped and reading.third_leg <= limits.flipped / 6:
         return TrunkState.FLIPPED
     if reading.belly_clearance < limits.belly_m:
         return TrunkState.ON_BELLY
@@ -116,6 +136,7 @@ class TrunkSensor:
         self._legs = tuple((k.a_c, k.a_f, k.a_t, k.yaw, float(k.mount[2])) for k in robot_kinematics(robot))
         self._belly = -robot.body_size[2] / 2  # the trunk's underside, body z
         self._sole = robot.foot_radius  # below a foot's centre
+        self._fz = [0.0] * 6  # N along body +z per leg summed, this tick
 
     def set_torque_fraction(self, joint: int, fraction: float) -> None:
         """A servo's Torque Limit changed: its bends mean other torques."""
@@ -128,7 +149,7 @@ class TrunkSensor:
         lowest = math.inf
         n = 0
         q, g = measured.tolist(), goals.tolist()  # plain floats: Python's math on them is ~4x faster
-        tau = self._tau
+        tau, fzs = self._tau, self._fz
         for j, (margin, slope, punch, limit) in enumerate(self._curves):  # ComplianceCurve.torque, inlined
             b = q[j] - g[j]
             e = abs(b) * TICKS_PER_RAD - margin
@@ -160,12 +181,14 @@ class TrunkSensor:
             fx += f_rho * cp - f_tan * sp
             fy += f_rho * sp + f_tan * cp
             fz += f_z
+            fzs[n] = f_z
             z = mount_z + a_f * sf - a_t * cft
             if z < lowest:
                 lowest = z
             n += 1
         if n == 0:
-            return TrunkReading(0.0, 0.0, 0.0, math.inf, 0)
+            return TrunkReading(0.0, 0.0, 0.0, math.inf, 0, math.inf)
         w, across = self.weight, math.hypot(fx, fy)
         belly_clearance = self._belly - (lowest - self._sole)
-        return TrunkReading(fz / w, math.hypot(across, fz) / w, math.atan2(across, fz), belly_clearance, n)
+        third = sorted(fzs[:n])[PRESSED_LEGS - 1] / w if n >= PRESSED_LEGS else math.inf
+        return TrunkReading(fz / w, math.hypot(across, fz) / w, math.atan2(across, fz), belly_clearance, n, third)

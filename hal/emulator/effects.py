@@ -3,7 +3,8 @@
 Spec strings are `EFFECT:SITE:P1[,P2]`, e.g. `payload:tibia:+0.031` or `backlash:LF.tibia:0.02`.
 SITE is a joint/link name (coxa | femur | tibia: on every leg), `LEG.name` for one leg, or
 `all`. Effects: payload, spring, backlash, coulomb_friction, viscous_friction, gain,
-torque_limit, delay, offset; parameters are SI. Everything here is pure: parsing, validation
+torque_limit, delay, offset (the link sits off: sensor and loop agree), reading_offset (the
+reported angle is off, the loop is not); parameters are SI. Everything here is pure: parsing, validation
 and description. The world applies effects.
 
 Each effect's parameters: docs/design/emulator.md ("Effects").
@@ -41,6 +42,7 @@ KINDS: dict[str, EffectKind] = {
         EffectKind("torque_limit", "joint", ("torque N*m",), 1),
         EffectKind("delay", "all", ("delay s",), 1),
         EffectKind("offset", "joint", ("offset rad",), 1),
+        EffectKind("reading_offset", "joint", ("offset rad",), 1),
     )
 }
 
@@ -109,8 +111,8 @@ class Effect:
             raise ValueError(f"torque_limit: torque must be > 0 N*m, got {p[0]}")
         if e == "delay" and not 0 <= p[0] <= MAX_DELAY:
             raise ValueError(f"delay: must be in [0, {MAX_DELAY}] s, got {p[0]}")
-        if e == "offset" and abs(p[0]) > MAX_OFFSET:
-            raise ValueError(f"offset: must be within +-{MAX_OFFSET} rad, got {p[0]}")
+        if e in ("offset", "reading_offset") and abs(p[0]) > MAX_OFFSET:
+            raise ValueError(f"{e}: must be within +-{MAX_OFFSET} rad, got {p[0]}")
 
     # --- sites ------------------------------------------------------------------------------
     def targets(self) -> tuple[tuple[int, int], ...]:
@@ -175,7 +177,12 @@ class Effect:
             return f"torque limit: servo torque capped at {p[0]:g} N*m on {where}"
         if e == "delay":
             return f"delay: {p[0] * 1000:g} ms from command to motion on every servo"
-        return f"offset: the position sensor of {where} reads {p[0]:+g} rad ({math.degrees(p[0]):+.2f} deg) off"
+        if e == "reading_offset":
+            return (f"reading offset: {where} is reported {p[0]:+g} rad ({math.degrees(p[0]):+.2f} deg) off; "
+                    f"the servo's loop holds the true angle")
+        return (f"offset: the position sensor of {where} reads {p[0]:+g} rad ({math.degrees(p[0]):+.2f} deg) off "
+                f"and the servo's loop closes on it (a horn slipped on its spline: the link sits off, only "
+                f"the load shows it)")
 
 
 def _where(site: str, kind: str) -> str:

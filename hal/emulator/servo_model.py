@@ -66,6 +66,38 @@ def compliance_duty(error, cw_margin, ccw_margin, cw_slope, ccw_slope, punch, to
 
 
 @dataclass(frozen=True)
+class PositionLoop:
+    """The firmware's position loop. `compliance` is the AX-12's: the compliance curve of the
+    servo table's margin, slope and punch (`compliance_duty`). `pd` is the proportional-
+    derivative loop of the other servo lines (Dynamixel X, Feetech STS): duty = kp per tick of
+    error beyond `deadband` ticks, capped by the Torque Limit, minus kd per rad/s of shaft
+    speed; the D term acts through the motor line as added electrical damping, unsaturated."""
+
+    kind: str = "compliance"
+    kp: float = 0.0  # duty per tick of error (pd)
+    kd: float = 0.0  # duty per rad/s of shaft speed (pd)
+    deadband: int = 0  # ticks (pd)
+
+    def __post_init__(self):
+        if self.kind not in ("compliance", "pd"):
+            raise ValueError(f"position loop: kind must be compliance or pd, got {self.kind!r}")
+        if self.kind == "pd" and not (self.kp > 0 and self.kd >= 0 and self.deadband >= 0):
+            raise ValueError(f"position loop pd: needs kp > 0, kd >= 0, deadband >= 0 "
+                             f"(got {self.kp}, {self.kd}, {self.deadband})")
+
+    def duty(self, error, cw_margin, ccw_margin, cw_slope, ccw_slope, punch, torque_limit):
+        """Signed duty (-1..1) for integer errors goal - present; broadcasts like compliance_duty."""
+        if self.kind == "compliance":
+            return compliance_duty(error, cw_margin, ccw_margin, cw_slope, ccw_slope, punch, torque_limit)
+        e = np.asarray(error, dtype=float)
+        tl = np.asarray(torque_limit, dtype=float) / MAX_TICK
+        return np.sign(e) * np.minimum(self.kp * np.maximum(np.abs(e) - self.deadband, 0.0), tl)
+
+
+AX12_LOOP = PositionLoop()
+
+
+@dataclass(frozen=True)
 class MotorConstants:
     """Output-side DC motor line tau = drive_gain * (d V - back_emf * w), and its current.
 
@@ -105,7 +137,8 @@ class MotorConstants:
 _INT_REGISTERS = ("torque_enable", "moving_speed", "torque_limit", "cw_margin", "ccw_margin",
                   "cw_slope", "ccw_slope", "punch", "cw_angle_limit", "ccw_angle_limit",
                   "temperature_limit", "alarm_shutdown", "goal_delay")
-_FLOAT_REGISTERS = ("voltage", "min_voltage", "max_voltage", "torque_gain", "torque_cap", "encoder_offset")
+_FLOAT_REGISTERS = ("voltage", "min_voltage", "max_voltage", "torque_gain", "torque_cap", "encoder_offset",
+                    "reading_offset")
 
 
 def _row(table: str, i: int):
@@ -129,15 +162,18 @@ class ServoModel:
     temperature_limit (C), alarm_shutdown (error-bit mask), error (bits, see ERR_*).
     Physical (float): voltage (V), min/max_voltage (V), temperature (C).
     Modifiers (float unless noted): torque_gain (factor), torque_cap (N*m), goal_delay (int,
-    physics ticks), encoder_offset (rad added to what the sensor reads).
+    physics ticks), encoder_offset (rad added to what the sensor reads: the loop and the readout
+    both see it, as a horn slipped on its spline), reading_offset (rad added to the reported
+    position only: the loop holds the true angle, the host reads it shifted).
     Readouts: present_position (ticks), present_speed (rad/s at the shaft, + = CCW),
     present_load (signed duty), current (A rms), moving (bool), torque (N*m about the joint).
     """
 
     def __init__(self, servo: Servo, n: int, *, sign=None, offset=None, timestep: float = 0.001,
                  plant_damping: float | None = None, plant_friction: float | None = None,
-                 max_delay: float = 1.0):
+                 max_delay: float = 1.0, loop: PositionLoop = AX12_LOOP):
         self.servo = servo
+        self.loop = loop
         self.n = n
         self.timestep = timestep
         self.motor = MotorConstants.from_servo(servo, plant_damping, plant_friction)
@@ -175,6 +211,7 @@ class ServoModel:
         self._goal_base = self._rows + CENTER_TICK
         self._pos_gain = np.zeros(n)
         self._pos_bias = np.zeros(n)
+        self._read_bias = np.zeros(n)  # the readout's: _pos_bias plus the reading offset
         self._ks = np.zeros(n)
         self._kc = np.zeros(n)
         self._cap = np.full(n, np.inf)
@@ -228,6 +265,7 @@ class ServoModel:
     torque_gain = _row("_floats", 3)
     torque_cap = _row("_floats", 4)
     encoder_offset = _row("_floats", 5)
+    reading_offset = _row("_floats", 6)
 
     def _set_ram_defaults(self) -> None:
         s = self.servo
@@ -264,7 +302,7 @@ class ServoModel:
         """Quantised present position (ticks) for joint angles q; updates the readout."""
         f = self._f
         np.multiply(q, self._pos_gain, out=f)
-        np.add(f, self._pos_bias, out=f)
+        np.add(f, self._read_bias, out=f)
         np.maximum(f, 0.0, out=f)
         np.minimum(f, MAX_TICK + 0.5, out=f)
         np.copyto(self.present_position, f, casting="unsafe")  # floor(x + 0.5) = round
@@ -289,10 +327,14 @@ class ServoModel:
         self._limit_goals = bool((self.cw_angle_limit > 0).any() or (self.ccw_angle_limit < MAX_TICK).any())
         enabled = (self.torque_enable != 0) * self.torque_gain * self.motor.drive_gain
         np.multiply(enabled, self.sign, out=self._ks)
-        np.multiply(enabled, self.motor.back_emf, out=self._kc)
+        if self.loop.kd:  # the D term, -kd * V * shaft speed in the drive, is damping on the line
+            np.multiply(enabled, self.motor.back_emf + self.loop.kd * self.voltage, out=self._kc)
+        else:
+            np.multiply(enabled, self.motor.back_emf, out=self._kc)
         self._line_epoch += 1
         np.divide(self.sign, RAD_PER_TICK, out=self._pos_gain)
         self._pos_bias[:] = CENTER_TICK + 0.5 + self.sign * (self.offset + self.encoder_offset) / RAD_PER_TICK
+        self._read_bias[:] = self._pos_bias + self.sign * self.reading_offset / RAD_PER_TICK
         self._capped = bool(np.isfinite(self.torque_cap).any())
         self._cap[:] = self.torque_cap
         self._speed_ctl = bool(self.moving_speed.any())
@@ -304,11 +346,12 @@ class ServoModel:
         self._delayed = bool(self._delay.any())
 
     def _build_lut(self) -> None:
-        """Drive voltage d*V for every integer error -1023..1023 of every servo."""
+        """Drive voltage d*V for every integer error -1023..1023 of every servo (the position
+        loop's curve: the AX-12's compliance curve unless another loop was chosen)."""
         e = np.arange(-MAX_TICK, MAX_TICK + 1)[None, :]
         col = lambda a: np.asarray(a)[:, None]  # noqa: E731
-        duty = compliance_duty(e, col(self.cw_margin), col(self.ccw_margin), col(self.cw_slope),
-                               col(self.ccw_slope), col(self.punch), col(self.torque_limit))
+        duty = self.loop.duty(e, col(self.cw_margin), col(self.ccw_margin), col(self.cw_slope),
+                              col(self.ccw_slope), col(self.punch), col(self.torque_limit))
         self._lut[:] = (duty * col(self.voltage)).reshape(-1)
         self._tl_drive[:] = self.torque_limit / MAX_TICK * self.voltage
 

@@ -3,7 +3,9 @@
 The MuJoCo model is generated from the `Robot` description (`build_mjcf`), never written by
 hand, so the simulated robot cannot drift from the configured one. Joint vectors are (18,) in
 the canonical order (leg_index * 3 + joint_index), radians in the DESIGN section 4 convention.
-Effects (DESIGN 5.3) are applied when the model is built.
+Effects (DESIGN 5.3) are applied when the model is built; a `WorldVariant` (another firmware
+loop, friction law, pot sensor, gear play, supply) is applied as well, per physics step where it
+must be (`hal.emulator.world_variant`).
 
 Physics per joint and how each effect maps onto the model: docs/design/emulator.md ("The world").
 """
@@ -21,6 +23,7 @@ from hal.ax12 import JointMap
 from hal.emulator.effects import Effect
 from hal.emulator.servo_model import ServoModel
 from hal.emulator.terrain import Flat, Terrain
+from hal.emulator.world_variant import VariantPhysics, WorldVariant
 
 BLOCK_HEIGHT = 0.30  # m, trunk height on the bench block (seed Fig. 10b)
 LINK_RADIUS = (0.012, 0.012, 0.007)  # m, collision capsules of coxa, femur, tibia
@@ -57,6 +60,7 @@ class Modifications:
     gain: np.ndarray = field(default_factory=lambda: np.ones(N_JOINTS))
     torque_cap: np.ndarray = field(default_factory=lambda: np.full(N_JOINTS, np.inf))
     offset: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))
+    reading_offset: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))
     delay: float = 0.0
 
     @property
@@ -95,6 +99,8 @@ class Modifications:
                 mods.delay += p[0]
             elif kind == "offset":
                 mods.offset[idx] += p[0]
+            elif kind == "reading_offset":
+                mods.reading_offset[idx] += p[0]
         servo = robot.servo
         negative = (servo.reflected_friction + mods.friction < -1e-12) | (servo.reflected_damping + mods.damping < -1e-12)
         if negative.any():
@@ -260,14 +266,15 @@ class World:
     """SCARAB in MuJoCo with 18 emulated AX-12A servos; see the module docstring."""
 
     def __init__(self, robot: Robot, terrain: Terrain = Flat(), block: bool = False, effects=(),
-                 timestep: float = PHYSICS_TIMESTEP):
+                 timestep: float = PHYSICS_TIMESTEP, variant: WorldVariant | None = None):
         self.robot = robot
         self.terrain = terrain
         self.block = block
         self.effects = tuple(effects)
+        self.variant = variant if variant is not None else WorldVariant()
         self.timestep = timestep
         self.joint_map = JointMap.from_robot(robot)
-        self.modifications = Modifications.collect(robot, self.effects)
+        self.modifications = Modifications.collect(robot, self.effects + self.variant.effects())
         self.mjcf = build_mjcf(robot, terrain, block, self.modifications, timestep)
         self.model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.data = mujoco.MjData(self.model)
@@ -275,12 +282,15 @@ class World:
 
         mods = self.modifications
         self.servos = ServoModel(robot.servo, N_JOINTS, sign=self.joint_map.sign, offset=self.joint_map.offset,
-                                 timestep=timestep, max_delay=max(1.0, mods.delay))
+                                 timestep=timestep, max_delay=max(1.0, mods.delay), loop=self.variant.loop)
         self.servos.torque_gain[:] = mods.gain
         self.servos.torque_cap[:] = mods.torque_cap
         self.servos.goal_delay[:] = int(round(mods.delay / timestep))
         self.servos.encoder_offset[:] = mods.offset
+        self.servos.reading_offset[:] = mods.reading_offset
         self._contacts = np.zeros(self._nc)
+        self._physics = (VariantPhysics(self.variant, self.model, self.data, self._dadr, robot.servo.supply_voltage)
+                         if not self.variant.is_default else None)
         self.reset(standing_pose(robot), BLOCK_HEIGHT if block else robot.gait.stand_height + robot.foot_radius)
 
     def _index_model(self) -> None:
@@ -350,7 +360,7 @@ class World:
         s.torque_enable[:] = 1
         s.latch()
         s.reset_delay_line()
-        s.sense(self._q)
+        s.sense(self._q if self._physics is None else self._physics.sense(self._q))
         self._contacts[:] = 0.0
 
     def set_goals(self, q_goal) -> None:
@@ -381,7 +391,17 @@ class World:
         record = self._record[:n]
         drive, mj_step = servos.drive, mujoco.mj_step
         q, qd, ctrl, sensors, gather = self._q, self._qd, self._ctrl, self._sensors, self._gather
-        if gather is None:
+        physics = self._physics
+        if physics is not None and physics.variant.steps_in_python:
+            sense, before = physics.sense, physics.before_step
+            for k in range(n):
+                if gather is not None:
+                    gather()
+                drive(sense(q), qd, ctrl)
+                before()
+                mj_step(model, data)
+                record[k] = sensors
+        elif gather is None:
             for k in range(n):
                 drive(q, qd, ctrl)
                 mj_step(model, data)
@@ -397,7 +417,11 @@ class World:
         servos.account(record[:, self._nc:])
         mujoco.mj_kinematics(model, data)  # poses of the final state, not of the last step's start
         self._refresh_state()
-        servos.settle(n * self.timestep, q, qd)
+        if physics is None:
+            servos.settle(n * self.timestep, q, qd)
+        else:
+            servos.settle(n * self.timestep, physics.sense(q), qd)
+            physics.after_settle(servos)
 
     def _load_motor_line(self) -> None:
         """The servo model's motor line into the actuators: force = gain * ctrl + bias with

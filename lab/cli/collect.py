@@ -1,7 +1,7 @@
 """`scarab collect`: generate a dataset in the world on the block (scarab-log v1).
 
   scarab collect --leg LF --targets 1000 --step 0.4mm [--density 3/cm | --random-density]
-                 [--effect payload:tibia:+0.031 ...] [--seed N] -o FILE [--json PATH]
+                 [--effect payload:tibia:+0.031 ...] [--seed N] [--reality FAMILY#N] -o FILE [--json PATH]
   scarab collect --dataset NAME -o FILE          a dataset of the seed's catalogue (--list)
 
 Bad input is a UserError (one line, exit 2); the output is written once the dataset is complete.
@@ -29,6 +29,8 @@ def register(sub) -> None:
                    help="chance of resting 10-50 ticks at a target (default 0.25)")
     c.add_argument("--effect", action="append", default=[], help="leg modification, e.g. payload:tibia:+0.031")
     c.add_argument("--seed", type=int, default=0, help="target seed")
+    c.add_argument("--reality", metavar="FAMILY[#N]",
+                   help="make the log in a generated test reality instead of our world (scarab realities list)")
     c.add_argument("-o", "--output", metavar="FILE")
     c.add_argument("--json", metavar="PATH", help="write a scarab-collect/1 summary")
     c.set_defaults(func=cmd_collect)
@@ -76,9 +78,21 @@ def cmd_collect(args) -> int:
     check_output(args.output, "-o")
     check_output(args.json, "--json")
     robot = load_robot()
+    if args.reality:
+        import dataclasses
+
+        from lab.realities.families import parse_realities
+
+        try:
+            (reality,) = parse_realities([args.reality])
+        except ValueError as exc:
+            raise UserError(f"--reality: {exc}") from None
+        robot, spec = reality.robot, dataclasses.replace(spec, variant=reality.variant)
     progress = Progress(f"collect {spec.name}")
     wall0 = time.perf_counter()
     log = collect(spec, robot, progress=progress)
+    if args.reality:
+        log.meta["reality"] = reality.name  # for people; no tool reads it
     progress.done()
     wall = time.perf_counter() - wall0
     write_dataset(args.output, log)

@@ -91,7 +91,8 @@ def make_plant(spec: str, target, leg: str | None):
     try:
         return load_bench_plant(path)
     except (ValueError, OSError, KeyError, TypeError) as exc:
-        raise UserError(f"--plant: {spec}: {exc}") from None
+        text = " ".join(str(exc).split())
+        raise UserError(f"--plant: {text}" if text.startswith(str(path)) else f"--plant: {spec}: {text}") from None
 
 
 def cmd_gap(args) -> int:
@@ -128,7 +129,10 @@ def cmd_gap(args) -> int:
                         target_name=args.target, reference_name=args.reference or "REF")
     except GapInputError as exc:
         raise UserError(str(exc)) from None
-    progress.done()
+    except (ValueError, ArithmeticError) as exc:  # the plant rejects the input outside any one candidate
+        raise UserError(f"{args.target}: cannot be diagnosed with this plant: {' '.join(str(exc).split())}") from None
+    finally:
+        progress.done()
     r = diag.result
     v = r["verdict"]
     named = ", ".join(f"{e['effect']}:{e['site']} " + ",".join(f"{k}={x:.4g}" for k, x in e["params"].items())
@@ -136,6 +140,8 @@ def cmd_gap(args) -> int:
     shrink = "n/a" if v["shrink"] is None else f"{100 * v['shrink']:.0f} %"
     print(f"gap before {1000 * r['gap_before']['total']:.2f} mrad (held-out); verdict: {named}; "
           f"gap after {1000 * v['gap_after']['total']:.2f} mrad, shrink {shrink}; {r['elapsed_s']:.1f} s")
+    if v["status"] == "unexplained":
+        print(f"unexplained: {v['reason']}")
     for w in r["warnings"]:
         print(f"warning: {w}")
     for c in r.get("refused", []):  # a candidate the plant could not replay: named, not a traceback

@@ -1,7 +1,8 @@
 """`scarab log`: logs from elsewhere into scarab-log v1.
 
     scarab log export FILE.mcap --csv OUT        a telemetry recording of scarabctl record
-    scarab log import bam RUN.json ... -o OUT    Rhoban BAM pendulum-bench runs (lab.gap.bam)
+    scarab log import bam RUN.json ... -o OUT    BAM pendulum-bench runs (lab.gap.bam): Rhoban's XL-330,
+                                                 the qua-robotics fork's Feetech STS3032
     scarab log import wizard FILE.csv ... -o OUT Dynamixel Wizard position-step exports (lab.gap.wizard_csv)
 """
 from __future__ import annotations
@@ -33,6 +34,8 @@ def _cmd_export(args) -> int:
 
 def _cmd_import(args) -> int:
     if args.format == "wizard":
+        if args.model_kp is not None:
+            raise UserError("--model-kp: only for bam runs")
         from lab.gap.wizard_csv import WizardFormatError, import_recordings
 
         try:
@@ -46,7 +49,7 @@ def _cmd_import(args) -> int:
     from lab.gap.bam import BamFormatError, import_runs
 
     try:
-        print(import_runs(args.runs, args.output, args.period))
+        print(import_runs(args.runs, args.output, args.period, args.model_kp))
     except BamFormatError as exc:
         raise UserError(str(exc)) from None
     return 0
@@ -61,12 +64,15 @@ def register(sub) -> None:
     e.set_defaults(func=_cmd_export)
     i = lsub.add_parser("import", help="convert logs recorded elsewhere to scarab-log v1")
     i.add_argument("format", choices=["bam", "wizard"],
-                   help="bam: Rhoban BAM pendulum runs (JSON, processed or raw); wizard: Dynamixel Wizard graph "
+                   help="bam: BAM pendulum runs (JSON, processed or raw; Dynamixel XL-330, Feetech STS3032); wizard: Dynamixel Wizard graph "
                         "exports (CSV) of a Present Position step")
     i.add_argument("runs", nargs="+", metavar="RUN", help="run files, recorded one after another")
     i.add_argument("-o", "--output", required=True, metavar="OUT", help="the scarab-log v1 file to write")
     i.add_argument("--period", type=float, default=None,
                    help="resample onto this step in s (default: the runs' own dt; 0.005 for raw runs and wizard)")
+    i.add_argument("--model-kp", type=float, default=None, metavar="KP",
+                   help="bam: write KP as every run's P-gain register, so the model is not told a gain change "
+                        "(the recorded registers stay in the header as kp_recorded_by_time=)")
     i.add_argument("--goal", type=int, default=None, metavar="TICKS",
                    help="wizard: the step's goal in ticks (default: estimated, the settled value plus the compliance error)")
     i.add_argument("--before", type=float, default=None, metavar="S",

@@ -5,7 +5,8 @@ import argparse
 import json
 import sys
 
-from scarabd.cliutil import DefaultsArgumentParser, Progress, UserError, check_output_path, write_json_atomic
+from scarabd.cliutil import (DefaultsArgumentParser, Progress, UserError, check_output_path, write_json_atomic,
+                             write_text_atomic)
 
 
 def _cmd_walk(args) -> int:
@@ -58,6 +59,8 @@ def _require_range(option: str, value: float, lo: float, hi: float, value_format
 
 
 def _cmd_bench(args) -> int:
+    if args.pairs is None:  # loop and view: runs (3, the fewest the loop's verdict counts); engines: effect pairs
+        args.pairs = 2 if args.what == "engines" else 3
     if args.what == "world":
         from hal.emulator.bench import bench_world
         from hal.emulator.terrain import parse_terrain
@@ -180,6 +183,37 @@ def _cmd_bench(args) -> int:
         except SoakError as exc:
             raise UserError(str(exc)) from None
         print(format_summary(result))
+    elif args.what == "engines":
+        from pathlib import Path
+
+        from lab.bench.engines import DRAWS, SCHEMA, SEED, EngineError, markdown_table, run as run_engines
+
+        if args.from_json:
+            try:
+                earlier = json.loads(Path(args.from_json).read_text())
+                if not isinstance(earlier, dict) or earlier.get("schema") != SCHEMA:
+                    raise ValueError(f"its schema is not {SCHEMA}")
+                table = markdown_table(earlier)
+            except OSError as exc:
+                raise UserError(f"--from-json {args.from_json}: {exc.strerror or exc}") from None
+            except (ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
+                raise UserError(f"--from-json {args.from_json}: not a bench engines result: {exc}") from None
+            print(table, end="")
+            return 0
+        check_output_path(args.json)
+        check_output_path(args.markdown)
+        seed, draws = SEED if args.seed is None else args.seed, DRAWS if args.draws is None else args.draws
+        _require_range("--pairs", args.pairs, 0, 20)
+        _require_range("--draws", draws, 1, 5)
+        try:
+            result = run_engines([sys.executable, *(args.python or [])], Path(args.dir) if args.dir else None, seed=seed, draws=draws, pairs=args.pairs,
+                                  progress=lambda line: print(f"bench engines: {line}", file=sys.stderr))
+        except EngineError as exc:
+            raise UserError(str(exc)) from None
+        table = markdown_table(result)
+        if args.markdown:
+            write_text_atomic(args.markdown, table)
+        print(table, end="")
     else:  # argparse restricts the choices
         raise UserError(f"unknown benchmark {args.what!r}")
     if args.json:
@@ -190,7 +224,8 @@ def _cmd_bench(args) -> int:
 # Modules that add their own subcommands: each has `register(subparsers)`, and its handlers
 # raise UserError for bad input. Imported lazily so `scarab walk` does not load sklearn.
 SUBCOMMAND_MODULES = ("lab.cli.emulate", "lab.cli.collect", "lab.cli.estimators", "lab.cli.experiment",
-                      "lab.cli.log", "lab.cli.gap", "lab.cli.export", "lab.cli.calibrate")
+                      "lab.cli.log", "lab.cli.gap", "lab.cli.export", "lab.cli.calibrate",
+                      "lab.cli.realities")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -217,15 +252,16 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=_cmd_walk)
 
     b = sub.add_parser("bench", help="benchmarks that write JSON")
-    b.add_argument("what", choices=["world", "loop", "bus", "soak", "controller", "view"])
+    b.add_argument("what", choices=["world", "loop", "bus", "soak", "controller", "view", "engines"])
     b.add_argument("--seconds", type=float, default=20.0,
                    help="world: simulated seconds per run; loop, view: seconds of walking per run (60 for the loop's "
                         "verdict); controller: seconds of walking recorded and replayed")
     b.add_argument("--repeat", type=int, default=3,
                    help="controller: replays of the recording; each tick's least CPU time over them is judged (default 3)")
-    b.add_argument("--pairs", type=int, default=3,
+    b.add_argument("--pairs", type=int, default=None,
                    help="loop: daemon runs per configuration, each between two host-floor windows (default 3, "
-                        "the fewest the verdict counts); view: pairs of runs without and with a view attached")
+                        "the fewest the verdict counts); view: pairs of runs without and with a view attached "
+                        "(default 3); engines: pairs of effects in the withheld suite (default 2)")
     b.add_argument("--config", action="append", choices=["fifo_off_idle", "fifo_off_load", "fifo_on_idle", "fifo_on_load"],
                    help="loop: run only this configuration (repeatable; default all four)")
     b.add_argument("--emulator", action="append", choices=["own", "in"],
@@ -236,13 +272,21 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--paced", action="store_true",
                    help="controller: replay on 10 ms deadlines, as the daemon ticks (default: back to back)")
     b.add_argument("--from-json", metavar="PATH",
-                   help="loop: print the markdown table of an earlier run's JSON (the README's), without running")
+                   help="loop, engines: print the markdown table of an earlier run's JSON (the README's, "
+                        "docs/design/gap-leg-plant.md's), without running")
     b.add_argument("--floor-seconds", type=float, default=None,
                    help="loop: seconds of each window of a bare deadline sleeper (the host's own jitter), "
                         "before and after every run (default: a third of a run, at most 20 s)")
     b.add_argument("--minutes", type=float, default=10.0, help="soak: minutes of walking (default 10)")
     b.add_argument("--faults", default="drop=0.01,corrupt=0.01",
                    help="soak: bus faults of scarab emulate (default drop=0.01,corrupt=0.01)")
+    b.add_argument("--python", action="append", metavar="PATH",
+                   help="engines: the interpreter of another engine's venv (scripts/engine_venv.sh; repeatable); "
+                        "this interpreter's engine runs first")
+    b.add_argument("--seed", type=int, help="engines: the withheld suite's seed (default: the slow test's, 20261212)")
+    b.add_argument("--draws", type=int, help="engines: draws of every effect in the withheld suite (default 1)")
+    b.add_argument("--dir", metavar="DIR", help="engines: where each engine's logs go (default: a new temporary folder)")
+    b.add_argument("--markdown", metavar="PATH", help="engines: write the comparison table there too")
     b.add_argument("--json", metavar="PATH")
     b.set_defaults(func=_cmd_bench)
     return p

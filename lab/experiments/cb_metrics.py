@@ -23,10 +23,15 @@ MAX_PREMATURE_PER_100 = 1.0
 MAX_MEDIAN_LATENCY = 2.0
 
 
+FIRST_SWINGS = 5  # the swings of each leg after a change that are measured apart
+
+
 @dataclass(frozen=True)
 class Scored:
     outcome: SwingOutcome
     push_m: float | None
+    index: int | None = None  # the swing's number for its leg (1 = the first after a change)
+    past_nominal: bool = False  # the leg was still descending when the nominal foothold was commanded
 
 
 def trial_outcome(flag: np.ndarray, truth: np.ndarray, within: int = WITHIN_TICKS) -> SwingOutcome:
@@ -58,6 +63,7 @@ def summarize(swings: list[Scored]) -> dict:
     pushes = [s.push_m for s in swings if s.push_m is not None]
     late_mm = sum(p > LATE_PUSH_M for p in pushes)
     premature = kinds.count("premature")
+    holes = [s for s in swings if s.past_nominal]
     return {
         "swings": len(swings),
         "touchdowns": touchdowns,
@@ -73,7 +79,16 @@ def summarize(swings: list[Scored]) -> dict:
         "late_5mm": int(late_mm),
         "late_5mm_per_100_touchdowns": 100.0 * late_mm / touchdowns if touchdowns else None,
         "push_mm": _stats(pushes, 1000.0),
+        # descents past the nominal ground (into a hole): swings, and premature stops among them
+        "past_nominal": {"swings": len(holes), "premature": sum(s.outcome.kind == "premature" for s in holes)},
     }
+
+
+def by_swing_after_change(swings: list[Scored], first: int = FIRST_SWINGS) -> dict:
+    """summarize() of each leg's first `first` swings after a change and of the later ones."""
+    return {"first_swings": first,
+            "first": summarize([s for s in swings if s.index is not None and s.index <= first]),
+            "later": summarize([s for s in swings if s.index is not None and s.index > first])}
 
 
 def meets_must_show(m: dict) -> dict:

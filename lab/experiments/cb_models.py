@@ -107,8 +107,10 @@ def _model_path(model_dir: Path, kind: str, data_sha: str, settings: dict, code:
 
 def prepare_candidates(kinds: list[str], robot: Robot, vanilla_train: JointLog, model_dir: Path, *,
                        relu_max_iter: int, air_swings: int, oe_max_nfev: int,
-                       say: Callable[[str], None]) -> dict[str, Candidate]:
-    """Train (or load from `model_dir`) every learned estimator of `kinds` on vanilla data."""
+                       say: Callable[[str], None], world=None) -> dict[str, Candidate]:
+    """Train (or load from `model_dir`) every learned estimator of `kinds` on vanilla data.
+    `world`: the test reality the data came from; the oe's air swings are swung there too (the
+    robot's own motion on its block), never in our world."""
     from estimator import regressors
     from lab.training import regressor_fit
 
@@ -136,7 +138,12 @@ def prepare_candidates(kinds: list[str], robot: Robot, vanilla_train: JointLog, 
                 model = oe.FreeRunModel.load(path)
             else:
                 say(f"training oe on vanilla ({len(vanilla_train)} rows + {air_swings} air swings) ...")
-                air = air_calibration.collect_air_swings(robot, TRAIN_LEG, air_swings, seed=AIR_SWING_SEED)
+                block = None
+                if world is not None:
+                    from hal.emulator.world import World
+
+                    block = World(world.robot, block=True, variant=world.variant)
+                air = air_calibration.collect_air_swings(robot, TRAIN_LEG, air_swings, seed=AIR_SWING_SEED, world=block)
                 model = freerun_fit.train_free_run(vanilla_train, robot, air_swings=air, leg=TRAIN_LEG,
                                                    max_nfev=oe_max_nfev)
                 model.save(path, data_sha256=data_sha)

@@ -21,19 +21,23 @@ COLORS = {"threshold": "#9467bd", "dynamic": "#555555", "linear": "#1f77b4", "po
           "relu": "#2ca02c", "oe": "#d62728"}
 
 
+ADAPTIVE_VARIANTS = ("adapted", "changed", "spikes")  # the variants of estimators that adapt
+VARIANT_NAMES = {"adapted": "adapted", "changed": "after a change", "spikes": "after a change, spikes"}
+
+
 def _series(doc: dict) -> list[tuple[str, str]]:
-    """(estimator, variant) pairs in display order: each estimator, then its adapted variant."""
+    """(estimator, variant) pairs in display order: each estimator, then its adaptive variants."""
     out = []
     for kind, e in doc["estimators"].items():
         out.append((kind, "vanilla"))
         if e["adapts"]:
-            out.append((kind, "adapted"))
+            out += [(kind, v) for v in ADAPTIVE_VARIANTS]
     return out
 
 
 def _name(doc: dict, kind: str, variant: str) -> str:
     label = doc["estimators"][kind]["label"]
-    return f"{label}, adapted" if variant == "adapted" else label
+    return f"{label}, {VARIANT_NAMES[variant]}" if variant in VARIANT_NAMES else label
 
 
 def _row(doc: dict, scenario: str, kind: str, variant: str) -> dict | None:
@@ -61,8 +65,9 @@ def figures(doc: dict) -> dict[str, bytes]:
             ok = r is not None and r["status"] == "ok"
             rec.append(100 * r["recall"] if ok and r["recall"] is not None else np.nan)
             pre.append(r["premature_per_100_swings"] if ok and r["premature_per_100_swings"] is not None else np.nan)
-        kw = {"color": COLORS.get(kind, "#000000"), "hatch": "//" if variant == "adapted" else None,
-              "alpha": 0.6 if variant == "adapted" else 0.9, "edgecolor": "white"}
+        kw = {"color": COLORS.get(kind, "#000000"),
+              "hatch": {"adapted": "//", "changed": "..", "spikes": "xx"}.get(variant),
+              "alpha": 0.6 if variant in ADAPTIVE_VARIANTS else 0.9, "edgecolor": "white"}
         ax[0, 0].bar(x + (i - (n - 1) / 2) * width, rec, width, label=_name(doc, kind, variant), **kw)
         ax[1, 0].bar(x + (i - (n - 1) / 2) * width, pre, width, **kw)
     ax[0, 0].axhline(99, color="k", ls=":", lw=1)
@@ -77,8 +82,9 @@ def figures(doc: dict) -> dict[str, bytes]:
 
     groups = (("terrain", "flat, steps, rough (vanilla legs)", "vanilla"),
               ("modification", "Table 3 modifications, trained on vanilla", "vanilla"),
-              ("modification", "Table 3 modifications, after adaptation", "adapted"))
-    fig, ax = plotting.figure(12, 4.2, 1, len(groups), sharey=True)
+              ("modification", "Table 3 modifications, after adaptation", "adapted"),
+              ("modification", "the same, from the first swing after a change", "changed"))
+    fig, ax = plotting.figure(15, 4.2, 1, len(groups), sharey=True)
     kinds = list(doc["estimators"])
     for g, (group, title, variant) in enumerate(groups):
         a = ax[0, g]
@@ -148,6 +154,53 @@ def _must_show_md(doc: dict) -> str:
     ])
 
 
+def _sudden_change_md(doc: dict) -> str:
+    sc = doc["must_show"].get("sudden_change") or {}
+    if not sc.get("rows"):
+        return "Not run (needs an estimator that adapts and at least one modification)."
+    c = doc["must_show"]["criteria"]
+    mark = lambda ok: "n/a" if ok is None else ("yes" if ok else "**no**")  # noqa: E731
+
+    def part(p):
+        if not p:
+            return "n/a"
+        return (f"{_pct(p['recall'])}, {p['premature']} premature ({fmt(p['premature_per_100_swings'], 3)} / 100), "
+                f"median {fmt(p['median_latency'], 3)}")
+
+    rows = []
+    for r in sc["rows"]:
+        m = r["meets"]
+        sp = r.get("spikes")
+        hole = r.get("past_nominal") or {}
+        rows.append([r["scenario"][4:], _name(doc, r["estimator"], r["variant"]),
+                     f"{_pct(r['recall'])} ({mark(m['recall'])})",
+                     f"{fmt(r['premature_per_100_swings'], 3)} ({mark(m['premature'])})",
+                     f"{fmt(r['median_latency'], 3)} ({mark(m['median_latency'])})",
+                     part(r.get("first")), part(r.get("later")),
+                     f"{hole.get('premature', 'n/a')} of {hole.get('swings', 'n/a')}",
+                     "none" if not sp else f"{sp['during_descent']} in descents ({sp['injected']} in all)",
+                     "**meets all**" if m["all"] else "fails"])
+    verdict = {True: "**holds** in this run", False: "**does not hold** in this run", None: "cannot be judged"}[sc["holds"]]
+    first = doc["config"].get("first_swings_after_change", 5)
+    return "\n\n".join([
+        f"Every leg is modified after a warm-up walk on the unmodified leg (adaptation on), and the walk is "
+        f"scored from the first swing after the change: nothing of the modified leg was seen before. "
+        f"Criteria as above (recall >= {100 * c['min_recall']:g} %, premature stops <= "
+        f"{c['max_premature_per_100_swings']:g} per 100 swings, median latency <= {c['max_median_latency_ticks']:g} "
+        f"ticks) over all swings; the first {first} swings of each leg after the change and the later ones are shown "
+        f"apart. Spikes: one-tick reading spikes in what the estimator is fed "
+        f"({doc['config'].get('spike_rate_per_leg_tick', 'n/a')} per leg-tick, "
+        f"{'-'.join(str(t) for t in doc['config'].get('spike_ticks', []))} AX-12 ticks either way, a random joint). "
+        f"Holes: swings still descending when the nominal foothold was commanded (the ground lower than "
+        f"expected), and the premature stops among them.",
+        md_table(["modification", "estimator", "recall", "premature / 100 swings", "median latency [ticks]",
+                  f"first {first} swings", "later swings", "premature in holes", "spikes", "verdict"], rows),
+        f"The claim ({sc['means']}) {verdict}."
+        + (f" It holds on {', '.join(sc['holds_on'])}." if sc["holds_on"] else "")
+        + (f" It fails on {', '.join(sc['fails_on'])}." if sc["fails_on"] else ""),
+    ])
+
+
 def _results_md(doc: dict) -> str:
     rows = []
     for s in doc["scenarios"]:
@@ -156,7 +209,7 @@ def _results_md(doc: dict) -> str:
             if r is None:
                 continue
             if r["status"] != "ok":
-                if variant == "adapted":
+                if variant in ADAPTIVE_VARIANTS:
                     continue
                 rows.append([s["id"], _name(doc, kind, variant)] + ["n/a"] * 8)
                 continue
@@ -219,6 +272,8 @@ def render(doc: dict, figures_dir: str | None, report_path: str | None, command:
         f"{len(next((s['seeds'] for s in doc['scenarios'] if s['id'] == 'rough'), []))} terrain seeds.*",
         "## The claim: every leg modification, trained on the unmodified leg only",
         _must_show_md(doc),
+        "## After a sudden change, and with reading spikes",
+        _sudden_change_md(doc),
         "## Estimators",
         _estimators_md(doc),
         "## Results per scenario",
@@ -258,9 +313,17 @@ SCENARIOS_AND_SCHEMA = """## What the benchmark runs
   rubber(t), rubber(f), rubber(f,t); magnitudes in `lab/datasets.py`) applied to every
   leg, walking rough terrain; variant `vanilla` (adaptation off) and `adapted` (adaptation on
   through a warm-up walk on other rough ground, then on through the scored walk), `n/a` for
-  estimators without online adaptation.
+  estimators without online adaptation. For estimators that adapt, also `changed`: per terrain
+  seed a fresh estimator walks the warm-up on the unmodified leg, then every leg is modified
+  and the walk is scored from the first swing after the change (the first five swings of each
+  leg reported apart); and `spikes`: the same with one-tick reading spikes added to the
+  positions the estimator is fed (not the gait's), counted as false touchdowns when a leg stops
+  before its foot touched anything.
 * `--quick`: the small profile's datasets, T1 and T4, one short rough walk and weight(t); for the
   test suite (numbers not meaningful).
+* **Holes**: on rough ground a foot often descends past the nominal foothold (the ground lower
+  than expected); every result counts those swings and the premature stops among them
+  (`past_nominal`).
 
 ## JSON `scarab-contact-benchmark/1`
 
@@ -268,11 +331,11 @@ SCENARIOS_AND_SCHEMA = """## What the benchmark runs
 |---|---|
 | `schema`, `quick`, `created_utc`, `wall_seconds` | identity of the run |
 | `machine` | `cpus`, `load_avg_start`, `load_avg_end` (1/5/15 min), `python`, `platform` |
-| `config` | walk and warm-up distance, free-run horizon, `within_ticks` (3), `late_push_mm` (5), gait, swing, which legs are modified |
+| `config` | walk and warm-up distance, free-run horizon, `within_ticks` (3), `late_push_mm` (5), gait, swing, which legs are modified, `first_swings_after_change` (5), `spike_rate_per_leg_tick`, `spike_ticks` [lo, hi] |
 | `estimators.KIND` | `label`, `adapts`, `trained_on`, `settings`, `training_code_sha256` (the trainer and model code it came from), `model_file`, `from_cache`, `train_seconds`, `prediction_us_per_leg` {`mean`, `median_of_walks`, `walks`, `calls`}: time of one `update` call (one leg, one tick) measured in the walks |
 | `scenarios[]` | `id` (`trials`, `flat`, `steps`, `rough`, `mod:NAME`), `group` (trials / terrain / modification), `title`, `terrain`, `seeds`, `effects` (effect strings of the [vocabulary](architecture.md#effect-vocabulary)), `free_motion` (the log of the cRMSE) |
-| `results[]` | one per scenario, estimator and `variant` (`vanilla` / `adapted`); `status` `ok` or `n/a`; `swings`, `touchdowns`, `detected`, `late`, `missed`, `premature`, `no_ground`, `recall`, `premature_per_100_swings`, `latency_ticks` {`median`, `p90`, `max`}, `latencies` (every detection), `late_5mm`, `late_5mm_per_100_touchdowns`, `push_mm` {`median`, `p90`, `max`} (commanded foot travel past first contact), `free_run_crmse` (rad), `prediction_us_per_leg`, `walks` [{`seed`, `distance_m`, `fell`, `walk_seconds`}], `fell`; trials: `trials` {T: {`kind`, `latency`, `first_contact_row`, `first_flag_row`, `push_mm`}}; adapted: `warmup`, `adaptation_updates` {`after_warmup`, `at_end`} |
-| `must_show` | `criteria`, `rows` (oe both variants and linear on each modification, with `meets` {`recall`, `premature`, `median_latency`, `all`}), `summary` {"KIND (VARIANT)": {`modifications`, `meeting_all`, `meets_all_on`}}, `holds` (on every modification), `holds_on` / `fails_on` (modifications where an oe variant meets all three and linear does not / the rest) |
+| `results[]` | one per scenario, estimator and `variant` (`vanilla` / `adapted` / `changed` / `spikes`); `status` `ok` or `n/a`; `swings`, `touchdowns`, `detected`, `late`, `missed`, `premature`, `no_ground`, `recall`, `premature_per_100_swings`, `latency_ticks` {`median`, `p90`, `max`}, `latencies` (every detection), `late_5mm`, `late_5mm_per_100_touchdowns`, `push_mm` {`median`, `p90`, `max`} (commanded foot travel past first contact), `past_nominal` {`swings`, `premature`} (descents past the nominal foothold, into a hole), `free_run_crmse` (rad), `prediction_us_per_leg`, `walks` [{`seed`, `distance_m`, `fell`, `walk_seconds`}], `fell`; trials: `trials` {T: {`kind`, `latency`, `first_contact_row`, `first_flag_row`, `push_mm`}}; adapted: `warmup`, `adaptation_updates` {`after_warmup`, `at_end`}; changed and spikes: `warmup` (on the unmodified leg), `after_change` {`first_swings`, `first`, `later`} (the same metrics over each leg's first five swings after the change and over the later ones); spikes: `spikes` {`rate_per_leg_tick`, `ticks`, `injected`, `during_descent`} |
+| `must_show` | `criteria`, `rows` (oe vanilla and adapted and linear on each modification, with `meets` {`recall`, `premature`, `median_latency`, `all`}), `summary` {"KIND (VARIANT)": {`modifications`, `meeting_all`, `meets_all_on`}}, `holds` (on every modification), `holds_on` / `fails_on` (modifications where an oe variant meets all three and linear does not / the rest); `sudden_change` {`means`, `rows` (oe changed and spikes on each modification: the metrics, `meets`, `first` / `later` with their own `meets`, `past_nominal`, `spikes`), `holds`, `holds_on`, `fails_on`} |
 """
 
 

@@ -3,7 +3,9 @@
 `run_benchmark(plan, kinds)` trains (or reuses) each estimator on vanilla data only
 (`cb_models`), runs the seed's block trials T1-T6, tripod walks over flat, steps and rough
 terrain, and rough walks with each Table 3 leg modification (vanilla and, for estimators that
-adapt, adapted after a warm-up walk), scores them (`cb_metrics`) and returns the
+adapt, adapted after a warm-up walk, and changed: the leg modified after a warm-up walk on the
+unmodified leg, scored from the first swing after the change, without and with one-tick reading
+spikes), scores them (`cb_metrics`) and returns the
 `scarab-contact-benchmark/1` document with the issue's must-show table (`must_show`). Scenarios,
 metrics and every JSON field are described where the report renders them
 (`cb_report.SCENARIOS_AND_SCHEMA`, in docs/contact-benchmark.md); the protocol's decisions and
@@ -26,7 +28,7 @@ from lab import datasets as ds
 from lab.experiments import cb_metrics
 from lab.experiments.cb_metrics import Scored, summarize, trial_outcome
 from lab.experiments.cb_models import KINDS, Candidate, adaptation_updates, prepare_candidates
-from lab.experiments.cb_walk import commanded_push, scored_walk
+from lab.experiments.cb_walk import Spikes, commanded_push, scored_walk
 from lab.experiments.context import Context
 from lab.experiments.replay import replay
 from gait.kinematics import robot_kinematics
@@ -51,6 +53,10 @@ class Plan:
     free_rows: int  # rows of free motion for the free-run cRMSE
     air_swings: int
     oe_max_nfev: int
+    # the spike case: one-tick reading spikes per leg-tick, and their size in AX-12 ticks (a few
+    # to a few tens: the potentiometer's noise to a bus glitch)
+    spike_rate: float = 0.01
+    spike_ticks: tuple[int, int] = (2, 40)
 
 
 PLANS = {
@@ -83,6 +89,8 @@ def _walk_units(plan: Plan, cands: dict[str, Candidate]) -> float:
     metres += n * len(plan.modifications) * len(plan.mod_seeds) * plan.walk_distance
     adapting = sum(c.adapts for c in cands.values())
     metres += adapting * len(plan.modifications) * (plan.warmup_distance + len(plan.mod_seeds) * plan.walk_distance)
+    # changed, without and with spikes: a warm-up on the unmodified leg before each scored walk
+    metres += adapting * len(plan.modifications) * 2 * len(plan.mod_seeds) * (plan.warmup_distance + plan.walk_distance)
     return metres + 0.1 * n * len(plan.trials)
 
 
@@ -106,16 +114,18 @@ def _na_row(scenario: str, kind: str, variant: str) -> dict:
 
 def run_benchmark(plan: Plan, kinds: list[str], *, cache: str | Path | None = None, model_dir: str | Path | None = None,
                   say: Callable[[str], None] | None = None,
-                  progress: Callable[[float], None] | None = None) -> dict:
+                  progress: Callable[[float], None] | None = None, world=None) -> dict:
     """The whole benchmark; returns the scarab-contact-benchmark/1 document (writes only the
-    dataset cache and the model directory)."""
+    dataset cache and the model directory). `world`: a test reality (`.robot`, `.variant`):
+    every dataset, trial and walk is made in it, the estimators are trained on its vanilla leg
+    only and the controller is told our robot description, as a user's would be."""
     say = say or (lambda m: print(m, file=sys.stderr, flush=True))
     unknown = [k for k in kinds if k not in KINDS]
     if unknown or not kinds:
         raise ValueError(f"estimators must be among {', '.join(KINDS)}; got {', '.join(unknown) or 'none'}")
     t0 = time.perf_counter()
     load0 = os.getloadavg()
-    ctx = Context.create(plan.profile, cache=cache, jobs=1, say=say)
+    ctx = Context.create(plan.profile, cache=cache, jobs=1, say=say, world=world)
     robot = ctx.robot
     mods = list(plan.modifications)
     ctx.prepare(["vanilla", *mods, *plan.trials])
@@ -123,7 +133,7 @@ def run_benchmark(plan: Plan, kinds: list[str], *, cache: str | Path | None = No
     model_root = Path(model_dir) if model_dir else Path(ctx.cache.root) / "contact-benchmark-models"
     cands = prepare_candidates(list(dict.fromkeys(kinds)), robot, vanilla_train, model_root,
                                relu_max_iter=ctx.profile.relu_max_iter, air_swings=plan.air_swings,
-                               oe_max_nfev=plan.oe_max_nfev, say=say)
+                               oe_max_nfev=plan.oe_max_nfev, say=say, world=world)
     meter = _Meter(_walk_units(plan, cands), progress)
     free_logs = {"vanilla": vanilla_test.take(slice(0, plan.free_rows)), plan.trials[0]: ctx.log(plan.trials[0])}
     for m in mods:
@@ -137,7 +147,8 @@ def run_benchmark(plan: Plan, kinds: list[str], *, cache: str | Path | None = No
     def walks(est, kind, terrain, seeds, effects):
         swings, info = [], []
         for seed in seeds:
-            w = scored_walk(robot, est, terrain=terrain, seed=seed, distance=plan.walk_distance, effects=effects)
+            w = scored_walk(robot, est, terrain=terrain, seed=seed, distance=plan.walk_distance, effects=effects,
+                            world=world)
             swings += w.swings
             info.append({"seed": seed, "distance_m": round(w.distance_m, 3), "fell": w.fell,
                          "walk_seconds": round(w.walk_seconds, 2)})
@@ -147,6 +158,37 @@ def run_benchmark(plan: Plan, kinds: list[str], *, cache: str | Path | None = No
         secs = sum(timing[kind][-i][1] for i in range(1, len(seeds) + 1))
         return swings, {"walks": info, "fell": any(i["fell"] for i in info),
                         "prediction_us_per_leg": 1e6 * secs / calls if calls else None}
+
+    def changed_walks(c: Candidate, kind: str, effects, spikes: Spikes | None):
+        """The sudden change: per terrain seed, a fresh adapting estimator walks the warm-up on the
+        unmodified leg (its adaptation and own levels settle on it), then every leg is modified
+        and the walk is scored from its first swing (Scored.index: 1 = the first after the change)."""
+        swings, info, est = [], [], None
+        fed = {"injected": 0, "during_descent": 0}
+        for seed in plan.mod_seeds:
+            est = c.make(adapt=True)
+            scored_walk(robot, est, terrain="rough", seed=plan.warmup_seed, distance=plan.warmup_distance, world=world)
+            meter.add(plan.warmup_distance)
+            sp = None if spikes is None else Spikes(spikes.rate, spikes.lo, spikes.hi, seed)
+            w = scored_walk(robot, est, terrain="rough", seed=seed, distance=plan.walk_distance, effects=effects,
+                            spikes=sp, world=world)
+            swings += w.swings
+            info.append({"seed": seed, "distance_m": round(w.distance_m, 3), "fell": w.fell,
+                         "walk_seconds": round(w.walk_seconds, 2)})
+            timing[kind].append((w.update_calls, w.update_seconds))
+            meter.add(plan.walk_distance)
+            if w.spikes:
+                for k in fed:
+                    fed[k] += w.spikes[k]
+        n = len(plan.mod_seeds)
+        calls, secs = sum(t[0] for t in timing[kind][-n:]), sum(t[1] for t in timing[kind][-n:])
+        extra = {"walks": info, "fell": any(i["fell"] for i in info),
+                 "prediction_us_per_leg": 1e6 * secs / calls if calls else None,
+                 "warmup": {"distance_m": plan.warmup_distance, "seed": plan.warmup_seed, "effects": []},
+                 "after_change": cb_metrics.by_swing_after_change(swings)}
+        if spikes is not None:
+            extra["spikes"] = {"rate_per_leg_tick": spikes.rate, "ticks": [spikes.lo, spikes.hi], **fed}
+        return swings, extra, est
 
     # --- T1-T6 on the block -----------------------------------------------------------------------
     kin_lf = robot_kinematics(robot)[LEG_NAMES.index("LF")]
@@ -191,7 +233,7 @@ def run_benchmark(plan: Plan, kinds: list[str], *, cache: str | Path | None = No
             est = c.make(adapt=True)
             say(f"  warm-up {plan.warmup_distance:g} m (rough, seed {plan.warmup_seed}) with adaptation on")
             warm = scored_walk(robot, est, terrain="rough", seed=plan.warmup_seed, distance=plan.warmup_distance,
-                               effects=eff)
+                               effects=eff, world=world)
             meter.add(plan.warmup_distance)
             after_warmup = adaptation_updates(est)
             swings, extra = walks(est, kind, "rough", plan.mod_seeds, eff)
@@ -201,6 +243,13 @@ def run_benchmark(plan: Plan, kinds: list[str], *, cache: str | Path | None = No
                                        adaptation_updates={"after_warmup": after_warmup, "at_end": adaptation_updates(est)},
                                        **extra))
             _say_row(say, results[-1])
+            for variant, spikes in (("changed", None), ("spikes", Spikes(plan.spike_rate, *plan.spike_ticks))):
+                say(f"  {variant}: warm-up {plan.warmup_distance:g} m on the unmodified leg, then {m}"
+                    + ("" if spikes is None else f", one-tick reading spikes ({plan.spike_rate:g} per leg-tick, "
+                                                 f"{plan.spike_ticks[0]}-{plan.spike_ticks[1]} ticks)"))
+                swings, extra, est = changed_walks(c, kind, eff, spikes)
+                results.append(_result_row(sid, kind, variant, swings, free_run_crmse=crmse_of(c, m, est), **extra))
+                _say_row(say, results[-1])
 
     estimators = {}
     for kind, c in cands.items():
@@ -219,6 +268,8 @@ def run_benchmark(plan: Plan, kinds: list[str], *, cache: str | Path | None = No
                     "load_avg_end": [round(v, 2) for v in os.getloadavg()], "python": platform.python_version(),
                     "platform": platform.platform()},
         "config": {"plan": plan.name, "dataset_profile": plan.profile, "walk_distance_m": plan.walk_distance,
+                   "first_swings_after_change": cb_metrics.FIRST_SWINGS, "spike_rate_per_leg_tick": plan.spike_rate,
+                   "spike_ticks": list(plan.spike_ticks),
                    "warmup_distance_m": plan.warmup_distance, "warmup_seed": plan.warmup_seed,
                    "gait": "tripod", "swing": "triangle", "mode": "adaptive",
                    "free_run_horizon_ticks": FREE_RUN_HORIZON, "free_run_rows": plan.free_rows,
@@ -247,6 +298,8 @@ def must_show(doc: dict) -> dict:
     for r in doc["results"]:
         if not r["scenario"].startswith("mod:") or r["estimator"] not in ("oe", "linear") or r["status"] != "ok":
             continue
+        if r["variant"] not in ("vanilla", "adapted"):
+            continue  # the sudden change has its own verdict (sudden_change)
         rows.append({"scenario": r["scenario"], "estimator": r["estimator"], "variant": r["variant"],
                      "recall": r["recall"], "premature_per_100_swings": r["premature_per_100_swings"],
                      "median_latency": r["latency_ticks"]["median"], "fell": r.get("fell"),
@@ -272,4 +325,31 @@ def must_show(doc: dict) -> dict:
             "rows": rows, "summary": summary, "holds": holds,
             "holds_means": "an oe variant meets all three criteria on every modification and the linear "
                            "regressor on none, in this run",
-            "holds_on": holds_on, "fails_on": fails_on}
+            "holds_on": holds_on, "fails_on": fails_on, "sudden_change": sudden_change(doc)}
+
+
+def sudden_change(doc: dict) -> dict:
+    """Issue 16's criteria after a sudden change: on each modification, oe with adaptation,
+    counted from the first swing after the change (no warm-up on the modified leg), without and
+    with one-tick reading spikes; the first five swings of each leg and the later ones apart."""
+    rows = []
+    for r in doc["results"]:
+        if not r["scenario"].startswith("mod:") or r["variant"] not in ("changed", "spikes") or r["status"] != "ok":
+            continue
+        part = {}
+        for key, m in (r.get("after_change") or {}).items():
+            if isinstance(m, dict):
+                part[key] = {"swings": m["swings"], "recall": m["recall"], "premature": m["premature"],
+                             "premature_per_100_swings": m["premature_per_100_swings"],
+                             "median_latency": m["latency_ticks"]["median"], "meets": cb_metrics.meets_must_show(m)}
+        rows.append({"scenario": r["scenario"], "estimator": r["estimator"], "variant": r["variant"],
+                     "swings": r.get("swings"), "recall": r["recall"], "premature": r.get("premature"),
+                     "premature_per_100_swings": r["premature_per_100_swings"],
+                     "median_latency": r["latency_ticks"]["median"], "past_nominal": r.get("past_nominal"),
+                     "spikes": r.get("spikes"), "fell": r.get("fell"), "meets": cb_metrics.meets_must_show(r), **part})
+    meets = [row for row in rows if row["meets"]["all"]]
+    return {"means": "oe with adaptation meets recall, premature and median latency on every modification "
+                     "from the first swing after the change, without and with one-tick reading spikes",
+            "rows": rows, "holds": (len(meets) == len(rows)) if rows else None,
+            "holds_on": [f"{r['scenario'][4:]} ({r['variant']})" for r in meets],
+            "fails_on": [f"{r['scenario'][4:]} ({r['variant']})" for r in rows if not r["meets"]["all"]]}

@@ -101,10 +101,12 @@ class Context:
 
     @classmethod
     def create(cls, profile: str = "full", cache: str | Path | None = None, jobs: int = 1,
-               robot: Robot | None = None, say=None) -> "Context":
+               robot: Robot | None = None, say=None, world=None) -> "Context":
+        """`world`: a test reality (`.robot`, `.variant`) the datasets are made in; the tools
+        are still told about `robot` (default SCARAB), as a user's would be."""
         root = Path(cache) if cache else ds.default_cache_dir()
         _one_thread()  # OpenBLAS on 2 busy cores: 2 threads made a 3000 x 465 lstsq 20x slower than 1
-        return cls(PROFILES[profile], ds.DatasetCache(root, robot or load_robot()), jobs, say)
+        return cls(PROFILES[profile], ds.DatasetCache(root, robot or load_robot(), world), jobs, say)
 
     # --- datasets ---------------------------------------------------------------------------------
     def spec(self, name: str) -> ds.DatasetSpec:

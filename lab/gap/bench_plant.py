@@ -39,6 +39,15 @@ FIRMWARES = ("p-duty", "ax12-compliance")
 AX12_FACTORY_COMPLIANCE = (1, 32, 32, 1023)  # margin (ticks), slope (ticks), punch, torque limit
 
 
+# Structure parameters beyond M1 that a calibration may carry (the reference's ladder,
+# lab/gap/ladder.py, folds its winner into the nominal plant this way), at their neutral value
+# when absent. `load_mu_ext` (NaN: = load_mu) is BAM's directional term; the compliance keys
+# (NaN: the TOML's registers) are the AX-12 curve as fitted. Effects act on top of them.
+STRUCTURE_DEFAULTS = {"stribeck": 0.0, "stribeck_v": 0.2, "load_mu": 0.0, "load_mu_ext": math.nan, "backlash": 0.0,
+                      "delay": 0.0, "duty_gain": 1.0, "torque_limit": math.inf, "offset": 0.0,
+                      "compliance_margin": math.nan, "compliance_slope": math.nan, "punch": math.nan}
+
+
 class BenchPlantError(ValueError):
     """A bench plant description that cannot be used; str() names the file and the key."""
 
@@ -62,7 +71,7 @@ def _effect_sites(joint: str, mass: float, length: float, arm_mass: float) -> tu
         EffectSite("backlash", joint, (P("play", 0.0, 0.1, 0.0, "rad"),)),
         EffectSite("coulomb_friction", joint, (P("torque", 0.0, 0.3, 0.0, "N.m"),)),
         EffectSite("viscous_friction", joint, (P("damping", 0.0, 0.5, 0.0, "N.m.s/rad"),)),
-        EffectSite("gain", joint, (P("factor", 0.3, 3.0, 1.0, ""),)),
+        EffectSite("gain", joint, (P("factor", 0.05, 3.0, 1.0, ""),)),  # down to 1/20: a P-gain register set 8x lower
         EffectSite("torque_limit", joint, (P("torque", 0.05, 2.0, 2.0, "N.m"),)),
         EffectSite("delay", "all", (P("delay", 0.0, 0.05, 0.0, "s"),)),
         EffectSite("offset", joint, (P("offset", -0.1, 0.1, 0.0, "rad"),)),
@@ -152,6 +161,11 @@ class BenchPlant:
 
     # --- replay --------------------------------------------------------------------------
 
+    def gravity_load(self, q: np.ndarray) -> np.ndarray:
+        """(n, 1) gravity torque on the arm at angles q (N*m, nominal load), for localisation."""
+        mgl = (self.mass + self.arm_mass / 2) * self.length * G
+        return -mgl * np.sin(np.asarray(q, dtype=float).reshape(-1, 1))
+
     def segment_kp(self, segment: Segment) -> float:
         """The P-gain register in force during `segment` (from the log header it came from)."""
         info = segment.info or {}
@@ -204,7 +218,7 @@ class BenchPlant:
             goal[i, : len(s)] = s.set[:, 0]
             goal[i, len(s):] = s.set[-1, 0]  # padding, cut from the output
         q0 = np.array([s.meas[0, 0] for s in segments])
-        dq0 = np.array([(s.meas[1, 0] - s.meas[0, 0]) / self.period if len(s) > 1 else 0.0 for s in segments])
+        dq0 = np.array([_start_speed(s, self.period) for s in segments])
         kp = np.array([self.segment_kp(s) for s in segments])
 
         params = [self._resolve(cal, eff) for cal, eff in variants]
@@ -218,13 +232,19 @@ class BenchPlant:
     def _resolve(self, calibration: Mapping[str, float], effects: Effects) -> dict[str, float]:
         """Calibration and effects folded into the plain numbers the integrator uses."""
         cal = {p.name: float(calibration.get(p.name, p.start)) for p in self.calibration}
-        unknown = set(calibration) - set(cal)
+        unknown = set(calibration) - set(cal) - set(STRUCTURE_DEFAULTS)
         if unknown:
             raise ValueError(f"unknown calibration parameter(s) {', '.join(sorted(unknown))}")
-        p = dict(cal, gain=1.0, torque_limit=math.inf, delay=0.0, offset=0.0, backlash=0.0,
-                 spring_k=0.0, spring_k_rest=0.0, stribeck=0.0, stribeck_v=0.2, load_mu=0.0,
+        nominal = {k: float(calibration.get(k, d)) for k, d in STRUCTURE_DEFAULTS.items()}
+        if math.isnan(nominal["load_mu_ext"]):
+            nominal["load_mu_ext"] = nominal["load_mu"]
+        for k, reg in zip(("compliance_margin", "compliance_slope", "punch"), self.compliance):
+            if math.isnan(nominal[k]):
+                nominal[k] = float(reg)
+        p = dict(cal, **nominal, spring_k=0.0, spring_k_rest=0.0, stribeck2=0.0, stribeck2_v=0.2,
                  mgl=(self.mass + self.arm_mass / 2) * self.length * G,
                  inertia=self.mass * self.length ** 2 + self.arm_mass * self.length ** 2 / 3)
+        p["gain"] = p.pop("duty_gain")
         offered = {site.key: site for site in self.effect_sites()}
         seen = set()
         for site, values in effects:
@@ -243,29 +263,53 @@ class BenchPlant:
             elif e == "spring":
                 p["spring_k"], p["spring_k_rest"] = v[0], v[0] * v[1]
             elif e == "backlash":
-                p["backlash"] = v[0]
+                p["backlash"] += v[0]
             elif e == "coulomb_friction":
                 p["coulomb"] += v[0]
             elif e == "viscous_friction":
                 p["viscous"] += v[0]
             elif e == "gain":
-                p["gain"] = v[0]
+                p["gain"] *= v[0]
             elif e == "torque_limit":
                 p["torque_limit"] = v[0]
             elif e == "delay":
-                p["delay"] = v[0]
+                p["delay"] += v[0]
             elif e == "offset":
-                p["offset"] = v[0]
-            elif e == "stribeck_friction":
-                p["stribeck"], p["stribeck_v"] = v[0], v[1]
+                p["offset"] += v[0]
+            elif e == "stribeck_friction":  # a second term beside a nominal one
+                p["stribeck2"], p["stribeck2_v"] = v[0], v[1]
             elif e == "load_friction":
-                p["load_mu"] = v[0]
+                p["load_mu"] += v[0]
+                p["load_mu_ext"] += v[0]
         p["inertia"] += p["armature"]
+        odd = sorted(k for k, x in p.items() if not (math.isfinite(x) or (k == "torque_limit" and x == math.inf)))
+        if odd:
+            raise ValueError(f"bench plant {self.name}: {', '.join(odd)} not finite")
         if p["inertia"] <= 1e-6:
             raise ValueError(f"the arm's inertia {p['inertia']:g} kg.m^2 is not positive (payload too negative)")
         if p["mgl"] < 0:
             raise ValueError(f"the arm's gravity moment {p['mgl']:g} N.m is negative (payload too negative)")
         return p
+
+
+START_ROWS = 3  # the start speed: a line through the readings this many rows either side of row 0
+
+
+def _start_speed(segment: Segment, period: float) -> float:
+    """The arm's speed at row 0: the slope of a line through the readings from START_ROWS rows
+    before it (the segment's history, same run) to START_ROWS after. A two-point difference of
+    12-bit readings 5 ms apart is off by ~0.15 rad/s RMS, which the lightly damped pendulum
+    carries as a swing of several mrad: on a synthetic XL-330 reference the true model's replay
+    RMSE is 5.0 mrad with it, 1.7 with this line (1.5 from the exact speed; the quantisation
+    floor is 0.44). docs/design/gap-ladder.md, "The floor"."""
+    before = segment.before_meas
+    hist = before[-START_ROWS:, 0] if before is not None and len(before) else np.empty(0)
+    y = np.r_[hist, segment.meas[:START_ROWS + 1, 0]]
+    if len(y) < 2:
+        return 0.0
+    x = np.arange(len(y)) - len(hist) - 0.0
+    x = x - x.mean()
+    return float(np.dot(x, y - y.mean()) / np.dot(x, x) / period)
 
 
 def _delayed(goal: np.ndarray, shift: np.ndarray) -> np.ndarray:
@@ -289,6 +333,18 @@ def _compliance_curve(plant: BenchPlant) -> np.ndarray:
     return compliance_duty(np.arange(-1023, 1024), margin, margin, slope, slope, punch, tl)
 
 
+def _compliance_tables(registers, torque_limit: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row compliance curves (a fit of margin, slope and punch): one table of the duty for
+    every integer error -1023..1023 per distinct register set, and each row's table index."""
+    from hal.emulator.servo_model import compliance_duty
+
+    rows = np.stack([np.broadcast_to(np.round(r), registers[0].shape) for r in registers], axis=1)
+    sets, index = np.unique(rows, axis=0, return_inverse=True)
+    errors = np.arange(-1023, 1024)
+    tables = np.stack([compliance_duty(errors, m, m, sl, sl, pu, torque_limit) for m, sl, pu in sets])
+    return tables, index.reshape(-1)
+
+
 def _rollout(goal, q0, dq0, kp, p: Mapping[str, np.ndarray], plant: BenchPlant) -> np.ndarray:
     """Free-run replay of B rows at once; returns the measured angle y, (B, N)."""
     b_count, n = goal.shape
@@ -296,8 +352,12 @@ def _rollout(goal, q0, dq0, kp, p: Mapping[str, np.ndarray], plant: BenchPlant) 
     g_eff = _delayed(goal, p["delay"] / plant.period)
     pgain = p["gain"] * kp * plant.error_gain
     curve = _compliance_curve(plant) if plant.compliance_firmware else None
+    registers = None  # per-row compliance registers (a calibration that fits them), else the table
     if curve is not None:
         gain, res = p["gain"], plant.resolution
+        regs = [np.asarray(p[k], dtype=float) for k in ("compliance_margin", "compliance_slope", "punch")]
+        if any(np.any(r != c) for r, c in zip(regs, plant.compliance)):
+            registers = _compliance_tables(regs, plant.compliance[3])
     kt_r = p["kt"] / p["R"]
     drive = kt_r * plant.vin
     emf = p["kt"] * kt_r
@@ -310,8 +370,11 @@ def _rollout(goal, q0, dq0, kp, p: Mapping[str, np.ndarray], plant: BenchPlant) 
     coulomb, viscous = p["coulomb"], p["viscous"]
     stribeck, inv_vs = p["stribeck"], 1.0 / p["stribeck_v"]
     has_stribeck = bool(np.any(stribeck))
-    load_mu = p["load_mu"]
-    has_load = bool(np.any(load_mu))
+    stribeck2, inv_vs2 = p["stribeck2"], 1.0 / p["stribeck2_v"]
+    has_stribeck2 = bool(np.any(stribeck2))
+    load_mu, load_mu_ext = p["load_mu"], p["load_mu_ext"]
+    has_load = bool(np.any(load_mu) or np.any(load_mu_ext))
+    directional = bool(np.any(load_mu_ext != load_mu))
     i_over_h = inertia / h
     max_duty = plant.max_duty
 
@@ -335,8 +398,12 @@ def _rollout(goal, q0, dq0, kp, p: Mapping[str, np.ndarray], plant: BenchPlant) 
             if curve is None:
                 duty = np.clip(pgain * (target - y), -max_duty, max_duty)
             else:  # the integer error of the 10-bit reading through the compliance curve
-                error = np.floor(target / res + 0.5) - np.floor(y / res + 0.5)
-                duty = np.clip(gain * curve[np.clip(error, -1023, 1023).astype(np.int64) + 1023], -max_duty, max_duty)
+                error = np.clip(np.floor(target / res + 0.5) - np.floor(y / res + 0.5), -1023, 1023)
+                if registers is None:
+                    drive_duty = curve[error.astype(np.int64) + 1023]
+                else:
+                    drive_duty = registers[0][registers[1], error.astype(np.int64) + 1023]
+                duty = np.clip(gain * drive_duty, -max_duty, max_duty)
             tau_m = drive * duty - emf * dq
             if has_tlim:
                 tau_m = np.clip(tau_m, -tlim, tlim)
@@ -345,8 +412,12 @@ def _rollout(goal, q0, dq0, kp, p: Mapping[str, np.ndarray], plant: BenchPlant) 
             budget = coulomb + viscous * np.abs(dq)
             if has_stribeck:
                 budget = budget + stribeck * np.exp(-np.square(dq * inv_vs))
+            if has_stribeck2:
+                budget = budget + stribeck2 * np.exp(-np.square(dq * inv_vs2))
             net = tau_m + tau_e
-            if has_load:
+            if directional:  # BAM's directional term: external and motor side weighted apart
+                budget = budget + np.abs(load_mu_ext * tau_e - load_mu * tau_m)
+            elif has_load:
                 budget = budget + load_mu * np.abs(tau_e - tau_m)
             tau_stop = i_over_h * dq + net
             net = net - np.sign(tau_stop) * np.minimum(np.abs(tau_stop), budget)

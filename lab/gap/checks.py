@@ -8,6 +8,7 @@ import numpy as np
 from lab.logio import JointLog
 
 MIN_SEGMENTS = 6  # replay segments: at least 4 to fit, 2 held out
+MAX_ANGLE = 100.0  # rad (16 turns): a value beyond it is no joint angle
 SATURATION_SHARE = 0.02  # rows pinned at the measured extreme while the command goes past it
 
 
@@ -50,6 +51,18 @@ def signal_warnings(log: JointLog, resolution: float, what: str) -> list[str]:
     if not moving:
         raise GapInputError(f"{what}: no joint moves; there is nothing to diagnose")
     return warnings
+
+
+def check_values(log: JointLog, spikes: np.ndarray | None, what: str) -> None:
+    """Every set-point and every reading that is not a spike is an angle: within MAX_ANGLE rad."""
+    for name, arr, skip in (("set", log.set, None), ("meas", log.meas, spikes)):
+        bad = np.abs(arr) > MAX_ANGLE
+        if skip is not None:
+            bad &= ~skip
+        if bad.any():
+            k, j = (int(i) for i in np.argwhere(bad)[0])
+            raise GapInputError(f"{what}: {name}_{log.joints[j]} = {arr[k, j]:g} rad at t = {log.t[k]:g} s "
+                                f"(row {k + 1}) is not a joint angle (beyond +-{MAX_ANGLE:g} rad)")
 
 
 def check_counts(n_segments: int, what: str, length: int) -> None:

@@ -26,15 +26,21 @@ GRID_ND = 4  # per parameter for several
 FD_STEP = 0.01  # finite-difference step in normalised units (the firmware's integer ticks make
                 # the cost rough at small scales; 1 % of the range sees through that)
 MAX_BATCH_ROWS = 12000  # sets x segments per numpy pass (bounds memory)
-SEARCH_ERRORS = (ValueError, ArithmeticError)  # a plant that cannot replay a parameter set raises these
+# Whatever a candidate's replay or fit raises refuses that candidate (a plant that cannot
+# replay a parameter set raises ValueError; an overflow, a singular matrix or an index out of
+# a table are the same thing said otherwise); only GapInputError, the input's fault, propagates.
+SEARCH_ERRORS = (Exception,)
 
 
 def refusal(exc: Exception) -> str:
-    """Why a candidate is refused, from what its replay raised (input errors are not a
-    candidate's: they propagate)."""
+    """Why a candidate is refused, from what its replay raised, in one line (input errors are
+    not a candidate's: they propagate)."""
     if isinstance(exc, GapInputError):
         raise exc
-    return str(exc) or type(exc).__name__
+    text = " ".join(str(exc).split())
+    if not isinstance(exc, ValueError):
+        text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    return text or type(exc).__name__
 
 
 def replay_many(plant: Plant, segments: Sequence[Segment], calibration: Mapping[str, float],
@@ -50,8 +56,25 @@ def replay_many(plant: Plant, segments: Sequence[Segment], calibration: Mapping[
 
 
 def residuals(sim: Sequence[np.ndarray], segments: Sequence[Segment]) -> np.ndarray:
-    """(rows, J) simulated minus measured, row 0 of every segment (the start state) left out."""
-    return np.concatenate([p[1:] - s.meas[1:] for p, s in zip(sim, segments)])
+    """(rows, J) simulated minus measured, row 0 of every segment (the start state) left out;
+    0 at a reading the segment marks invalid (`valid`: a spike, lab/gap/outliers.py), so no
+    sum of squares sees it (`valid_mask` says which, for means)."""
+    parts = []
+    for p, s in zip(sim, segments):
+        r = p[1:] - s.meas[1:]
+        valid = getattr(s, "valid", None)
+        if valid is not None:
+            r = np.where(valid[1:], r, 0.0)
+        parts.append(r)
+    return np.concatenate(parts)
+
+
+def valid_mask(segments: Sequence[Segment]) -> np.ndarray | None:
+    """(rows, J) True where `residuals` scores a reading; None when every reading counts."""
+    if not any(getattr(s, "valid", None) is not None for s in segments):
+        return None
+    return np.concatenate([np.ones((len(s) - 1, s.meas.shape[1]), dtype=bool) if getattr(s, "valid", None) is None
+                           else s.valid[1:] for s in segments])
 
 
 def residuals_many(plant, segments, calibration, effect_sets) -> list[np.ndarray]:
@@ -183,6 +206,8 @@ def grid_search(plant: Plant, segments, calibration, fixed: Effects,
         if r is None:
             continue
         cost = segment_cost(r, segments)
+        if not np.isfinite(cost):
+            continue
         if i not in best or cost < best[i].fit_cost:
             best[i] = Fitted([(s, list(v)) for s, v in eff], float(np.sum(r * r)), 0, cost)
     out = []
@@ -294,6 +319,7 @@ def fine_scan(plant: Plant, segments, calibration, fixed: Effects, found: Fitted
     sets.append(list(fixed) + [(site, [float(x)])])
     res = residuals_many(plant, segments, calibration, sets)
     cost = [segment_cost(r, segments) for r in res]
+    cost = [c if np.isfinite(c) else np.inf for c in cost]
     i = int(np.argmin(cost))
     return Fitted([(e, list(v)) for e, v in sets[i]], float(np.sum(res[i] ** 2)), found.evaluations + len(sets), cost[i])
 

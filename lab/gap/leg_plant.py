@@ -30,6 +30,7 @@ MAX_DELAY = 0.1  # s, upper bound of the delay parameters
 START_GUESSES = 7  # motor places across the play tried on a segment's history (LegPlant._start_state)
 MOTOR_SPEED_GUESSES = (-1.0, 0.0, 1.0)  # rad/s, motor speed relative to the link's, times each place
 MIN_HISTORY = 10  # rows of history needed to fit them
+EASIER_GEAR = 0.9  # a candidate's negative gear friction or damping: at most this share of the nominal gear's
 GUESS_TIE = (1e-6, 1e-12)  # guesses within this (relative, absolute) of the best history match tie
 
 
@@ -99,10 +100,16 @@ class LegPlant:
         )
 
     def effect_sites(self) -> tuple[EffectSite, ...]:
-        """The candidates. Every point inside their bounds is a physical leg: a payload takes
-        at most 80 % of a link's mass away, and a negative extra friction or damping (a gear
-        running easier than the reference's) at most what the calibrated gear has."""
+        """The candidates. Every point inside their bounds is a physical leg, the bounds
+        derived from the robot's own numbers: a payload takes at most 80 % of a link's mass
+        away, and a negative extra friction or damping (a gear running easier than the
+        reference's) at most EASIER_GEAR of the nominal gear's (and at most 0.05 N*m, 0.15
+        N*m*s/rad); the physics also floors every total friction and damping at 0 (a
+        calibration lower than nominal), gains, plays, caps and delays are positive."""
         r = self.robot
+        s = r.servo
+        easier_friction = min(0.05, EASIER_GEAR * s.reflected_friction)
+        easier_damping = min(0.15, EASIER_GEAR * s.reflected_damping)
         out = []
         for j, name in enumerate(JOINT_NAMES):
             if name == "coxa":
@@ -115,9 +122,9 @@ class LegPlant:
         for name in JOINT_NAMES:
             out.append(EffectSite("backlash", name, (ParamSpec("play", 0.002, 0.5, 0.05, "rad"),)))
         for name in JOINT_NAMES:
-            out.append(EffectSite("coulomb_friction", name, (ParamSpec("friction", -0.05, 0.5, 0.0, "N*m"),)))
+            out.append(EffectSite("coulomb_friction", name, (ParamSpec("friction", -easier_friction, 0.5, 0.0, "N*m"),)))
         for name in JOINT_NAMES:
-            out.append(EffectSite("viscous_friction", name, (ParamSpec("damping", -0.15, 1.0, 0.0, "N*m*s/rad"),)))
+            out.append(EffectSite("viscous_friction", name, (ParamSpec("damping", -easier_damping, 1.0, 0.0, "N*m*s/rad"),)))
         for name in JOINT_NAMES:
             out.append(EffectSite("gain", name, (ParamSpec("factor", 0.2, 3.0, 1.0, ""),)))
         for name in JOINT_NAMES:

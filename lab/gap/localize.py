@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from lab.gap.fit import residuals, valid_mask
 from lab.gap.plant import Plant, Segment
 
 STILL = 0.02  # rad/s
@@ -19,8 +20,8 @@ HOLD_ROWS = 10
 MAX_LAG = 10  # rows
 
 
-def _rms(r: np.ndarray, mask: np.ndarray) -> float | None:
-    return float(np.sqrt(np.mean(r[mask] ** 2))) if mask.sum() >= 10 else None
+def _rms(r: np.ndarray, mask: np.ndarray, least: int = 10) -> float | None:
+    return float(np.sqrt(np.mean(r[mask] ** 2))) if mask.sum() >= least else None
 
 
 def regime_masks(seg: Segment, period: float, load: np.ndarray | None = None,
@@ -64,8 +65,9 @@ def localize(plant: Plant, segments: list[Segment], sims: list[np.ndarray]) -> d
     load_fn = getattr(plant, "gravity_load", None)
     loads = [load_fn(s.meas) for s in segments] if load_fn else None
     split = np.median(np.abs(np.concatenate(loads)), axis=0) if loads else None
-    res = [p[1:] - s.meas[1:] for p, s in zip(sims, segments)]
-    r_all = np.concatenate(res)
+    r_all = residuals(sims, segments)
+    valid = valid_mask(segments)
+    valid = np.ones(r_all.shape, dtype=bool) if valid is None else valid  # spikes are not scored
     masks: dict[str, list[np.ndarray]] = {}
     for i, s in enumerate(segments):
         for name, m in regime_masks(s, period, loads[i] if loads else None, split).items():
@@ -74,10 +76,10 @@ def localize(plant: Plant, segments: list[Segment], sims: list[np.ndarray]) -> d
     for name, ms in masks.items():
         m = np.concatenate(ms)
         regimes.append({"regime": name, "share": [float(m[:, j].mean()) for j in range(len(joints))],
-                        "rmse": [_rms(r_all[:, j], m[:, j]) for j in range(len(joints))]})
+                        "rmse": [_rms(r_all[:, j], m[:, j] & valid[:, j]) for j in range(len(joints))]})
     return {
         "joints": list(joints),
-        "rmse": [float(np.sqrt(np.mean(r_all[:, j] ** 2))) for j in range(len(joints))],
+        "rmse": [_rms(r_all[:, j], valid[:, j], 1) or 0.0 for j in range(len(joints))],
         "regimes": regimes,
         "lag": [lag_estimate([s.meas[:, j] for s in segments], [p[:, j] for p in sims], period)
                 for j in range(len(joints))],

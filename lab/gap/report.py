@@ -52,6 +52,7 @@ def write_report(diag: Diagnosis, out_dir: str | Path, joints: tuple[str, ...], 
         plt.close(fig)
 
         # before/after on the held-out segment with the largest gap before
+        after_label = "sim, best attempt" if r["verdict"]["status"] == "unexplained" else "sim after"
         if diag.segments_held:
             errs = [float(np.mean((p[1:] - s.meas[1:]) ** 2)) for p, s in zip(diag.sim_before, diag.segments_held)]
             picks = list(np.argsort(errs)[::-1][:2])
@@ -62,10 +63,12 @@ def write_report(diag: Diagnosis, out_dir: str | Path, joints: tuple[str, ...], 
                 for j, name in enumerate(joints):
                     ax = axes[j][c]
                     ax.plot(t, s.set[:, j], color="0.7", lw=1, label="commanded")
-                    ax.plot(t, s.meas[:, j], color="k", lw=1.2, label="measured")
+                    valid = getattr(s, "valid", None)  # a spike's reading is not shown (nor scored)
+                    meas = s.meas[:, j] if valid is None else np.where(valid[:, j], s.meas[:, j], np.nan)
+                    ax.plot(t, meas, color="k", lw=1.2, label="measured")
                     ax.plot(t, diag.sim_before[i][:, j], color="tab:red", lw=1, label="sim before")
                     if diag.sim_after:
-                        ax.plot(t, diag.sim_after[i][:, j], color="tab:blue", lw=1, ls="--", label="sim after")
+                        ax.plot(t, diag.sim_after[i][:, j], color="tab:blue", lw=1, ls="--", label=after_label)
                     ax.set_ylabel(f"{name}, rad")
                     if j == 0:
                         ax.set_title(f"held-out segment at t = {s.t0:.2f} s")
@@ -125,6 +128,14 @@ def _markdown(r: dict, joints) -> str:
         L.append(f"**{v['status']}**: {v.get('reason', '')}")
         for c in v.get("ambiguous", []):
             L.append(f"* {c['effect']}:{c['site']} {c['params']} (shrink {_pct(c['shrink'])})")
+        best = v.get("best_attempt")
+        if best:
+            what = " + ".join(f"{e['effect']}:{e['site']}" for e in best["effects"]) or "no candidate"
+            L.append(f"\nBest attempt: {what}, held-out gap {_mrad(r['gap_before']['total'])} -> "
+                     f"{_mrad(best['gap_after']['total'])} mrad (shrink {_pct(best['shrink'])}"
+                     + (f"; {_pct(best['explained_share'])} of the gap above the reference floor)."
+                        if r["calibration"]["reference"] else ")."))
+    L += _structure_lines(r, joints)
     L += ["", "## How far (held-out, mrad; gap = RMSE with the sensor's quantisation noise taken out)", "",
           "| joint | RMSE before | gap before | gap after | RMSE after |", "|---|---|---|---|---|"]
     for j in joints:
@@ -151,3 +162,32 @@ def _markdown(r: dict, joints) -> str:
             "+".join(f"{e['effect']}:{e['site']}" for e in s["effects"]) + f" -> {_pct(s['shrink'])}"
             for s in r["combination_steps"])]
     return "\n".join(L) + "\n"
+
+
+def _structure_lines(r: dict, joints) -> list[str]:
+    """What the residual left by the best model goes with (lab/gap/residual_structure.py)."""
+    shape = r.get("residual_structure")
+    if not shape:
+        return []
+    from lab.gap.residual_structure import describe
+
+    after = " + ".join(f"{e['effect']}:{e['site']}" for e in shape.get("after", [])) or "no effect"
+    L = ["", f"## What is left (held-out residual with {after})", "",
+         _sentence(describe(shape["summary"])), "",
+         "Share of each joint's residual variance explained by (speed, load and position: correlation ratio "
+         "over 12 bins; lag: squared correlation with the set-point's change over the best lag):", "",
+         "| joint | residual share | RMS (mrad) | speed | load | position | lag (rows) | bias | where |",
+         "|---|---|---|---|---|---|---|---|---|"]
+    for j in joints:
+        c = shape["joints"].get(j)
+        if not c:
+            continue
+        e = c["explained"]
+        L.append(f"| {j} | {_pct(c['energy_share'])} | {_mrad(c['rms'])} | {e['speed']:.2f} | {e['load']:.2f} | "
+                 f"{e['position']:.2f} | {e['lag']:.2f} ({c['lag_rows']}) | {c['bias_share']:.2f} | "
+                 f"{c['where'] or 'n/a'} |")
+    return L
+
+
+def _sentence(text: str) -> str:
+    return (text[:1].upper() + text[1:] + ".") if text else ""

@@ -93,26 +93,35 @@ def draw_cases(seed: int, draws: int, pairs: int, offsets: int = 1) -> list[Case
     return cases
 
 
-def ensure_log(case: Case, root: Path, targets: int = TARGETS) -> Path:
+def _world(reality) -> tuple:
+    """(robot, variant) the logs are made in: our world, or a test reality's (any object with
+    `.robot` and `.variant`; the suite never learns more of it than the logs show)."""
+    return (None, None) if reality is None else (reality.robot, reality.variant)
+
+
+def ensure_log(case: Case, root: Path, targets: int = TARGETS, reality=None) -> Path:
     path = root / f"{case.name.replace('#', '_')}-{case.seed}.csv"
     if not path.is_file():
-        write_dataset(path, collect(DatasetSpec(case.name, targets=targets, seed=case.seed, effects=case.effects)))
+        robot, variant = _world(reality)
+        write_dataset(path, collect(DatasetSpec(case.name, targets=targets, seed=case.seed, effects=case.effects,
+                                                variant=variant), robot))
     return path
 
 
-def ensure_reference(root: Path) -> Path:
+def ensure_reference(root: Path, reality=None) -> Path:
     path = root / "reference.csv"
     if not path.is_file():
-        write_dataset(path, collect(DatasetSpec("reference", targets=REFERENCE_TARGETS, seed=999)))
+        robot, variant = _world(reality)
+        write_dataset(path, collect(DatasetSpec("reference", targets=REFERENCE_TARGETS, seed=999, variant=variant), robot))
     return path
 
 
-def run_case(case: Case, root: Path, calibration: dict) -> dict:
+def run_case(case: Case, root: Path, calibration: dict, reality=None) -> dict:
     from lab.gap.diagnose import diagnose
     from lab.gap.leg_plant import LegPlant
 
     plant = LegPlant()
-    log = read_log(ensure_log(case, root))
+    log = read_log(ensure_log(case, root, reality=reality))
     t = time.monotonic()
     d = diagnose(plant, log, read_log(root / "reference.csv"), calibration=calibration, target_name=case.name)
     r = d.result
@@ -136,11 +145,11 @@ def _above_floor(r: dict) -> float | None:
     return (b - r["candidates"][0]["gap_after"]["total"]) / (b - floor)
 
 
-def calibration_for(root: Path) -> dict:
+def calibration_for(root: Path, reality=None) -> dict:
     from lab.gap.diagnose import calibrate_on
     from lab.gap.leg_plant import LegPlant
 
-    return calibrate_on(LegPlant(), read_log(ensure_reference(root)), reference_name="reference")
+    return calibrate_on(LegPlant(), read_log(ensure_reference(root, reality)), reference_name="reference")
 
 
 def summarize(rows: list[dict], min_gap: float | None = None) -> dict:

@@ -73,6 +73,21 @@ def test_round_trip(tmp_path):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["m.model"]  # no temporary left
 
 
+def test_a_model_rewritten_with_its_parameters_unchanged_keeps_its_libraries_and_gains_provenance(tmp_path):
+    """What the shipped oe-vanilla.model went through: the same fields and arrays, the versions
+    it was made with, and a provenance added; every array reads back bit for bit."""
+    made = load_model(_save(tmp_path / "m.model", libraries={"python": "3.11.7", "numpy": "2.4.6"}))
+    assert made.libraries == {"python": "3.11.7", "numpy": "2.4.6"}
+    save_model(tmp_path / "again.model", kind=made.kind, arrays=made.arrays, joints=made.joints, history=made.history,
+               leg=made.leg, data_sha256=made.data_sha256, training=made.training, params=made.params,
+               libraries=made.libraries, provenance={"levels_source": "simulated-air-swings"})
+    again = load_model(tmp_path / "again.model")
+    assert again.libraries == made.libraries and again.levels_source == "simulated-air-swings"
+    assert (again.kind, again.joints, again.leg, again.training) == (made.kind, made.joints, made.leg, made.training)
+    assert all(again.arrays[n].tobytes() == a.tobytes() and again.arrays[n].dtype == a.dtype
+               for n, a in made.arrays.items())
+
+
 def test_saving_refuses_nan_and_non_numeric(tmp_path):
     with pytest.raises(ValueError, match="non-finite"):
         _save(tmp_path / "m", arrays={"w": np.array([1.0, np.nan])})

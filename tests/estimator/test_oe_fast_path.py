@@ -40,12 +40,14 @@ def test_the_fast_path_computes_what_the_array_step_computes_and_adaptation_chan
         params = est.params(2) if seed else PARAMS
         est.start_swing(2, meas[0], goals[0])
         used = est.params(2)  # the model this swing runs on, fixed until the next swing starts
-        th, w, last, expected = meas[0].copy(), np.zeros(3), meas[0].copy(), []
+        th, w, expected, res = meas[0].copy(), np.zeros(3), [], []
         for k in range(len(goals)):
             if k in (LIFT_OFF_TICKS, 60):
-                th = last.copy()
+                # re-anchored on the last measurement, or the median of the last three carried
+                # forward by the model's motion (th - r): the same within noise, not a spike
+                th = th - np.median(np.array(res[-3:]), axis=0)
             th, w, _ = step(th, w, goals[k], used, GRAV)
-            last = meas[k].copy()
+            res.append(th - meas[k])
             expected.append(th.copy())
         fast = np.array([est.update(2, goals[k], meas[k], k >= 60).expected for k in range(len(goals))])
         assert np.allclose(fast, np.array(expected), atol=1e-12, rtol=0)

@@ -89,9 +89,10 @@ def test_calibrate_a_daemon_log_with_the_full_fit(daemon_log, tmp_path, scarab):
     assert leg["model"] == str(out) and summary["spec"] is None
 
 
-def test_every_leg_of_a_log_into_a_folder_as_the_daemon_names_them(daemon_log, tmp_path, scarab, error_line):
+def test_every_leg_of_a_log_into_a_folder_as_the_daemon_names_them(daemon_log, tmp_path, scarab, error_line, capsys):
     assert scarab("calibrate", daemon_log, "-o", tmp_path / "models", *FAST) == 0
     assert sorted(p.name for p in (tmp_path / "models").iterdir()) == [model_name("LF"), model_name("RM")]
+    capsys.readouterr()  # a slow fit prints progress lines; the error below must be the one line after them
     (tmp_path / "file").write_text("")
     assert scarab("calibrate", daemon_log, "-o", tmp_path / "file", *FAST) == 2
     assert "names a folder" in error_line()

@@ -276,17 +276,21 @@ def test_scarab_gap_diagnoses_converted_bench_logs(tmp_path, xl330_runs, capsys)
 
     ref, target = tmp_path / "ref.csv", tmp_path / "target.csv"
     write_log(ref, runs_to_log([r for r in xl330_runs if r.kp != 800]))
-    write_log(target, runs_to_log([r for r in xl330_runs if r.kp == 800]))
+    # the kp 800 runs with the model told kp 400 (scarab log import bam --model-kp 400): a known gain change
+    write_log(target, runs_to_log([r for r in xl330_runs if r.kp == 800], model_kp=400))
     out = tmp_path / "gap.json"
     argv = ["gap", str(target), "--reference", str(ref), "--plant", str(PLANT_TOML), "--json", str(out)]
     assert scarab_main(argv) == 0
     result = json.loads(out.read_text())
     assert result["schema"] == "scarab-gap/1" and result["plant"] == "xl330-pendulum"
-    assert math.degrees(result["gap_before"]["total"]) > 3.0  # the nominal model misses kp 800
-    assert result["verdict"]["effects"] and result["verdict"]["shrink"] > 0.3
+    ladder = result["calibration"]["ladder"]  # the nominal plant is learned on the reference (lab/gap/ladder.py)
+    assert ladder["winner"]["structure"] != "M1" and ladder["provisional"] and result["verdict"]["provisional"]
+    assert math.degrees(result["gap_before"]["total"]) > 3.0  # the model told the wrong gain misses kp 800
+    assert result["verdict"]["effects"][0]["effect"] == "gain" and result["verdict"]["shrink"] > 0.3
+    assert 1.5 < result["verdict"]["effects"][0]["params"]["factor"] < 2.6  # 800 / 400
     # a log whose segments' gains cannot be told apart is refused, not diagnosed
     text = target.read_text().splitlines()
-    text[0] = re.sub(r" kp_by_time=\S+", "", text[0].replace("kp=800", "kp=mixed"))
+    text[0] = re.sub(r" kp_by_time=\S+", "", text[0].replace("kp=400", "kp=mixed"))
     assert "kp_by_time" not in text[0]
     target.write_text("\n".join(text) + "\n")
     capsys.readouterr()

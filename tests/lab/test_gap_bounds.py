@@ -97,7 +97,7 @@ def test_a_bench_plant_asked_for_an_impossible_payload_refuses_it_and_the_diagno
     assert "payload too negative" in refused["payload:arm"]["reason"]
     keys = [f"{c['effect']}:{c['site']}" for c in result["candidates"]]
     assert "payload:arm" not in keys and len(keys) == len(plant.effect_sites()) - 1
-    assert result["verdict"]["status"] in ("named", "named_with_warnings", "none", "ambiguous")
+    assert result["verdict"]["status"] in ("named", "named_with_warnings", "none", "ambiguous", "unexplained")
 
 
 def test_the_bam_study_refuses_an_impossible_payload_and_fits_the_rest(xl330_runs):

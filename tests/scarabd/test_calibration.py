@@ -112,10 +112,22 @@ def test_the_default_output_folder_is_the_daemons_state_folder():
 # --- the model file's provenance ------------------------------------------------------------------
 
 
-def test_a_model_without_provenance_still_loads_and_says_where_its_levels_came_from():
+def test_the_shipped_model_says_its_levels_were_simulated_in_our_world():
     stored = model_store.load_model(DEFAULT_OE_MODEL)
-    assert stored.provenance == {} and stored.levels_source is None
-    assert SHIPPED.levels_source == "simulated-air-swings"  # inferred from its training record
+    assert stored.levels_source == "simulated-air-swings"  # in the file, not inferred
+    assert "simulated" in stored.provenance["levels"] and "not on a robot" in stored.provenance["levels"]
+    assert stored.provenance["air_swings"] == 60 and stored.provenance["leg"] == "LF"
+    assert SHIPPED.levels_source == "simulated-air-swings"
+
+
+def test_a_model_without_provenance_still_loads_and_says_where_its_levels_came_from(tmp_path):
+    stored = model_store.load_model(DEFAULT_OE_MODEL)
+    legacy = tmp_path / "legacy.model"  # the shipped model as it was written before provenance
+    model_store.save_model(legacy, kind=stored.kind, arrays=stored.arrays, joints=stored.joints,
+                           history=stored.history, leg=stored.leg, data_sha256=stored.data_sha256,
+                           training=stored.training, params=stored.params, libraries=stored.libraries)
+    assert model_store.load_model(legacy).provenance == {} and model_store.load_model(legacy).levels_source is None
+    assert FreeRunModel.load(legacy).levels_source == "simulated-air-swings"  # inferred from its training record
 
 
 def test_provenance_round_trips_and_an_unknown_source_is_refused(tmp_path):
@@ -258,6 +270,40 @@ def test_one_leg_at_a_time_swings_while_the_others_hold_and_every_swing_tick_is_
     assert model["LM"]["model"] == f"oe:{out / 'oe-LM.model'}" and model["RR"]["model"] == f"oe:{out / 'oe-RR.model'}"
     assert model["LF"]["model"] == "oe"
     assert r.sup.calibration_status()["loaded"] == ["LM", "RR"]
+
+
+def test_the_text_status_has_a_calibration_line_idle_running_done_aborted_failed(tmp_path):
+    """`scarabctl status` (text): one `calibrate` line from the run's snapshot, as `--json` has it."""
+    from scarabd.ctl_format import format_status
+
+    r = mirror_run()
+
+    def line() -> str:
+        lines = [x for x in format_status({"calibration": r.sup.calibration_status()}).splitlines()
+                 if x.startswith("calibrate")]
+        assert len(lines) == 1, lines
+        return lines[0]
+
+    assert line() == "calibrate idle"
+    out = tmp_path / "c"
+    r.command("calibrate", legs="LM,RR", swings=MIN_SWINGS, out=str(out), on_stand=True)
+    while (r.sup.calibration_status().get("leg_swings_done") or 0) < 2:
+        r.ticks(1)
+    pct = f"{100 * r.sup.calibration_status()['progress']:.0f}"
+    assert line() == f"calibrate running  leg LM swing 3/{MIN_SWINGS}  (leg 1 of 2, {pct} % of all swings)  -> {out}"
+    r.until_finished()
+    assert line() == f"calibrate done  models {out}/oe-LEG.model for LM,RR  loaded on LM,RR"
+
+    r.command("calibrate", legs="LF", swings=MIN_SWINGS, out=str(tmp_path / "a"), on_stand=True)
+    r.ticks(150)
+    r.command("calibrate_abort")
+    assert line() == "calibrate aborting  leg LF back to its hold position (calibrate --abort)"
+    r.ticks(200)
+    done = r.sup.calibration_status()["swings_done"]
+    assert line() == f"calibrate aborted: calibrate --abort ({done} swings done; nothing loaded)"
+
+    failed = {**r.sup.calibration_status(), "phase": "failed", "reason": "fit: ValueError: LF: only 2 of 10 swings"}
+    assert format_status({"calibration": failed}).splitlines()[-2] == "calibrate failed: fit: ValueError: LF: only 2 of 10 swings"
 
 
 def test_the_levels_are_what_the_held_out_swings_of_the_log_give_the_saved_model(tmp_path):
@@ -543,8 +589,7 @@ def test_a_leg_with_a_rubber_band_is_calibrated_on_its_own_motion_not_on_our_wor
     """LF's tibia pulled by a rubber band (0.2 N*m/rad, the seed's rubber(t)): the shipped
     model is far off this leg, and so would be levels set on our unmodified world's block
     swings; the calibration fits the leg's recorded motion and sets its levels there. (A band
-    on the femur makes the lifted robot read as flipped: the trunk watch takes the band's pull
-    for the ground's, and the calibration is refused; docs/design/calibration.md.)"""
+    on the femur: the next test.)"""
     from hal.emulator.effects import parse_effect
     from lab.logio import read_log
     from lab.training.air_calibration import collect_air_swings, swing_descents
@@ -568,6 +613,22 @@ def test_a_leg_with_a_rubber_band_is_calibrated_on_its_own_motion_not_on_our_wor
     sim_swings = [RecordedSwing(sim.set[a:b], sim.meas[a:b], d - a) for a, d, b in swing_descents(sim, ROBOT, "LF")]
     from_sim = calibrate(*descent_residuals(model, [sim_swings[i] for i in held], LEVER))
     assert from_sim.r_max[2] > 2 * model.calibration.r_max[2], (from_sim.r_max, model.calibration.r_max)
+
+
+@needs_world
+def test_a_leg_with_a_rubber_band_on_its_femur_is_lifted_not_flipped_and_is_calibrated(tmp_path):
+    """The seed's rubber(f) on LF: hanging, the band bends that femur down as the ground
+    pressing its knee would, and the lifted robot's support went past the flipped threshold:
+    the trunk watch called it upside down and `calibrate` was refused. One leg pulled is not the
+    ground (scarabd.trunk_state.PRESSED_LEGS): it reads lifted, and LF is calibrated."""
+    from hal.emulator.effects import parse_effect
+
+    out = tmp_path / "femur-band"
+    r = world_run(effects=(parse_effect("spring:LF.femur:0.2,-1.0"),))
+    lift_and_calibrate(r, out, legs="LF", swings=MIN_SWINGS)  # lifted, not flipped; done
+    assert r.sup.safety_state()["trunk"] == "lifted"
+    model = FreeRunModel.load(out / model_name("LF"))
+    assert model.levels_source == "robot-air-swings" and r.sup.calibration_status()["loaded"] == ["LF"]
 
 
 # --- the daemon, through scarabctl --------------------------------------------------------------------

@@ -75,6 +75,9 @@ def test_no_daemon_on_tcp_gives_up_after_the_retries():
 def test_scarabctl_drives_the_daemon(daemon):
     r = daemon.ctl("status")
     assert r.returncode == 0 and "lifecycle inactive" in r.stdout, r.stderr
+    assert "\ncalibrate idle\n" in r.stdout  # no calibration since it started
+    # the default model's levels were simulated in our world (its file says so): status names it
+    assert "estimator levels of every leg simulated in our world" in r.stdout
     assert json.loads(daemon.ctl("status", "--json").stdout)["schema"] == "scarab-telemetry/1"
     r = daemon.ctl("walk", "--vx", "0.01", "--duration", "1")
     assert r.returncode == 1 and "refused (rejected)" in r.stderr and "stand up first" in r.stderr
@@ -96,7 +99,11 @@ def test_scarabctl_drives_the_daemon(daemon):
 
     assert daemon.ctl("gait", "wave").returncode == 0
     assert daemon.ctl("mode", "regular").returncode == 0
-    assert daemon.ctl("estimator", "threshold").returncode == 0
+    r = daemon.ctl("estimator", "oe", "--leg", "LF")
+    assert r.returncode == 0 and "note: its decision levels on LF were simulated in our world" in r.stderr, r.stderr
+    r = daemon.ctl("estimator", "threshold")
+    assert r.returncode == 0 and r.stderr == ""
+    assert "simulated in our world" not in daemon.ctl("status").stdout
     s = daemon.status()["robot"]
     assert (s["gait"], s["mode"]) == ("wave", "regular")
     r = daemon.ctl("estimator", "crystal-ball")

@@ -184,6 +184,31 @@ def test_the_text_status_names_each_leg_off_its_model_why_since_when_and_the_way
                                           "retry the model: scarabctl estimator rearm")
 
 
+def test_the_status_names_the_legs_whose_model_has_levels_simulated_in_our_world():
+    """The shipped oe model's file says its levels came from swings simulated on our world's
+    block (provenance `simulated-air-swings`): each leg's report says so, and the text status
+    has one line with the way to the robot's own levels; a model without levels has none."""
+    from estimator.model_store import PROVENANCE_SOURCES
+    from scarabd.ctl_format import SIMULATED_LEVELS
+
+    assert SIMULATED_LEVELS in PROVENANCE_SOURCES
+    from estimator.registry import make_estimator
+    from gait.robot import load_robot
+
+    robot = load_robot()
+    slots = EstimatorSlots(make_estimator("oe", robot))
+    assert {leg["levels"] for leg in slots.leg_report().values()} == {"simulated-air-swings"}
+    text = format_status({"estimator": {"name": "oe", "legs": slots.leg_report()}})
+    assert ("estimator levels of every leg simulated in our world, not measured on this robot: "
+            "scarabctl calibrate sets them on the robot") in text.splitlines()
+    slots.install(make_estimator("threshold", robot), [0, 4])
+    report = slots.leg_report()
+    assert report["LF"]["levels"] is None and report["LM"]["levels"] == "simulated-air-swings"
+    assert "estimator levels of LM,LR,RF,RR simulated in our world" in format_status({"estimator": {"legs": report}})
+    slots.install(make_estimator("threshold", robot), range(6))
+    assert "simulated" not in format_status({"estimator": {"legs": slots.leg_report()}})
+
+
 # --- the budget: config and command line ----------------------------------------------------------------
 
 

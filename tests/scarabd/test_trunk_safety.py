@@ -26,7 +26,7 @@ FLIP_SEEN_WITHIN_TICKS = 50  # issue 19: a flipped robot is seen within 0.5 s
 class WorldRun:
     """Supervisor + ControlLoop on the emulator world, ticked in lockstep as fast as the CPU allows."""
 
-    def __init__(self, terrain: str = "flat", at: tuple | None = None):
+    def __init__(self, terrain: str = "flat", at: tuple | None = None, effects: tuple[str, ...] = ()):
         from estimator.registry import make_estimator
         from scarabd.hal_backends import open_hal
         from scarabd.lifecycle import Supervisor
@@ -34,7 +34,19 @@ class WorldRun:
         from scarabd.telemetry import EventQueue
 
         make = lambda: Controller(ROBOT, make_estimator("threshold", ROBOT))  # noqa: E731
-        self.hal = open_hal("emulator", ROBOT, make().sit_joints(), terrain=terrain, emulator_process=False)
+        if effects:  # the daemon's world (seated_world) with leg modifications (DESIGN 5.3)
+            from hal.emulator.effects import parse_effect
+            from hal.emulator.lockstep_hal import WorldLockstepHAL
+            from hal.emulator.realtime_hal import WorldRealtimeHAL
+            from hal.emulator.terrain import parse_terrain
+            from hal.emulator.world import World
+
+            world = World(ROBOT, terrain=parse_terrain(terrain, 0), effects=[parse_effect(e) for e in effects])
+            world.reset(make().sit_joints(), body_height=ROBOT.gait.sit_height + ROBOT.foot_radius + 0.002)
+            self.hal = WorldRealtimeHAL(WorldLockstepHAL(world, dt=0.01))
+            self.hal.open()
+        else:
+            self.hal = open_hal("emulator", ROBOT, make().sit_joints(), terrain=terrain, emulator_process=False)
         self.world = self.hal.world
         if at is not None:  # seated there, then picked up and set down on the ground
             x, y, yaw = at
@@ -161,6 +173,56 @@ def test_lockstep_a_robot_set_down_on_its_back_from_the_hand_never_stands_up_by_
     assert r.sup.safety_state()["trunk"] in ("lifted", "flipped")  # which: docs/design/trunk-safety.md
     assert "on its feet" in refused(r.sup, "stand")
     assert r.world.trunk_tilt() > 3.0
+
+
+# A rubber band on LF's femur pulling it down (DESIGN 5.3 `spring`, the seed's rubber(f)): hanging,
+# that femur bends as if the ground pressed its knee, and the lifted robot's support read at or
+# below flipped_support for 0.3 s: `flipped`, and `calibrate` refused (docs/design/trunk-safety.md)
+FEMUR_BAND = "spring:LF.femur:0.2,-1.0"
+STRONG_FEMUR_BAND = "spring:LF.femur:0.5,-1.0"  # support -0.75 while it hangs
+
+
+@needs_world
+@pytest.mark.parametrize("terrain, at", [("flat", None), ("rough", ROUGH_SPOT)])
+def test_lockstep_a_rubber_band_on_a_hanging_femur_reads_lifted_not_flipped_and_it_lands(terrain, at):
+    r = WorldRun(terrain, at=at, effects=(FEMUR_BAND,))
+    r.stand()
+    r.inject("lift", value=0.1)
+    r.ticks(400)
+    assert r.actions() == ["lifted"] and r.sup.safety_state()["trunk"] == "lifted"
+    assert "carry no weight" in refused(r.sup, "stand")  # held all the same
+    assert r.world.trunk_tilt() < 0.1  # the right way up (ground truth)
+    r.inject("lift", value=0.0)
+    r.ticks(400)
+    assert r.actions() == ["lifted", "landed"] and r.sup.ctl.state is RobotState.STANDING
+
+
+@needs_world
+def test_lockstep_a_strong_band_pulling_one_femur_past_the_flipped_threshold_still_reads_lifted():
+    """0.5 N*m/rad: LF's pull alone is 0.5 of the robot's weight; the other legs hang. (Set down,
+    this band also takes half the weight off the stance reading, and the robot is not seen on
+    its feet: it keeps holding, docs/design/trunk-safety.md.)"""
+    r = WorldRun("flat", effects=(STRONG_FEMUR_BAND,))
+    r.stand()
+    readings = []
+    read = r.sup.trunk_sensor.read
+    r.sup.trunk_sensor.read = lambda *a: readings.append(read(*a)) or readings[-1]
+    r.inject("lift", value=0.1)
+    r.ticks(400)
+    assert max(x.support for x in readings[-300:]) < -0.6  # past flipped_support, every reading
+    assert r.actions() == ["lifted"] and r.sup.safety_state()["trunk"] == "lifted"
+
+
+@needs_world
+def test_lockstep_a_robot_with_a_femur_band_turned_over_still_reads_flipped():
+    r = WorldRun("flat", effects=(FEMUR_BAND,))
+    r.stand()
+    r.inject("flip")
+    r.ticks(FLIP_SEEN_WITHIN_TICKS + 300)
+    assert r.world.trunk_tilt() > 3.0
+    (flipped,) = [f for f in r.safety() if f["action"] == "flipped"]
+    assert flipped["support"] <= flipped["threshold"] and flipped["third_pressed"] <= flipped["threshold"] / 6
+    assert r.sup.safety_state()["trunk"] == "flipped" and "upside down" in refused(r.sup, "stand")
 
 
 @needs_world

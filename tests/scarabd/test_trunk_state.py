@@ -105,6 +105,38 @@ def test_legs_pressed_towards_the_back_read_flipped_and_hanging_legs_unloaded():
     assert classify(sensor.read(STAND, STAND, ALL_LEGS), LIMITS) is TrunkState.UNLOADED  # no bend, no load
 
 
+def hanging_but(pulled: dict[int, float]) -> np.ndarray:
+    """Hanging legs (each pulled toward the back by about its own weight, 0.05 of the robot's),
+    but for the legs in `pulled`: pressed toward the back by that share of the robot's weight."""
+    forces = np.zeros((6, 3))
+    forces[:, 2] = -0.05 * WEIGHT
+    for leg, share in pulled.items():
+        forces[leg, 2] = -share * WEIGHT
+    return forces
+
+
+@pytest.mark.parametrize("pulled", [{0: 0.3}, {0: 0.6}, {0: 0.3, 3: 0.3}], ids=["one band", "a strong band", "two bands"])
+def test_one_or_two_legs_pulled_toward_the_back_are_not_the_ground_of_a_robot_on_its_back(pulled):
+    """A rubber band on a hanging femur pulls it down as the ground pressing that knee would
+    (the lifted robot's support goes past flipped_support); a robot on its back lies on at
+    least three knees, so with the others hanging it reads unloaded, not flipped."""
+    r = TrunkSensor(ROBOT).read(measured_under(hanging_but(pulled)), STAND, ALL_LEGS)
+    assert r.support <= LIMITS.flipped  # the old rule read this as flipped
+    assert r.third_pressed == pytest.approx(-0.05, abs=0.01)  # the third most pressed leg hangs
+    assert classify(r, LIMITS) is TrunkState.UNLOADED
+    assert r.as_fields()["third_pressed"] == round(r.third_pressed, 3)
+
+
+def test_the_same_push_on_three_knees_reads_flipped():
+    r = TrunkSensor(ROBOT).read(measured_under(hanging_but({0: 0.2, 2: 0.2, 4: 0.2})), STAND, ALL_LEGS)
+    assert r.support == pytest.approx(-0.75, abs=0.03) and r.third_pressed == pytest.approx(-0.2, abs=0.01)
+    assert classify(r, LIMITS) is TrunkState.FLIPPED
+    # fewer than three legs on the ground can never read flipped
+    two = TrunkSensor(ROBOT).read(measured_under(hanging_but({0: 0.5, 2: 0.5})), STAND, [k in (0, 2) for k in range(6)])
+    assert two.support <= LIMITS.flipped and two.third_pressed == math.inf
+    assert classify(two, LIMITS) is TrunkState.UNLOADED and two.as_fields()["third_pressed"] is None
+
+
 def test_feet_drawn_up_above_the_belly_read_on_its_belly():
     sensor = TrunkSensor(ROBOT)
     belly = -ROBOT.body_size[2] / 2

@@ -27,6 +27,7 @@ GOOD = [
     "torque_limit:tibia:0.5",
     "delay:all:0.02",
     "offset:LR.femur:-0.03",
+    "reading_offset:RF.tibia:0.04",
 ]
 
 
@@ -146,6 +147,16 @@ def test_offset_shows_in_the_reading_not_in_the_tracking(vanilla):
     # The servo regulates its (offset) reading onto the goal: the link runs 0.05 rad short.
     assert np.mean(true[50:, 0] - vanilla[0][50:, 0]) == pytest.approx(-0.05, abs=0.006)
     assert np.mean(measured[50:, 0] - vanilla[1][50:, 0]) == pytest.approx(0.0, abs=0.006)
+
+
+def test_a_reading_offset_shows_in_the_reading_and_not_in_the_link(vanilla):
+    """The other meaning of an offset: the host reads the angle shifted, the servo's loop holds
+    the true one, so at rest the reading sits off the goal by the offset (issue 15, item 3)."""
+    true, measured = _trajectory(["reading_offset:LF.coxa:0.05"])
+    assert np.mean(true[50:, 0] - vanilla[0][50:, 0]) == pytest.approx(0.0, abs=0.006)
+    assert np.mean(measured[50:, 0] - vanilla[1][50:, 0]) == pytest.approx(0.05, abs=0.006)
+    world = World(ROBOT, block=True, effects=[parse_effect("reading_offset:LF.coxa:0.05")])
+    assert world.servos.reading_offset[0] == pytest.approx(0.05) and world.servos.encoder_offset[0] == 0.0
 
 
 def test_effects_go_into_the_generated_model():
