@@ -34,11 +34,12 @@ from gait.robot import JOINT_NAMES
 KIND = "oe"
 _ESTIMATOR_IDS = itertools.count()  # keys of a worker's legs: ids of live objects get reused
 LIFT_OFF_TICKS = 25  # swing ticks before the first re-anchor: the foot is still unloading
-# Descent ticks a joint must read beyond its free levels the way no contact turns it (in all,
-# not a one-tick spike) before the push test is off for the rest of the swing. A bump's edge turns the tibia so too,
-# but its push shows within 3 ticks of that (tests/estimator/test_oe_own_levels.py, a push twice
-# as much inward as up); a leg whose model no longer fits shows it for tens of ticks (rubber(t)
-# after a change, contact benchmark: median 8 ticks before the push test's false alarm).
+# Descent ticks a joint must read beyond its free levels the way no contact turns it (in all, so
+# not a one-tick spike) before the push test is off for the rest of the swing. A bump's edge
+# turns the tibia so too, but its push shows within 3 ticks of that (tests/estimator/
+# test_oe_own_levels.py, a push twice as much inward as up); a leg whose model no longer fits
+# shows it for tens of ticks (rubber(t) after a change, contact benchmark: a median of 8 ticks
+# before the push test's false alarm).
 PUSH_MISMATCH_TICKS = 4
 
 
@@ -139,19 +140,19 @@ class _LegState:
 
     def mismatch(self) -> float | None:
         """This swing's free descent for `oe_decision.widening` at the leg's next swing: how far
-        beyond what its levels were set on it went, its largest contact-way sample over r_max /
-        R_MAX_SAFETY and its largest CUSUM over h / H_SAFETY (on the levels it decided on, so a
-        widened swing that still went beyond them widens the next one further), worst channel;
-        None if it never descended or detected nothing (a missed contact could be anywhere in it)."""
+        beyond what its levels (as the model has them, unwidened) were set on it went, its largest
+        contact-way sample over r_max / R_MAX_SAFETY and its largest CUSUM over h / H_SAFETY,
+        worst channel; None if it never descended or detected nothing (a missed contact could be
+        anywhere in it)."""
         if self.base is None or not self.contact:
             return None
-        drift, h, r_max, push = self.levels
+        drift, h, r_max, push = self.base
         free = 0.0
         for c in range(3):
             free = max(free, R_MAX_SAFETY * self.free[c] / r_max[c], H_SAFETY * self.free_cusum[c] / h[c])
         if push is not None:
             free = max(free, R_MAX_SAFETY * self.free[3] / push[2], H_SAFETY * self.free_cusum[3] / push[1])
-        return free * self.widening
+        return free
 
 
 def _med3(a: float, b: float, c: float) -> float:
