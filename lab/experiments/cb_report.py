@@ -164,8 +164,8 @@ def _sudden_change_md(doc: dict) -> str:
     def part(p):
         if not p:
             return "n/a"
-        return (f"{_pct(p['recall'])}, {p['premature']} premature ({fmt(p['premature_per_100_swings'], 3)} / 100), "
-                f"median {fmt(p['median_latency'], 3)}")
+        return (f"{p['swings']} swings: {_pct(p['recall'])}, {p['premature']} premature "
+                f"({fmt(p['premature_per_100_swings'], 3)} per 100), median {fmt(p['median_latency'], 3)}")
 
     rows = []
     for r in sc["rows"]:

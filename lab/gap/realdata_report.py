@@ -384,7 +384,7 @@ def markdown(record: dict) -> str:
         L.append(f"| {t['set']} | {t['change']} | {exp} | {verdict} | {_mrad(d['gap_before_rad'])} -> "
                  f"{_mrad(d['gap_after_rad'])} | {_pct(d['shrink'])} | {named} |")
     L += ["", "<details><summary>The exact commands (run from a folder holding the data sets; `D` is relative to "
-          "`--realdata`)</summary>", "", "```sh"] + record["commands"] + ["```", "", "</details>", "", END]
+          "`--realdata`)</summary>", "", "```text"] + record["commands"] + ["```", "", "</details>", "", END]
     return "\n".join(L)
 
 
