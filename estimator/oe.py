@@ -34,12 +34,12 @@ from gait.robot import JOINT_NAMES
 KIND = "oe"
 _ESTIMATOR_IDS = itertools.count()  # keys of a worker's legs: ids of live objects get reused
 LIFT_OFF_TICKS = 25  # swing ticks before the first re-anchor: the foot is still unloading
-# Descent ticks a joint must read beyond its free levels the way no contact turns it (in all, so
-# not a one-tick spike) before the push test is off for the rest of the swing. A bump's edge
-# turns the tibia so too, but its push shows within 3 ticks of that (tests/estimator/
-# test_oe_own_levels.py, a push twice as much inward as up); a leg whose model no longer fits
-# shows it for tens of ticks (rubber(t) after a change, contact benchmark: a median of 8 ticks
-# before the push test's false alarm).
+# Descent ticks on which a joint reads beyond its free levels the way no contact turns it while
+# the push reads up (in all, so not a one-tick spike) before the push test is off for
+# the rest of the swing. A bump's edge turns the tibia so too, but its push shows within 3 ticks
+# of that (tests/estimator/test_oe_own_levels.py, a push twice as much inward as up); a leg whose
+# model no longer fits shows it for tens of ticks (rubber(t) after a change, contact benchmark:
+# a median of 8 ticks before the push test's false alarm).
 PUSH_MISMATCH_TICKS = 4
 
 
@@ -74,11 +74,11 @@ class _LegState:
         self.s3 = [0.0, 0.0, 0.0, 0.0]
         self.free = [0.0, 0.0, 0.0, 0.0]  # largest contact-way sample of the free descent
         self.free_cusum = [0.0, 0.0, 0.0, 0.0]  # and its largest CUSUM
-        self.off_ticks = 0  # descent ticks a joint read off its model the way no contact turns it
+        self.off_ticks = 0  # descent ticks a joint read off its model while the push read up (see update)
         self.base = None  # (drift, h, r_max, push) the swing's levels, as the model has them
         self.levels = None  # the same, widened (`oe_decision.widening`): what the descent decides on
         self.widening = 1.0
-        self.push_off = False  # the push test suspended: the descent showed the model does not fit
+        self.push_off = False  # the push test off: the descent showed the model does not fit
         self.contact = False
         self.spike_seen = False  # a one-tick reading spike was seen in this swing
         self.ticks = 0
@@ -347,7 +347,8 @@ class FreeRunEstimator:
 
     def push_suspended(self, leg: int) -> bool:
         """Whether the push test of `leg`'s current descent is off: the descent showed a residual
-        the way no contact turns a joint, beyond its free levels (the model does not fit)."""
+        the way no contact turns a joint, beyond its free levels, while the push read up (the
+        model does not fit; see `update`)."""
         st = self._legs.get(leg)
         return st is not None and st.push_off
 
@@ -492,13 +493,14 @@ class FreeRunEstimator:
                 if confirm_step(st, 3, p, reach, push[0], push[1], push[2], persist):
                     contact = True
                 # The push reads both joints as one force, which only holds where the model fits
-                # the leg: once this descent has shown a joint's residual the way no contact turns
-                # it, beyond the largest free one its levels were set on, on PUSH_MISMATCH_TICKS
-                # ticks (a bump's edge turns the tibia so too, but its push shows sooner), the
-                # push test is off for the rest of the swing (docs/design/oe-estimator.md,
-                # "A leg suddenly off its model").
+                # the leg: once this descent has shown, on PUSH_MISMATCH_TICKS ticks, a joint's
+                # residual the way no contact turns it, beyond the largest free one its levels were
+                # set on, while the push read up, the push test is off for the rest of the swing. A
+                # bump's edge turns the tibia so too, but its push shows sooner; a misfit that the
+                # other joint's cancels in the push (a band on each: the femur's lead reads down)
+                # leaves the test on (docs/design/oe-estimator.md, "A leg suddenly off its model").
                 base_r_max = st.base[2]
-                if R_MAX_SAFETY * d[1] < -base_r_max[1] or R_MAX_SAFETY * d[2] < -base_r_max[2]:
+                if p > 0.0 and (R_MAX_SAFETY * d[1] < -base_r_max[1] or R_MAX_SAFETY * d[2] < -base_r_max[2]):
                     st.off_ticks += 1
                     if st.off_ticks >= PUSH_MISMATCH_TICKS:
                         st.push_off = True

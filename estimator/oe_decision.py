@@ -292,8 +292,7 @@ def upward_push_reach(r, w, th, a_f: float, a_t: float) -> tuple:
     cft = math.cos(th[1] + th[2])
     kf = -cft / ct
     kt = -(a_f * math.sin(th[1]) / a_t - cft) / ct
-    return (r[1] * kf + r[2] * kt,
-            abs(kf) * (abs(w[1]) + RAD_PER_TICK) + abs(kt) * (abs(w[2]) + RAD_PER_TICK))
+    return r[1] * kf + r[2] * kt, abs(kf) * (abs(w[1]) + RAD_PER_TICK) + abs(kt) * (abs(w[2]) + RAD_PER_TICK)
 
 
 def _quantile(values: list[float], q: float) -> float:

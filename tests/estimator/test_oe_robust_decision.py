@@ -141,7 +141,7 @@ def run_started(est, goals, meas):
 
 def test_the_push_test_is_off_for_a_descent_that_shows_the_model_does_not_fit():
     """Femur and tibia both turned the way no contact turns them, beyond anything free motion
-    showed: the push test (both joints read as one force) would take it for a push up; it is off
+    showed, and the push test (both joints read as one force) takes it for a push up: it is off
     for that swing, and on again for the next, whose foot it sees held at once."""
     est = adapted_estimator(40)
     est.adaptation(0).finish()
@@ -228,3 +228,38 @@ def test_a_leg_that_stays_as_trained_sees_no_change():
     for s in range(60):
         touching_down(est, TRAINED, s)
     assert est.adaptation(0).stats.get("changes", 0) == 0, est.adaptation(0).stats
+
+
+def test_a_free_descent_beyond_the_levels_widens_the_next_swing_until_one_stays_within():
+    """The levels scale as the residual does: after a swing whose free descent (before its
+    touchdown) went beyond what the levels were set on, the next swing decides on levels wider by
+    as much; after a swing that stayed within them, on its own again. A touchdown is still seen
+    in time on the widened levels."""
+    est = FreeRunEstimator(MODEL, adapt=False)
+    drift, h, r_max = (np.array(v) for v in est.levels(0))
+    lever = default_lever()
+
+    def touchdown(seed, lean=0.0, at=30):
+        """A swing held from descent tick `at` on; on descent ticks 10-19 the femur reads `lean`
+        x its drift the way a contact turns it (a leg its model no longer fits: not enough to stop
+        it)."""
+        q0, goals, meas = swing(TRAINED, seed)
+        meas = meas.copy()
+        sign = np.sign(lever.directions(meas[ASCENT + 10])[1])
+        meas[ASCENT + 10:ASCENT + 20, 1] += sign * lean * drift[1]  # measured above the model: contact-way
+        meas[ASCENT + at:, 1:] = meas[ASCENT + at, 1:]
+        return descent_detection(est, q0, goals, meas)
+
+    assert touchdown(50) is not None and est.widening(0) == 1.0
+    hit = touchdown(51, lean=0.9)  # within the drift: the free descent stays within the levels
+    assert hit is not None and hit >= 30 and est.widening(0) == 1.0
+    # over the drift for ten ticks: its CUSUM beyond the largest free one (h / H_SAFETY), not over h
+    hit = touchdown(52, lean=1.0 + 0.85 * h[1] / 10 / drift[1])
+    assert hit is not None and hit >= 30, hit
+    hit = touchdown(53)  # the next swing: wider levels, its touchdown still in time
+    w = est.widening(0)
+    assert w > 1.2, w
+    np.testing.assert_allclose(est.decision_levels(0)[1], w * h)
+    assert 30 <= hit <= 30 + LATENCY_BUDGET, hit
+    touchdown(54)
+    assert est.widening(0) == 1.0  # the last free descent stayed within: its own levels again
