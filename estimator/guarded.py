@@ -5,8 +5,9 @@ budget must never stop the robot or cost a deadline: that leg's call is answered
 threshold estimator in the same tick, and the leg stays on it until re-armed. The reason is
 kept per leg for telemetry and reported once through `on_fallback`. Per leg, because the
 estimators keep their state per leg. Budget: CPU time per `update`, `k` over `budget_ns`
-among the leg's last `n` calls, or one over `hard_ns`, falls back; `start_swing` is guarded
-for exceptions only.
+among the leg's last `n` calls, or `hard_k` over `hard_ns` among its last `hard_n`, falls back;
+`start_swing` is guarded for exceptions only. One call over the hard limit is not enough: on a
+shared or virtual host, time stolen from the vCPU is charged to the thread that was running.
 
 Why per leg, and the budget's numbers: docs/design/estimator-guard.md.
 """
@@ -33,6 +34,8 @@ class GuardPolicy:
     k: int = 3
     n: int = 20
     hard_ns: int = 2_000_000
+    hard_k: int = 3
+    hard_n: int = 200
 
     def __post_init__(self):
         if not 0 < self.budget_ns <= self.hard_ns:
@@ -40,6 +43,9 @@ class GuardPolicy:
                              f"got {self.budget_ns / 1e3:g} us")
         if not 1 <= self.k <= self.n:
             raise ValueError(f"need 1 <= k <= n for the over-budget rule, got k={self.k}, n={self.n}")
+        if not 1 <= self.hard_k <= self.hard_n:
+            raise ValueError(f"need 1 <= hard_k <= hard_n for the hard-limit rule, got hard_k={self.hard_k}, "
+                             f"hard_n={self.hard_n}")
 
     @classmethod
     def from_budget_us(cls, budget_us: float) -> "GuardPolicy":
@@ -71,6 +77,10 @@ class GuardedEstimator:
         self._ring = [[False] * policy.n for _ in range(N_LEGS)]
         self._pos = [0] * N_LEGS
         self._over = [0] * N_LEGS
+        # per leg: its update count, and the counts of its last hard_k updates over the hard limit
+        self._calls = [0] * N_LEGS
+        self._hard = [[-policy.hard_n] * policy.hard_k for _ in range(N_LEGS)]
+        self._hard_pos = [0] * N_LEGS
         self.cost = UpdateCost(N_LEGS)  # CPU per update, per leg (telemetry, benchmarks)
 
     # --- the ContactEstimator protocol -------------------------------------------------------
@@ -126,8 +136,14 @@ class GuardedEstimator:
 
     def _timed(self, leg: int, elapsed_ns: int) -> str | None:
         p = self.policy
+        self._calls[leg] = call = self._calls[leg] + 1
         if elapsed_ns > p.hard_ns:
-            return f"one update took {elapsed_ns / 1e3:.0f} us of CPU (hard limit {p.hard_ns / 1e3:.0f} us)"
+            hard, j = self._hard[leg], self._hard_pos[leg]
+            hard[j] = call
+            self._hard_pos[leg] = j = (j + 1) % p.hard_k
+            if call - hard[j] < p.hard_n:  # hard[j]: the oldest of the last hard_k, this one included
+                return (f"{p.hard_k} of its last {p.hard_n} updates took over the {p.hard_ns / 1e3:.0f} us hard limit "
+                        f"of CPU (last {elapsed_ns / 1e3:.0f} us)")
         over = elapsed_ns > p.budget_ns
         ring, i = self._ring[leg], self._pos[leg]
         self._over[leg] += int(over) - int(ring[i])
@@ -148,3 +164,5 @@ class GuardedEstimator:
         self.reasons[leg] = None
         self._ring[leg] = [False] * self.policy.n
         self._pos[leg] = self._over[leg] = 0
+        self._hard[leg] = [-self.policy.hard_n] * self.policy.hard_k
+        self._hard_pos[leg] = 0

@@ -99,7 +99,7 @@ class DaemonConfig:
     estimator: str = "recommended"
     # estimator.guarded.GuardPolicy: CPU per leg update before the leg falls back to threshold
     estimator_budget_us: float = 300.0  # k=3 of a leg's last n=20 updates over it
-    estimator_hard_limit_us: float = 2000.0  # one update over it
+    estimator_hard_limit_us: float = 2000.0  # 3 of a leg's last 200 updates over it fall back
     fifo: bool | None = None  # None = try, degrade with a warning if refused
     rt_priority: int = 45  # below the kernel's threaded IRQs at 50 (reference 2.1)
     rt_cpu: int | None = None
@@ -150,7 +150,7 @@ class DaemonConfig:
         if self.estimator_budget_us > self.estimator_hard_limit_us:
             raise ConfigError(f"estimator: the budget ({self.estimator_budget_us:g} us: [estimator] budget_us or "
                               f"--estimator-budget-us) exceeds hard_limit_us ({self.estimator_hard_limit_us:g} us); "
-                              "one update over the hard limit falls back at once, so the budget must not be above it")
+                              "updates over the hard limit fall back sooner, so the budget must not be above it")
         try:
             check_endpoint(self.command_endpoint, allow_remote=self.allow_remote, what="command endpoint")
             check_endpoint(self.telemetry_endpoint, allow_remote=self.allow_remote, what="telemetry endpoint")

@@ -10,10 +10,11 @@ dynamixel-sdk. This process is only a client: it stands the robot up, keeps a wa
 topics. If a safety layer stops the robot, it is stood up again and the walk goes on: the soak
 counts those stops and checks that each one is explained by a `safety` event.
 
-Result `scarab-bench-soak/2`: ticks, loop jitter p50/p99/p99.9/max and overruns from the tick
+Result `scarab-bench-soak/3`: ticks, loop jitter p50/p99/p99.9/max and overruns from the tick
 telemetry, stale/lost samples, events by name, every safety action with what it saw, stops not
 explained by a safety event, crashes (a process exiting on its own, a nonzero exit after
-SIGTERM, the ERROR state), estimator fallbacks by cause, and a verdict: the loop against the
+SIGTERM, the ERROR state), estimator fallbacks by cause, the estimator's CPU per leg update
+(p50/p99/max) beside the host's own tail of that clock, and a verdict: the loop against the
 host's floor measured right before and right after the soak (judged with SCHED_FIFO only).
 """
 from __future__ import annotations
@@ -31,7 +32,7 @@ from typing import Callable
 import msgpack
 import numpy as np
 
-SCHEMA = "scarab-bench-soak/2"
+SCHEMA = "scarab-bench-soak/3"
 DEFAULT_FAULTS = "drop=0.01,corrupt=0.01"
 WALK_FRACTION = 0.7  # of the daemon's forward limit
 YAW_RATE = 0.02  # rad/s: a wide circle
@@ -164,7 +165,7 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
     # soak is judged against the floor beside it
     floor_s = min(20.0, seconds / 6.0) if floor_seconds is None else floor_seconds
     spin_us = DaemonConfig().spin_us  # the daemon's own way to wait, as in `bench loop`
-    floor_before = run_floor(floor_s, True, spin_us)
+    floor_before = run_floor(floor_s, True, spin_us, cpu=True)
     tmp = Path(workdir or tempfile.mkdtemp(prefix="scarab-soak-"))
     emu_log, daemon_log = tmp / "emulate.log", tmp / "scarabd.log"
     cmd_ep, tel_ep = f"ipc://{tmp}/command.ipc", f"ipc://{tmp}/telemetry.ipc"
@@ -241,7 +242,7 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
             tally.stop()
     if daemon_exit not in (0, None) and not crashes:
         crashes.append(f"scarabd exited with {daemon_exit} after SIGTERM")
-    floor_after = run_floor(floor_s, True, spin_us)
+    floor_after = run_floor(floor_s, True, spin_us, cpu=True)
     floor = {**adjacent_floor(floor_before, floor_after), "before": floor_before, "after": floor_after}
     if progress:
         progress(1.0)
@@ -261,7 +262,8 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
     over = None if jd["p99"] is None or floor_p99 is None else jd["p99"] - floor_p99
     overrun_rate = tally.overruns / tally.n if tally.n else None
     floor_rate = floor.get("missed_deadline_rate")
-    fallbacks = fallbacks_by_cause(((status or {}).get("estimator") or {}).get("legs") or {})
+    leg_reports = ((status or {}).get("estimator") or {}).get("legs") or {}
+    fallbacks = fallbacks_by_cause(leg_reports)
     checks = {
         "no_crash": not crashes,
         "safety_accounted": not unexplained,
@@ -287,6 +289,13 @@ def run_soak(minutes: float, faults: str = DEFAULT_FAULTS, progress: Callable[[f
                  "host_floor": floor, "jitter_over_floor_p99_us": over,
                  "overrun_rate": overrun_rate, "floor_missed_deadline_rate": floor_rate},
         "estimator_fallbacks": fallbacks,
+        # CPU per leg update (the guard's clock) beside the host's own tail of that clock: a fixed
+        # workload timed the same way in the floor windows before and after
+        "estimator": {"name": ((status or {}).get("estimator") or {}).get("name"),
+                      "update_us": (status or {}).get("estimator_update_us"),
+                      "fallback_reasons": {leg: r["fallback"]["reason"] for leg, r in leg_reports.items()
+                                           if r.get("fallback")},
+                      "host_fixed_work_cpu_us": {w: floor[w].get("fixed_work_cpu_us") for w in ("before", "after")}},
         "events": by_name,
         "safety_actions": {"count": len(actions), "by_action": by_action, "list": actions},
         "unexplained_stops": unexplained,

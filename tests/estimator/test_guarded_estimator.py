@@ -102,12 +102,31 @@ def test_one_slow_call_is_tolerated_k_of_n_fall_back():
     assert [leg for leg, _ in calls] == [0]
 
 
-def test_a_call_beyond_the_hard_limit_falls_back_at_once():
+def test_calls_beyond_the_hard_limit_fall_back_when_they_recur_not_when_the_host_stole_one():
+    """A vCPU the host took away for a few ms charges that time to the thread that was running:
+    a lone update over the hard limit, even one every 200 calls, keeps the model; a model that
+    goes over it 3 times within 200 calls falls back at the third."""
     clock = FakeClock()
     g, _, calls = guarded(GuardPolicy(budget_ns=300_000, hard_ns=2_000_000), clock)
+    ok, hard = 1_000, 2_500_000
+    for _ in range(5):  # isolated: 199 ordinary calls between each two
+        clock.costs = [hard] + [ok] * 199
+        assert all(is_model(g.update(4, GOAL, FREE, True)) for _ in range(200))
+    clock.costs = [hard] + [ok] * 150 + [hard] + [ok] * 30 + [hard]
+    results = [g.update(4, GOAL, FREE, True) for _ in range(183)]
+    assert all(is_model(r) for r in results[:-1]) and not is_model(results[-1])
+    assert "3 of its last 200 updates took over the 2000 us hard limit of CPU (last 2500 us)" == g.reasons[4]
+    assert [leg for leg, _ in calls] == [4]
+
+
+def test_with_a_hard_limit_of_one_call_the_first_call_over_it_falls_back():
+    clock = FakeClock()
+    g, _, calls = guarded(GuardPolicy(hard_k=1), clock)
     clock.costs = [2_500_000]
     assert not is_model(g.update(4, GOAL, FREE, True))
     assert "hard limit" in g.reasons[4] and len(calls) == 1
+    with pytest.raises(ValueError, match="hard_k <= hard_n"):
+        GuardPolicy(hard_k=5, hard_n=4)
 
 
 def test_rearm_takes_effect_at_the_next_swing_start():

@@ -1,5 +1,5 @@
 """`scarab bench soak`: the daemon walks the robot served by the wire-level emulator with bus
-faults; a short run checks the scarab-bench-soak/2 JSON (the 10-minute run is the lead's, on a
+faults; a short run checks the scarab-bench-soak/3 JSON (the 10-minute run is the lead's, on a
 quiet machine). Bad arguments are one line and exit 2, with no JSON left behind."""
 from __future__ import annotations
 
@@ -65,6 +65,11 @@ def test_a_short_soak_walks_through_bus_faults_without_a_crash_and_accounts_for_
     assert floor["windows"] == 2 and 0.0 <= floor["missed_deadline_rate"] <= 1.0
     assert res["loop"]["jitter_over_floor_p99_us"] == pytest.approx(j["p99"] - floor["jitter_us"]["p99"])
     assert res["checks"]["no_budget_fallbacks"] == (not ({"budget", "hard_limit"} & set(res["estimator_fallbacks"])))
+    est = res["estimator"]  # recommended is the oe: each leg's CPU per update, beside the host's tail of that clock
+    assert est["name"] == "oe" and set(est["update_us"]) == {"LF", "LM", "LR", "RF", "RM", "RR"}
+    assert all(c is None or c["p50_us"] <= c["p99_us"] <= c["max_us"] for c in est["update_us"].values())
+    assert set(est["fallback_reasons"]) == {leg for legs in res["estimator_fallbacks"].values() for leg in legs}
+    assert all(w["n"] > 600 and w["p50"] <= w["p99"] for w in est["host_fixed_work_cpu_us"].values())
     assert res["safety_actions"]["count"] == len(res["safety_actions"]["list"])
     assert res["events"].get("safety", 0) == res["safety_actions"]["count"]
     assert res["verdict"] in ("pass", "fail", "not judged (no SCHED_FIFO)")
