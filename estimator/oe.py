@@ -6,12 +6,15 @@ Per swing: the state is reset from the measurement at swing start and re-anchore
 position, never the velocity) after LIFT_OFF_TICKS, when the foot has unloaded, and at the first
 tick of the descent, the last instant known to be free: the decision then sees only what the
 descent itself does. A swing runs on one model and one set of levels from start to end; an
-adapted leg switches at the next swing start. Decisions, alternatives and measurements:
+adapted leg switches at the next swing start. Off the gait (`scarab detect` on any motion), the
+continuous mode (`update_continuous`) needs no swing boundary and holds a contact only until the
+leg is free again. Decisions, alternatives and measurements:
 docs/design/oe-estimator.md, docs/design/online-adaptation.md.
 """
 from __future__ import annotations
 
 import itertools
+import math
 import pickle
 from array import array
 from dataclasses import dataclass
@@ -21,7 +24,7 @@ import numpy as np
 
 from estimator import model_store
 from estimator.adaptation_worker import AdaptationSetup, AdaptationWorker, LegAdaptationState
-from estimator.freerun import N_FEATURES, GravityShape, LegModel
+from estimator.freerun import E_FULL, N_FEATURES, GravityShape, LegModel
 from estimator.freerun_adapt import MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
 from estimator.oe_decision import (  # noqa: F401 (Calibration, FootLever: part of this module's API)
     DRIFT_QUANTILE, H_SAFETY, R_MAX_SAFETY, Calibration, FootLever, calibrate, confirm_step, default_lever,
@@ -41,6 +44,11 @@ LIFT_OFF_TICKS = 25  # swing ticks before the first re-anchor: the foot is still
 # model no longer fits shows it for tens of ticks (rubber(t) after a change, contact benchmark:
 # a median of 8 ticks before the push test's false alarm).
 PUSH_MISMATCH_TICKS = 4
+CHANNELS = 6  # decision channels per leg: coxa, femur, tibia, upward push; femur, tibia the other way
+BACK = 3  # channel of joint j counted the other way: BACK + j (continuous mode, femur and tibia)
+# Continuous mode: ticks in a row a held contact's one-step residual must stay within the free
+# drift before the flag releases (docs/design/oe-estimator.md, "Continuous mode").
+RELEASE_TICKS = 2
 
 
 class _LegState:
@@ -51,29 +59,34 @@ class _LegState:
     __slots__ = ("th", "w", "last_measured", "r1", "r2", "r3", "cusum", "cusum0", "over1", "over2",
                  "x1", "x2", "x3", "s1", "s2", "s3", "pend", "ref", "reach1", "free", "free_cusum", "off_ticks", "base", "levels",
                  "widening", "push_off", "contact", "spike_seen", "ticks", "checking", "goals", "meas",
-                 "anchor", "descent", "descent_th", "detected", "handed_over")
+                 "anchor", "descent", "descent_th", "detected", "handed_over", "held", "calm", "catchup", "episodes")
 
     def __init__(self, measured: list[float]):
         self.th = list(measured)
         self.w = [0.0, 0.0, 0.0]
         self.last_measured = list(measured)
         self.r1 = self.r2 = self.r3 = None  # the last three residuals: the anchors' spike test
-        # the decision, per channel (coxa, femur, tibia, upward push): `oe_decision.confirm_step`
-        self.cusum = [0.0, 0.0, 0.0, 0.0]
-        self.cusum0 = [0.0, 0.0, 0.0, 0.0]
-        self.over1 = [False, False, False, False]
-        self.over2 = [False, False, False, False]
-        self.x1 = [0.0, 0.0, 0.0, 0.0]
-        self.x2 = [0.0, 0.0, 0.0, 0.0]
-        self.x3 = [0.0, 0.0, 0.0, 0.0]
-        self.pend = [0, 0, 0, 0]  # the last sample jumped out of reach: 1, and showed a contact: 2
-        self.ref = [0.0, 0.0, 0.0, 0.0]  # the sample before it
-        self.reach1 = [0.0, 0.0, 0.0, 0.0]  # the reach it jumped out of
-        self.s1 = [0.0, 0.0, 0.0, 0.0]
-        self.s2 = [0.0, 0.0, 0.0, 0.0]
-        self.s3 = [0.0, 0.0, 0.0, 0.0]
-        self.free = [0.0, 0.0, 0.0, 0.0]  # largest contact-way sample of the free descent
-        self.free_cusum = [0.0, 0.0, 0.0, 0.0]  # and its largest CUSUM
+        # the decision, per channel (coxa, femur, tibia, upward push; the continuous mode's femur
+        # and tibia counted the other way): `oe_decision.confirm_step`
+        self.cusum = [0.0] * CHANNELS
+        self.cusum0 = [0.0] * CHANNELS
+        self.over1 = [False] * CHANNELS
+        self.over2 = [False] * CHANNELS
+        self.x1 = [0.0] * CHANNELS
+        self.x2 = [0.0] * CHANNELS
+        self.x3 = [0.0] * CHANNELS
+        self.pend = [0] * CHANNELS  # the last sample jumped out of reach: 1, and showed a contact: 2
+        self.ref = [0.0] * CHANNELS  # the sample before it
+        self.reach1 = [0.0] * CHANNELS  # the reach it jumped out of
+        self.s1 = [0.0] * CHANNELS
+        self.s2 = [0.0] * CHANNELS
+        self.s3 = [0.0] * CHANNELS
+        self.free = [0.0] * CHANNELS  # largest contact-way sample of the free descent
+        self.free_cusum = [0.0] * CHANNELS  # and its largest CUSUM
+        self.held = False  # continuous mode: a contact is flagged until the leg is free again
+        self.calm = 0  # continuous mode, held: ticks in a row the leg moved as its model does
+        self.catchup = False  # continuous mode, released: the leg still catching up with its goal
+        self.episodes = 0  # continuous mode: contacts detected (each released before the next)
         self.off_ticks = 0  # descent ticks a joint read off its model while the push read up (see update)
         self.base = None  # (drift, h, r_max, push) the swing's levels, as the model has them
         self.levels = None  # the same, widened (`oe_decision.widening`): what the descent decides on
@@ -286,10 +299,14 @@ class FreeRunEstimator:
     (`estimator.adaptation_worker`) and does none in `update`."""
 
     def __init__(self, model: FreeRunModel, *, adapt: bool = True, name: str = KIND,
-                 lever: FootLever | None = None, worker: AdaptationWorker | None = None):
+                 lever: FootLever | None = None, worker: AdaptationWorker | None = None,
+                 continuous: bool = False):
         """worker: run the adaptation in that worker's child process (the daemon), not in
-        slices inside `update` (the lab's lockstep runs, deterministic tick by tick)."""
+        slices inside `update` (the lab's lockstep runs, deterministic tick by tick).
+        continuous: decide on any motion, without swing boundaries (`update_continuous`); the
+        gait's swings keep the default."""
         self.model = model
+        self.continuous = continuous
         lever = lever or default_lever()
         self._a_f, self._a_t = lever.femur, lever.tibia
         self._lf = lever_scale(lever)
@@ -301,6 +318,8 @@ class FreeRunEstimator:
         self._lever = lever
         cal = model.calibration
         self._trained_levels = (cal.drift.tolist(), cal.cusum_h.tolist(), cal.r_max.tolist())
+        # continuous mode: femur and tibia also tested the other way (False: the gait's rule alone)
+        self.both_ways = True
         self._last: dict[int, float] = {}  # per leg: its last detected swing's free-descent mismatch
         self._spiky: set[int] = set()  # legs whose readings have spiked: they decide on two samples
         self._levels: dict[int, tuple] = {}  # per leg, once its adaptation has own levels
@@ -443,6 +462,8 @@ class FreeRunEstimator:
         self._legs[leg] = _LegState([float(v) for v in measured])
 
     def update(self, leg: int, goal: np.ndarray, measured: np.ndarray, checking: bool) -> Estimate:
+        if self.continuous:
+            return self.update_continuous(leg, goal, measured, checking)
         st = self._legs.get(leg)
         if st is None:
             self.start_swing(leg, measured, goal)
@@ -515,6 +536,101 @@ class FreeRunEstimator:
             if ad is not None and ad.busy:
                 ad.work()
         return Estimate(np.array(th), np.array(r), contact)
+
+    def update_continuous(self, leg: int, goal: np.ndarray, measured: np.ndarray, checking: bool) -> Estimate:
+        """One tick of any motion of `leg`, with no swing boundary needed (`scarab detect`): the
+        free run from the last `start_swing` on, the decision on every checked tick, a contact
+        held until the leg is free again. O(1), in floats.
+
+        * Both ways: an obstacle can push a link from any side (a bar above the femur, met as it
+          rises, turns the femur against its foot lever), so femur and tibia are also tested
+          counted the other way (channels BACK + j): a sample beyond r_max, the largest free
+          residual, is a contact; no CUSUM there, where a model that misfits one way would
+          accumulate its misfit into false alarms.
+        * Held: from a detection on, the flag stays and the model tracks the leg: each tick it
+          starts from the last measurement (position; the velocity stays the model's own), so
+          the residual is what one tick of free motion from where the leg is would give. A
+          blocked leg keeps it large (the goal pulls, the leg stays); once it is within the free
+          drift on every checked joint for RELEASE_TICKS ticks in a row, the leg moves as a free
+          one does: the flag releases and the decision restarts from zero, so the next contact
+          is found as the first was.
+        * Catching up: after a release, while a joint is more than E_FULL from its goal (the
+          drive saturated: the leg fell behind while held, the regime the free run fits worst),
+          the model keeps starting from each measurement and the decision runs on that one-tick
+          residual; then the free run goes on from there, re-anchored on the leg.
+        * No lift-off or descent re-anchor: no swing, so no known free instant but the start.
+        * The levels are the trained ones (no widening, no own levels); no adaptation record.
+        Why held rather than sticky: in the gait a detection ends the swing, so the flag never
+        needs to come back; on a continuous trajectory the free run alone would stay off the
+        leg long after lift-off (the leg lags its goal while it catches up)
+        (docs/design/oe-estimator.md, "Continuous mode")."""
+        st = self._legs.get(leg)
+        if st is None:
+            self.start_swing(leg, measured, goal)
+            st = self._legs[leg]
+        model = self._model(leg)
+        y = measured.tolist() if isinstance(measured, np.ndarray) else [float(v) for v in measured]
+        u = goal.tolist() if isinstance(goal, np.ndarray) else [float(v) for v in goal]
+        th = st.last_measured if st.held or st.catchup else st.th
+        v = st.w = model.free_velocities(th, st.w, u)
+        th = st.th = [th[0] + v[0], th[1] + v[1], th[2] + v[2]]
+        r = [th[0] - y[0], th[1] - y[1], th[2] - y[2]]
+        st.ticks += 1
+        st.last_measured = y
+        if not checking:
+            return Estimate(np.array(th), np.array(r), st.held)
+        drift, h, r_max = self._trained_levels
+        if st.held:
+            calm = True
+            for j in self._checked:
+                if r[j] > drift[j] or -r[j] > drift[j]:
+                    calm = False
+            st.calm = st.calm + 1 if calm else 0
+            if st.calm >= RELEASE_TICKS:
+                st.held = False
+                st.calm = 0
+                _clear_decision(st)
+                st.catchup = True
+            return Estimate(np.array(th), np.array(r), st.held)
+        if st.catchup:
+            caught = True
+            for j in range(3):
+                e = u[j] - y[j]
+                if e > E_FULL or -e > E_FULL:
+                    caught = False
+            if caught:
+                st.catchup = False
+        persist = leg in self._spiky
+        d = lever_signed_reach(r, v, th, self._lf, self._a_f, self._a_t)
+        contact = False
+        for j in self._checked:
+            if confirm_step(st, j, d[j], d[j + 3], drift[j], h[j], r_max[j], persist):
+                contact = True
+            # the other way: a blow beyond the largest free residual only (no accumulation)
+            if j and self.both_ways and confirm_step(st, BACK + j, -d[j], d[j + 3], drift[j], math.inf, r_max[j],
+                                                     persist):
+                contact = True
+        if contact:
+            st.held = True
+            st.calm = 0
+            st.episodes += 1
+        return Estimate(np.array(th), np.array(r), contact)
+
+    def episodes(self, leg: int) -> int:
+        """Continuous mode: contacts of `leg` detected since its last `start_swing`."""
+        st = self._legs.get(leg)
+        return 0 if st is None else st.episodes
+
+
+def _clear_decision(st: _LegState) -> None:
+    """Every channel's decision state back to that of a fresh start, in place (no allocation)."""
+    for c in range(CHANNELS):
+        st.cusum[c] = st.cusum0[c] = 0.0
+        st.x1[c] = st.x2[c] = st.x3[c] = 0.0
+        st.s1[c] = st.s2[c] = st.s3[c] = 0.0
+        st.over1[c] = st.over2[c] = False
+        st.pend[c] = 0
+        st.ref[c] = st.reach1[c] = 0.0
 
 
 # --- swings recorded in the air: calibrating a model on the robot's own free motion -------------

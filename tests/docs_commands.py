@@ -67,7 +67,7 @@ RULES = (
     Rule(r"^scarab emulate\b", Kind.LONG, "serves the emulated bus until Ctrl-C"),
     Rule(r"^scarab (walk|bench world)\b", Kind.SLOW, "a walk or the world benchmark: ~13 s"),
     Rule(r"^scarab (bench|experiment)\b", Kind.LONG, "a benchmark or an experiment: minutes"),
-    Rule(r"^scarab realities (withheld|contact)\b", Kind.LONG, "a suite in every reality: tens of minutes"),
+    Rule(r"^scarab realities (withheld|contact|detect)\b", Kind.LONG, "a suite in every reality: minutes to tens of minutes"),
     Rule(r"^scarab collect --dataset (?!T\d|triangle)", Kind.LONG,
          "a Table 3 dataset (~30 s) and the models trained on it (~1 min): kept out of the test suite"),
     Rule(r"^scarab train\b.*--kind (oe|recommended)\b", Kind.SLOW, "oe training: a fit of the free-run model"),

@@ -1,10 +1,16 @@
 """`scarab train | detect`: train an estimator model on contact-free logs, run one over a log.
 
   scarab train LOG... --kind KIND [--history N] [--leg LF] [--air-swings N] -o MODEL [--json PATH]
-  scarab detect LOG --estimator SPEC [--leg LF] [--sum-threshold RAD] [--restart-every N] --json PATH
+  scarab detect LOG --estimator SPEC [--leg LF] [--sum-threshold RAD] [--restart-every N] [--swings] --json PATH
 
 Handlers raise UserError for bad input (one line, exit 2); outputs are written only once
 everything has been computed, each through a temporary file and a rename.
+
+`detect` takes each contiguous segment of the log as one long trajectory of any motion: an
+estimator with a continuous mode (oe) decides on every row without swing boundaries and holds a
+contact flag until the leg is free again; `--swings` takes each segment as one gait swing
+instead (the estimator's gait behaviour: nothing releases). docs/reproduction.md, "Detecting
+contacts in a log".
 
 `train --kind oe` sets the decision levels on held-out windows of the log itself (the model's
 provenance says `log-holdout`); our simulated world enters only when asked, with --air-swings N
@@ -52,6 +58,9 @@ def register(sub) -> None:
     d.add_argument("--sum-threshold", type=float, metavar="RAD",
                    help="decide by sum of |error| over the joints > RAD (the seed's rule) instead of the estimator's")
     d.add_argument("--restart-every", type=int, metavar="TICKS", help="restart the estimator every TICKS rows (a swing)")
+    d.add_argument("--swings", action="store_true",
+                   help="take each log segment as one gait swing (a detection is final, as in the gait) instead of "
+                        "one continuous trajectory (the default: a contact flag releases once the leg is free again)")
     d.add_argument("--json", metavar="PATH", help="write the scarab-detect/1 result")
     d.set_defaults(func=cmd_detect)
 
@@ -211,7 +220,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_detect(args) -> int:
-    from lab.experiments.replay import replay, score
+    from lab.experiments.replay import episodes, free_rows_flagged, replay, runs, score, set_continuous
     from estimator.registry import EstimatorSpecError, make_estimator
     from gait.robot import LEG_NAMES
 
@@ -228,6 +237,8 @@ def cmd_detect(args) -> int:
         estimator = make_estimator(args.estimator, robot)
     except EstimatorSpecError as exc:
         raise UserError(f"--estimator: {exc}") from None
+    continuous = not args.swings and set_continuous(estimator)
+    mode = "continuous" if continuous else "swings"
     legs = log.legs()
     if not legs:
         legs = (args.leg or "LF",)
@@ -248,7 +259,10 @@ def cmd_detect(args) -> int:
         results.append({
             "leg": leg, "rows": len(part), "flagged_rows": int(len(flagged)),
             "first_flag_t": float(part.t[flagged[0]]) if len(flagged) else None,
+            "flag_runs": [[int(a), int(b)] for a, b in runs(r.flag)],
             "score": sc,
+            "episodes": None if truth is None else episodes(r.flag, truth),
+            "free_rows_flagged": None if truth is None else free_rows_flagged(r.flag, truth),
             "t": part.t.tolist(),
             "expected": np.round(r.expected, 6).tolist(),
             "error": np.round(r.error, 6).tolist(),
@@ -265,12 +279,17 @@ def cmd_detect(args) -> int:
                      f"{'n/a' if lat is None else f'{lat:g} ticks'}, sustained recall {100 * sc['sustained_recall']:.0f} %")
         if sc is not None:
             line += f", false alarms {sc['false_alarms']}"
+            fr = results[-1]["free_rows_flagged"]
+            if continuous and fr["free_rows"]:
+                rel = [ep["release"] for ep in results[-1]["episodes"] if ep["release"] is not None]
+                line += (f", free rows flagged {100 * fr['fraction']:.1f} %"
+                         + (f", release after {int(np.median(rel))} rows (median)" if rel else ""))
         print(line)
     if args.json:
         write_json_atomic(args.json, {
             "schema": DETECT_SCHEMA, "log": str(args.log), "log_sha256": log.sha256(),
             "estimator": args.estimator, "joints": list(log.joints),
             "decision": "estimator" if args.sum_threshold is None else f"sum_abs_error>{args.sum_threshold:g}",
-            "restart_every": args.restart_every, "legs": results,
+            "restart_every": args.restart_every, "mode": mode, "legs": results,
         })
     return 0

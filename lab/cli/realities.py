@@ -7,6 +7,9 @@ one's world is (lab/realities, docs/design/test-realities.md).
 `scarab realities contact [--realities R ...] [--quick] [--no-ours] --json PATH [--markdown PATH]
 [--cache DIR]`: the contact benchmark (oe and the seed's linear regressor) in each reality.
 
+`scarab realities detect [--realities R ...] [--no-ours] --json PATH [--markdown PATH] [--dir DIR]`:
+oe trained on free motion only, `scarab detect` on continuous contact trials (lab/cli/realities_detect.py).
+
 REALITY is FAMILY (instance 0), FAMILY#N, or all."""
 from __future__ import annotations
 
@@ -41,6 +44,9 @@ def register(sub) -> None:
     c.add_argument("--json", required=True, metavar="PATH", help="write the scarab-realities-contact/1 result")
     c.add_argument("--markdown", metavar="PATH", help="also write the table")
     c.set_defaults(func=cmd_contact)
+    from lab.cli import realities_detect  # lab/experiments/continuous_trials.py
+
+    realities_detect.register(rs)
 
 
 def _realities(texts):

@@ -2,7 +2,8 @@
 
 `replay` drives a `ContactEstimator` exactly as the gait engine does (gait/contact.py): at row k
 it gets the goal in force during the last tick, set[k-1], and the position just read, meas[k];
-each contiguous segment of the log is one swing. `score` compares the per-row flags with the
+each contiguous segment of the log is one swing, or, for an estimator in its continuous mode
+(`set_continuous`), one long trajectory of any motion. `score` compares the per-row flags with the
 log's ground truth (evaluation only; the estimator never sees it): events, recall and latency,
 recall_within, sustained_recall, false alarms.
 
@@ -34,12 +35,29 @@ class Replay:
         return np.abs(self.error).sum(axis=1)
 
 
+def set_continuous(estimator, on: bool = True) -> bool:
+    """Put every estimator inside `estimator` that has a continuous mode (`oe`: no swing
+    boundaries, a contact held until the leg is free again) into it, or out of it; through a
+    per-leg router (`estimators`) and a guard (`inner`). Whether any had one."""
+    found = False
+    for e in getattr(estimator, "estimators", ()):
+        found = set_continuous(e, on) or found
+    inner = getattr(estimator, "inner", None)
+    if inner is not None:
+        found = set_continuous(inner, on) or found
+    if hasattr(estimator, "continuous"):
+        estimator.continuous = on
+        found = True
+    return found
+
+
 def replay(estimator: ContactEstimator, log: JointLog, leg: str, *, restart_every: int | None = None,
            restart_rows=(), sum_threshold: float | None = None) -> Replay:
     """Run `estimator` over the rows of one leg's log (see the module docstring). Swings start
     at each segment's first row, every `restart_every` rows after it, and at `restart_rows`.
     `sum_threshold`: decide by the seed's rule, sum_j |error_j| > threshold (section 5.9),
-    instead of the estimator's own decision."""
+    instead of the estimator's own decision. An estimator in its continuous mode
+    (`set_continuous`) takes each segment as one long trajectory."""
     if tuple(log.joints) != JOINT_NAMES:
         raise ValueError(f"a leg estimator needs joints {','.join(JOINT_NAMES)}; the log has {','.join(log.joints)}")
     if len(log.legs()) > 1:
@@ -121,3 +139,30 @@ def score(flag: np.ndarray, truth: np.ndarray, *, within: int = WITHIN_TICKS, gr
         "contact_free_rows": int(free.sum()),
         "event_rows": [[int(s), int(e)] for s, e in events],
     }
+
+
+def episodes(flag: np.ndarray, truth: np.ndarray, *, grace: int = GRACE_TICKS,
+             merge_gap: int = MERGE_GAP) -> list[dict]:
+    """Per contact episode (an event of `score`): its rows [start, end], `latency` (first flag
+    from its first row to `grace` rows past its last, minus its first row; None: missed) and
+    `release` (rows still flagged after its last row before the first unflagged one; None: the
+    log ends flagged or in contact)."""
+    flag, truth = np.asarray(flag, dtype=bool), np.asarray(truth, dtype=bool)
+    n = len(flag)
+    out = []
+    for s, e in contact_events(truth, merge_gap):
+        hits = np.flatnonzero(flag[s : min(n, e + grace + 1)])
+        off = np.flatnonzero(~flag[e + 1 :])
+        out.append({"rows": [int(s), int(e)], "latency": int(hits[0]) if len(hits) else None,
+                    "release": int(off[0]) if len(off) and len(hits) else None})
+    return out
+
+
+def free_rows_flagged(flag: np.ndarray, truth: np.ndarray) -> dict:
+    """Flags on the rows where the leg touched nothing, counted every one (no grace after an
+    episode: the release lag counts here), next to `score`'s false_alarm_rows (which leaves out
+    the `grace` rows after each episode)."""
+    flag, truth = np.asarray(flag, dtype=bool), np.asarray(truth, dtype=bool)
+    free = ~truth
+    return {"free_rows": int(free.sum()), "flagged": int(flag[free].sum()),
+            "fraction": float(flag[free].mean()) if free.any() else None}

@@ -173,3 +173,48 @@ def test_train_on_several_logs_and_leg_selection(tmp_path, work, scarab, error_l
     assert summary["rows"] == 2 * n and summary["training"]["samples"] == 2 * (n - 2)  # no window spans the join
     assert scarab("train", work / "free.csv", "--kind", "linear", "--leg", "RR", "-o", tmp_path / "q") == 2
     assert "no rows of leg RR" in error_line()
+
+
+@pytest.fixture(scope="module")
+def trial_work(tmp_path_factory, scarab):
+    """oe trained on free motion at the trials' foot speed, and a foot plate met by the circle
+    three times without a stop (lab/experiments/continuous_trials.py)."""
+    from lab.datasets import write_dataset
+    from lab.experiments.continuous_trials import TRIALS, collect_trial
+
+    d = tmp_path_factory.mktemp("continuous")
+    assert scarab("collect", "--targets", 150, "--step", "3mm", "--seed", 1, "-o", d / "free3.csv") == 0
+    assert scarab("train", d / "free3.csv", "--kind", "oe", "--air-swings", 0, "-o", d / "free3.oe") == 0
+    write_dataset(d / "T3.csv", collect_trial(next(t for t in TRIALS if t.name == "T3")))
+    return d
+
+
+def test_detect_takes_a_segment_as_one_continuous_trajectory(trial_work, scarab):
+    d = trial_work
+    assert scarab("detect", d / "T3.csv", "--estimator", f"oe:{d / 'free3.oe'}", "--json", d / "c.json") == 0
+    out = json.loads((d / "c.json").read_text())
+    assert out["mode"] == "continuous"
+    leg = out["legs"][0]
+    assert len(leg["contact"]) == leg["rows"] and set(leg["contact"]) <= {0, 1}
+    eps = leg["episodes"]
+    assert len(eps) == 3 and all(e["latency"] is not None for e in eps)  # each circle's contact
+    assert all(e["release"] is not None for e in eps[:2])  # released after the first two
+    runs = leg["flag_runs"]
+    assert sum(b - a + 1 for a, b in runs) == sum(leg["contact"])
+    fr = leg["free_rows_flagged"]
+    assert fr["free_rows"] == leg["rows"] - sum(leg["ground_truth"]) and fr["fraction"] < 0.1
+
+
+def test_detect_swings_keeps_the_gait_rule(trial_work, scarab):
+    d = trial_work
+    assert scarab("detect", d / "T3.csv", "--estimator", f"oe:{d / 'free3.oe'}", "--swings", "--json", d / "s.json") == 0
+    assert scarab("detect", d / "T3.csv", "--estimator", f"oe:{d / 'free3.oe'}", "--json", d / "c.json") == 0
+    swings, cont = (json.loads((d / f"{n}.json").read_text()) for n in ("s", "c"))
+    assert swings["mode"] == "swings"
+    # as one swing a detection is final: the flag stays on long after the first lift-off
+    assert swings["legs"][0]["free_rows_flagged"]["flagged"] > cont["legs"][0]["free_rows_flagged"]["flagged"]
+
+
+def test_detect_without_a_continuous_mode_says_swings(work, scarab):
+    assert scarab("detect", work / "free.csv", "--estimator", "threshold", "--json", work / "t.json") == 0
+    assert json.loads((work / "t.json").read_text())["mode"] == "swings"

@@ -1,0 +1,45 @@
+"""`scarab realities detect [--realities R ...] [--no-ours] [--dir DIR] --json PATH [--markdown PATH]`:
+per reality, oe trained on free motion only (`--air-swings 0`), then `scarab detect` on
+T1-T6-style continuous trials made in that reality (lab/experiments/continuous_trials.py)."""
+from __future__ import annotations
+
+from scarabd.cliutil import UserError, check_output_path, write_json_atomic, write_text_atomic
+
+
+def register(rs) -> None:
+    d = rs.add_parser("detect", help="oe trained on free motion only, scarab detect on continuous contact trials, "
+                                     "in each reality")
+    d.add_argument("--realities", nargs="+", default=[], metavar="REALITY",
+                   help="generated realities (FAMILY, FAMILY#N, all; default: none, our world only)")
+    d.add_argument("--no-ours", action="store_true", help="leave our own world out")
+    d.add_argument("--dir", default="scarab-realities-detect", help="logs, models and detect results, per reality "
+                                                                    "(kept, reused)")
+    d.add_argument("--json", required=True, metavar="PATH", help="write the scarab-realities-detect/1 result")
+    d.add_argument("--markdown", metavar="PATH", help="also write the table")
+    d.set_defaults(func=cmd_detect)
+
+
+def cmd_detect(args) -> int:
+    import sys
+
+    from lab.experiments import continuous_trials
+    from lab.realities.families import parse_realities
+
+    try:
+        realities = parse_realities(args.realities) if args.realities else []
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    if args.no_ours and not realities:
+        raise UserError("--no-ours leaves nothing to run; name --realities")
+    check_output_path(args.json)
+    if args.markdown:
+        check_output_path(args.markdown)
+    say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
+    out = continuous_trials.run(realities, args.dir, include_ours=not args.no_ours, say=say,
+                                on_reality=lambda partial: write_json_atomic(args.json, partial))
+    table = continuous_trials.markdown_table(out)
+    write_json_atomic(args.json, out)
+    if args.markdown:
+        write_text_atomic(args.markdown, table)
+    print(table, end="")
+    return 0
