@@ -74,6 +74,8 @@ def _effect_sites(joint: str, mass: float, length: float, arm_mass: float) -> tu
         EffectSite("gain", joint, (P("factor", 0.05, 3.0, 1.0, ""),)),  # down to 1/20: a P-gain register set 8x lower
         EffectSite("torque_limit", joint, (P("torque", 0.05, 2.0, 2.0, "N.m"),)),
         EffectSite("delay", "all", (P("delay", 0.0, 0.05, 0.0, "s"),)),
+        # a link offset (the loop closes on the reading; gravity sees the reading minus it),
+        # as the leg plant's `offset`; a reading-only offset is not a candidate here
         EffectSite("offset", joint, (P("offset", -0.1, 0.1, 0.0, "rad"),)),
         EffectSite("stribeck_friction", joint, (P("torque", 0.0, 0.3, 0.0, "N.m"), P("velocity", 0.01, 1.0, 0.2, "rad/s"))),
         EffectSite("load_friction", joint, (P("coefficient", 0.0, 0.5, 0.0, ""),)),

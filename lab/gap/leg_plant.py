@@ -5,7 +5,10 @@
 firmware's compliance curve at 1 kHz, the DC motor line), written for one leg and vectorised over
 the replay segments and effect sets, so a replay of a whole log costs as many numpy steps as one
 segment has physics steps (`lab.gap.leg_physics`). It models the DESIGN 5.3 effects a leg on a
-block can show (no coxa payload: gravity does not load that axis), and with a backlash fits the
+block can show (no coxa payload: gravity does not load that axis) with both offsets, as the
+world means them: `offset`, the link sits off its reading (the loop closes on that reading, so
+only the gravity load moves), and `reading_offset`, only the reported angle is shifted (the loop
+holds the true angle: a constant set-minus-measured bias at rest). With a backlash it fits the
 hidden motor state at a segment's start on the log's rows before it (`_start_state`).
 `--reference` calibrates a torque scale, gear damping and friction, and a transport delay.
 Why a numpy plant, and what each modelling choice was measured against: docs/design/gap-leg-plant.md.
@@ -50,7 +53,8 @@ class _Folded:
     spring_k: np.ndarray  # (3,)
     spring_moment: np.ndarray  # (3,) sum k * rest
     play: np.ndarray  # (3,) rad of backlash
-    offset: np.ndarray  # (3,) rad the sensor reads off
+    offset: np.ndarray  # (3,) rad the link sits off its reading (loop and sensor agree: a slipped horn)
+    reading_offset: np.ndarray  # (3,) rad added to the reported angle only (the loop holds the true one)
     delay_steps: int
 
 
@@ -130,8 +134,10 @@ class LegPlant:
         for name in JOINT_NAMES:
             out.append(EffectSite("torque_limit", name, (ParamSpec("torque", 0.05, 1.5, 0.5, "N*m"),)))
         out.append(EffectSite("delay", "all", (ParamSpec("delay", 0.0, MAX_DELAY, 0.01, "s"),)))
-        for name in JOINT_NAMES:
+        for name in JOINT_NAMES:  # the link sits off (a slipped horn): only the gravity load shows it
             out.append(EffectSite("offset", name, (ParamSpec("offset", -0.5, 0.5, 0.0, "rad"),)))
+        for name in JOINT_NAMES:  # the reported angle is off, the loop is not: a bias at rest
+            out.append(EffectSite("reading_offset", name, (ParamSpec("offset", -0.5, 0.5, 0.0, "rad"),)))
         return tuple(out)
 
     resolution = RAD_PER_TICK  # the potentiometer's quantum; the diagnosis discounts its noise
@@ -162,7 +168,7 @@ class LegPlant:
         cap = np.full(3, np.inf)
         extra_damping, extra_friction = np.zeros(3), np.zeros(3)
         spring_k, spring_moment = np.zeros(3), np.zeros(3)
-        play, offset = np.zeros(3), np.zeros(3)
+        play, offset, reading_offset = np.zeros(3), np.zeros(3), np.zeros(3)
         delay = cal["delay"]
         for site, values in effects:
             v = [float(x) for x in values]
@@ -200,6 +206,8 @@ class LegPlant:
                 cap[j] = min(cap[j], v[0])
             elif e == "offset":
                 offset[j] += v[0]
+            elif e == "reading_offset":
+                reading_offset[j] += v[0]
             else:
                 raise ValueError(f"the leg plant does not model effect {e!r}")
         b = self._base_leg
@@ -207,7 +215,7 @@ class LegPlant:
         drive = self._motor.drive_gain * cal["torque_scale"] * gain
         return _Folded(leg, tuple(inertia), drive, drive * self._motor.back_emf, cap, cal["damping"],
                        cal["friction"], extra_damping, extra_friction, spring_k, spring_moment, play, offset,
-                       int(round(min(max(delay, 0.0), 2 * MAX_DELAY) / (self.period / self.substeps))))
+                       reading_offset, int(round(min(max(delay, 0.0), 2 * MAX_DELAY) / (self.period / self.substeps))))
 
     # --- simulation ---------------------------------------------------------------------------
     def simulate(self, segments: Sequence[Segment], calibration: Mapping[str, float],
@@ -263,10 +271,12 @@ class LegPlant:
         R = M * S
         out = np.empty((n_max, R, 3))
         out[0] = np.tile(meas0, (M, 1))
-        q = out[0] - p.offset  # link angles
+        q = out[0] - p.offset - p.reading_offset  # link angles
         v = np.tile(vel0, (M, 1))
         q, v, qm, vm = self._start_state(p, q, v, segments, M)
-        run(self, p, goal_ticks, q, v, qm, vm, out)
+        run(self, p, goal_ticks, q, v, qm, vm, out)  # reports link + offset: what the loop reads
+        if p.reading_offset.any():
+            out[1:] += p.reading_offset  # what the host reads
         return [[out[:n, m * S + i].copy() for i, n in enumerate(lengths)] for m in range(M)]
 
     soft_friction = True  # MuJoCo's soft frictionloss (as the world); False: hard stick-slip
@@ -312,14 +322,16 @@ class LegPlant:
                 hq[H - n:H, i], hg[H - n:H, i] = s.before_meas, s.before_set
             first_q, first_g = (s.before_meas[0], s.before_set[0]) if n else (s.meas[0], s.set[0])
             hq[:H - n, i], hg[:H - n, i] = first_q, first_g
+        vh = np.tile(np.array([_initial_velocity(hq[:, i], self.period) for i in range(S)]), (M * K, 1))
         hq = np.tile(hq, (1, M * K, 1))  # rows: guess-major, then set, then segment
+        pk = _repeat(p, K)
+        if pk.reading_offset.any():
+            hq -= pk.reading_offset  # the history as the loop read it (what `run` reports)
         ticks = np.clip(np.rint(CENTER_TICK + self._sign * (np.tile(hg, (1, M * K, 1)) + self._map_offset) / RAD_PER_TICK),
                         0, MAX_TICK)
-        pk = _repeat(p, K)
         frac = np.repeat([g[0] for g in guesses], M * S)[:, None]
         dvm = np.repeat([g[1] for g in guesses], M * S)[:, None]
         qh = hq[0] - pk.offset
-        vh = np.tile(np.array([_initial_velocity(hq[:, i], self.period) for i in range(S)]), (M * K, 1))
         qmh, vmh = qh + frac * (pk.play / 2), vh + dvm * (pk.play > 0)
         out = np.empty_like(hq)
         out[0] = hq[0]
@@ -353,7 +365,7 @@ def _stack(folds: list[_Folded], S: int) -> _Folded:
         col(lambda f: f.damping), col(lambda f: f.friction),
         col(lambda f: f.extra_damping), col(lambda f: f.extra_friction),
         col(lambda f: f.spring_k), col(lambda f: f.spring_moment),
-        col(lambda f: f.play), col(lambda f: f.offset),
+        col(lambda f: f.play), col(lambda f: f.offset), col(lambda f: f.reading_offset),
         col(lambda f: f.delay_steps)[:, 0].astype(np.int64),
     )
 
@@ -367,7 +379,7 @@ def _repeat(p: _Folded, k: int) -> _Folded:
                       tuple(t(m) for m in p.leg.mass), False, p.leg.g)
     return _Folded(leg, tuple(t(i) for i in p.inertia), t(p.drive), t(p.brake), t(p.cap), t(p.damping),
                    t(p.friction), t(p.extra_damping), t(p.extra_friction), t(p.spring_k), t(p.spring_moment),
-                   t(p.play), t(p.offset), t(p.delay_steps))
+                   t(p.play), t(p.offset), t(p.reading_offset), t(p.delay_steps))
 
 
 def _initial_velocity(meas: np.ndarray, period: float, window: int = 4) -> np.ndarray:

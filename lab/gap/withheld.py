@@ -3,8 +3,11 @@ effects at magnitudes and sites drawn at random, diagnosed blind by the fast leg
 a vanilla reference. Used by tests/test_gap_withheld.py and for the table in docs/gap.md:
 
     .venv/bin/python -m lab.gap.withheld --draws 3 --pairs 4 --json out.json
+    .venv/bin/python -m lab.gap.withheld --offset-cases --json offsets.json   # both offsets only
 
 Ranges are what a field robot plausibly meets, not values tuned to the diagnosis (docs/gap.md).
+Link offsets (`offset`) are unobservable on the block at these sizes and reported apart; reading
+offsets (`reading_offset`) are single effects like the others.
 """
 from __future__ import annotations
 
@@ -22,6 +25,10 @@ from lab.logio import read_log
 from gait.robot import JOINT_NAMES, load_robot
 
 EFFECTS = ("payload", "spring", "backlash", "coulomb_friction", "viscous_friction", "gain", "torque_limit", "delay")
+# Drawn in every draw after EFFECTS, from a stream of their own (READING_STREAM), so the cases
+# above and the pairs stay what the seed always drew.
+EXTRA_SINGLES = ("reading_offset",)
+READING_STREAM = 1
 TARGETS = 30  # random foot targets per log (~55 s at 100 Hz)
 REFERENCE_TARGETS = 40
 
@@ -49,7 +56,8 @@ PAYLOAD_ADDED = (0.02, 0.08)  # kg (mud, a sensor)
 PAYLOAD_REMOVED = (-0.03, -0.01)  # kg (a sawn-off tip), with probability PAYLOAD_P_REMOVED
 PAYLOAD_P_REMOVED = 0.25
 PAYLOAD_POSITION = (0.3, 1.0)  # along the link, fraction of its length
-OFFSET = (0.05, 0.2)  # rad, either sign
+OFFSET = (0.05, 0.2)  # rad, either sign: a link offset (the horn slipped on its spline)
+READING_OFFSET = (0.02, 0.1)  # rad, either sign: a reading offset (a zero calibrated 4-20 ticks off)
 
 
 def draw_effect(kind: str, rng: np.random.Generator) -> tuple[str, str]:
@@ -62,8 +70,9 @@ def draw_effect(kind: str, rng: np.random.Generator) -> tuple[str, str]:
         mass = rng.uniform(*PAYLOAD_REMOVED) if rng.random() < PAYLOAD_P_REMOVED else rng.uniform(*PAYLOAD_ADDED)
         pos = rng.uniform(*PAYLOAD_POSITION) * L.length
         return f"payload:{link}:{mass:.4f},{pos:.4f}", f"payload:{link}"
-    if kind == "offset":
-        return f"offset:{joint}:{rng.choice((-1, 1)) * rng.uniform(*OFFSET):.4f}", f"offset:{joint}"
+    if kind in ("offset", "reading_offset"):
+        span = OFFSET if kind == "offset" else READING_OFFSET
+        return f"{kind}:{joint}:{rng.choice((-1, 1)) * rng.uniform(*span):.4f}", f"{kind}:{joint}"
     if kind not in RANGES:
         raise ValueError(kind)
     site = "all" if kind == "delay" else joint
@@ -72,7 +81,10 @@ def draw_effect(kind: str, rng: np.random.Generator) -> tuple[str, str]:
 
 
 def draw_cases(seed: int, draws: int, pairs: int, offsets: int = 1) -> list[Case]:
+    """Vanilla, `draws` of every single effect (EFFECTS, then EXTRA_SINGLES), `pairs` pairs of
+    EFFECTS and `offsets` link offsets (unobservable on the block: reported apart)."""
     rng = np.random.default_rng(seed)
+    extra = np.random.default_rng([seed, READING_STREAM])
     cases = [Case("vanilla", (), (), 1000)]
     n = 0
     for d in range(draws):
@@ -80,6 +92,9 @@ def draw_cases(seed: int, draws: int, pairs: int, offsets: int = 1) -> list[Case
             spec, key = draw_effect(kind, rng)
             cases.append(Case(f"{kind}#{d}", (spec,), (key,), 1001 + n))
             n += 1
+        for i, kind in enumerate(EXTRA_SINGLES):
+            spec, key = draw_effect(kind, extra)
+            cases.append(Case(f"{kind}#{d}", (spec,), (key,), 3101 + d * len(EXTRA_SINGLES) + i))
     for i in range(pairs):
         while True:
             a, b = rng.choice(EFFECTS, 2, replace=False)
@@ -93,6 +108,20 @@ def draw_cases(seed: int, draws: int, pairs: int, offsets: int = 1) -> list[Case
     return cases
 
 
+def offset_cases(seed: int) -> list[Case]:
+    """Both offsets at femur and tibia with both signs (8 logs), magnitudes drawn from their
+    ranges: whether the diagnosis tells a reading offset from a link offset and from a spring."""
+    rng = np.random.default_rng([seed, READING_STREAM, 2])
+    cases = []
+    for kind, span in (("offset", OFFSET), ("reading_offset", READING_OFFSET)):
+        for joint in ("femur", "tibia"):
+            for sign, tag in ((1, "+"), (-1, "-")):
+                value = sign * rng.uniform(*span)
+                cases.append(Case(f"{kind}:{joint}{tag}", (f"{kind}:{joint}:{value:.4f}",), (f"{kind}:{joint}",),
+                                  3201 + len(cases)))
+    return cases
+
+
 def _world(reality) -> tuple:
     """(robot, variant) the logs are made in: our world, or a test reality's (any object with
     `.robot` and `.variant`; the suite never learns more of it than the logs show)."""
@@ -100,7 +129,7 @@ def _world(reality) -> tuple:
 
 
 def ensure_log(case: Case, root: Path, targets: int = TARGETS, reality=None) -> Path:
-    path = root / f"{case.name.replace('#', '_')}-{case.seed}.csv"
+    path = root / f"{case.name.replace('#', '_').replace(':', '_')}-{case.seed}.csv"
     if not path.is_file():
         robot, variant = _world(reality)
         write_dataset(path, collect(DatasetSpec(case.name, targets=targets, seed=case.seed, effects=case.effects,
@@ -129,7 +158,8 @@ def run_case(case: Case, root: Path, calibration: dict, reality=None) -> dict:
     named = [f"{e['effect']}:{e['site']}" for e in r["verdict"]["effects"]]
     return {"case": case.name, "effects": list(case.effects), "truth": list(case.truth), "top1": top,
             "top1_correct": bool(case.truth) and top == case.truth[0] if len(case.truth) == 1 else top in case.truth,
-            "named": named, "status": r["verdict"]["status"], "named_correct": sorted(named) == sorted(case.truth),
+            "named": named, "named_params": [e["params"] for e in r["verdict"]["effects"]],
+            "status": r["verdict"]["status"], "named_correct": sorted(named) == sorted(case.truth),
             "gap_before": r["gap_before"]["total"], "shrink": r["verdict"]["shrink"],
             "top1_shrink": r["candidates"][0]["shrink"] if r["candidates"] else None,
             "top1_shrink_above_floor": _above_floor(r),
@@ -153,14 +183,15 @@ def calibration_for(root: Path, reality=None) -> dict:
 
 
 def summarize(rows: list[dict], min_gap: float | None = None) -> dict:
-    """Accuracy over the single-effect logs (offset excluded: unobservable, docs/gap.md), and
+    """Accuracy over the single-effect logs (link offsets excluded: unobservable on the block,
+    docs/gap.md; reading offsets are in), and
     over the ones whose gap before is at least the diagnosis's own "something to explain"
     threshold (decided from the log, not from the truth)."""
     from lab.gap.diagnose import MIN_GAP_QUANTA
     from hal.ax12 import RAD_PER_TICK
 
     min_gap = MIN_GAP_QUANTA * RAD_PER_TICK if min_gap is None else min_gap
-    singles = [r for r in rows if len(r["truth"]) == 1 and not r["truth"][0].startswith("offset")]
+    singles = [r for r in rows if len(r["truth"]) == 1 and r["truth"][0].split(":")[0] != "offset"]
     correct = [r for r in singles if r["top1_correct"]]
     visible = [r for r in singles if r["gap_before"] >= min_gap]
     pairs = [r for r in rows if len(r["truth"]) == 2]
@@ -187,11 +218,13 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=2)
     ap.add_argument("--pairs", type=int, default=2)
     ap.add_argument("--dir", default="/tmp/scarab-gap-withheld")
+    ap.add_argument("--offset-cases", action="store_true",
+                    help="only the offsets: both meanings, femur and tibia, both signs (8 logs), and vanilla")
     ap.add_argument("--json", required=True)
     a = ap.parse_args(argv)
     root = Path(a.dir)
     root.mkdir(parents=True, exist_ok=True)
-    cases = draw_cases(a.seed, a.draws, a.pairs)
+    cases = [Case("vanilla", (), (), 1000)] + offset_cases(a.seed) if a.offset_cases else draw_cases(a.seed, a.draws, a.pairs)
     cal = calibration_for(root)
     rows = []
     for c in cases:
