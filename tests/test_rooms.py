@@ -110,13 +110,14 @@ def test_the_rule_catches_a_robot_module_reaching_into_the_lab(tmp_path):
     (tmp_path / "scarabd" / "sneaky.py").write_text("import mujoco\nfrom hal.emulator import world\n")
     (tmp_path / "gait" / "sneaky.py").write_text("import scipy.optimize\n")
     (tmp_path / "scarabd" / "view.py").write_text("import foxglove\n")  # the view's extra, at import time
-    found = [v for v in violations(tmp_path) if "sneaky" in v]
+    every = violations(tmp_path)  # one scan of the scratch tree serves both checks
+    found = [v for v in every if "sneaky" in v]
     assert any("estimator/sneaky.py:2" in v and "may not import lab" in v for v in found), found
     assert any("scarabd/sneaky.py:1" in v and "mujoco" in v for v in found), found
     assert any("scarabd/sneaky.py:2" in v and "may not import hal.emulator" in v for v in found), found
     assert any("gait/sneaky.py:1" in v and "scipy" in v for v in found), found
     assert len({v.split(' imports ')[0] for v in found}) == 4, found
-    assert [v for v in violations(tmp_path) if "view.py" in v] == [
+    assert [v for v in every if "view.py" in v] == [
         "scarabd/view.py:1: scarabd.view imports foxglove (third-party foxglove is not a robot dependency)"]
 
 

@@ -64,12 +64,28 @@ def _document(kinds, quick: bool, t0: float, out: list, complete: bool) -> dict:
 
 
 def markdown_table(doc: dict) -> str:
+    """Per reality and modification: the must-show rows (oe vanilla and adapted, linear), then
+    the sudden change (oe changed, and with spikes: scored from the first swing after it, the
+    first five swings of each leg apart, premature stops on descents into holes)."""
+    pct = lambda v: "-" if v is None else f"{100 * v:.1f} %"  # noqa: E731
+    num = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
     lines = ["| reality | modification | estimator | recall | premature / 100 swings | median latency (ticks) | meets |",
              "|---|---|---|---|---|---|---|"]
     for fam in doc["realities"]:
         for row in fam["benchmark"]["must_show"]["rows"]:
-            rec, pre = row["recall"], row["premature_per_100_swings"]
             lines.append(f"| {fam['reality']['name']} | {row['scenario'][4:]} | {row['estimator']} ({row['variant']}) | "
-                         f"{'-' if rec is None else f'{100 * rec:.1f} %'} | {'-' if pre is None else f'{pre:.1f}'} | "
+                         f"{pct(row['recall'])} | {num(row['premature_per_100_swings'])} | "
                          f"{row['median_latency']} | {'yes' if row['meets']['all'] else 'no'} |")
+    lines += ["", "After a sudden change (no warm-up on the modified leg):", "",
+              "| reality | modification | variant | swings | recall | premature / 100 swings | median latency (ticks) "
+              "| first 5 swings: recall, premature | premature in holes | meets |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for fam in doc["realities"]:
+        for row in (fam["benchmark"]["must_show"].get("sudden_change") or {}).get("rows", []):
+            first, hole = row.get("first") or {}, row.get("past_nominal") or {}
+            lines.append(f"| {fam['reality']['name']} | {row['scenario'][4:]} | {row['variant']} | {row['swings']} | "
+                         f"{pct(row['recall'])} | {num(row['premature_per_100_swings'])} | {row['median_latency']} | "
+                         f"{pct(first.get('recall'))}, {first.get('premature', '-')} | "
+                         f"{hole.get('premature', '-')} of {hole.get('swings', '-')} | "
+                         f"{'yes' if row['meets']['all'] else 'no'} |")
     return "\n".join(lines) + "\n"

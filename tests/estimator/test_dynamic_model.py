@@ -1,4 +1,5 @@
 """The analytic leg + servo model (seed eqs. 5-9): physics checks, identification, detection."""
+import functools
 import math
 from dataclasses import replace
 
@@ -150,13 +151,18 @@ def _log(u, meas):
 
 TRUE = replace_servo(MODEL, kp=MODEL.servo.kp * 0.6)
 U = _goals(np.random.default_rng(2), 25)
-FITTED = fit_dynamic(_log(U, _free_motion(TRUE, U)), ROBOT, horizon=50)
+
+
+@functools.cache
+def fitted():
+    """The model fitted to TRUE's free motion, once, when a test first asks (not at collection)."""
+    return fit_dynamic(_log(U, _free_motion(TRUE, U)), ROBOT, horizon=50)
 
 
 def test_fit_recovers_the_servo_gain_and_sets_margins():
-    assert FITTED.servo.kp == pytest.approx(TRUE.servo.kp, rel=0.03)
-    assert np.all(FITTED.margins < 0.02) and np.all(FITTED.margins > 0)
-    score = prediction_score(FITTED, _log(U, _free_motion(TRUE, U)), "free_run", 50)
+    assert fitted().servo.kp == pytest.approx(TRUE.servo.kp, rel=0.03)
+    assert np.all(fitted().margins < 0.02) and np.all(fitted().margins > 0)
+    score = prediction_score(fitted(), _log(U, _free_motion(TRUE, U)), "free_run", 50)
     assert max(score.rmse) < 0.003  # about the encoder's quantisation
 
 
@@ -174,15 +180,15 @@ def test_batch_paths_agree_with_the_scalar_step():
 
 
 def test_save_load_round_trips_predictions(tmp_path):
-    FITTED.save(tmp_path / "dyn.model")
+    fitted().save(tmp_path / "dyn.model")
     back = DynamicModel.load(tmp_path / "dyn.model")
-    assert back.servo == FITTED.servo and back.leg_dynamics == FITTED.leg_dynamics
-    assert np.array_equal(back.margins, FITTED.margins) and back.training == FITTED.training
+    assert back.servo == fitted().servo and back.leg_dynamics == fitted().leg_dynamics
+    assert np.array_equal(back.margins, fitted().margins) and back.training == fitted().training
     meas = _free_motion(TRUE, U[:300])
     assert np.array_equal(back.predict_segment(U[:300], meas, "free_run", 40),
-                          FITTED.predict_segment(U[:300], meas, "free_run", 40), equal_nan=True)
+                          fitted().predict_segment(U[:300], meas, "free_run", 40), equal_nan=True)
     est = make_estimator(f"dynamic:{tmp_path / 'dyn.model'}", ROBOT)
-    assert np.array_equal(est.estimators[3].margins, FITTED.margins)
+    assert np.array_equal(est.estimators[3].margins, fitted().margins)
 
 
 def _ramp(direction=(0.5, -0.6, 0.6), speed=0.02):
@@ -198,7 +204,7 @@ def _swing(estimator, u, meas, start=5):
 @pytest.mark.parametrize("which, within", [("default", 5), ("fitted", 3)])
 @pytest.mark.parametrize("joint", [0, 1, 2])
 def test_a_blocked_joint_is_flagged_and_free_motion_is_not(which, within, joint):
-    model = MODEL if which == "default" else FITTED
+    model = MODEL if which == "default" else fitted()
     est = DynamicEstimator(model)
     truth = MODEL if which == "default" else TRUE
     u = _ramp()
@@ -213,7 +219,7 @@ def test_a_blocked_joint_is_flagged_and_free_motion_is_not(which, within, joint)
 
 
 def test_no_contact_on_long_free_motion_of_the_same_model():
-    for model, truth in ((MODEL, MODEL), (FITTED, TRUE)):
+    for model, truth in ((MODEL, MODEL), (fitted(), TRUE)):
         est = DynamicEstimator(model)
         u = _goals(np.random.default_rng(5), 8)
         assert _swing(est, u, _free_motion(truth, u), start=0) == []

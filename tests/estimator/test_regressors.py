@@ -43,11 +43,19 @@ def make_log(u, q, leg=None):
 
 U_TRAIN = random_goals(np.random.default_rng(0), 120)
 LOG = make_log(U_TRAIN, plant(U_TRAIN), leg="LF")
-MODELS = {
-    "linear": train_regressor(LOG, "linear", history=2),
-    "poly": train_regressor(LOG, "poly", history=2),
-    "relu": train_regressor(LOG, "relu", history=2, max_iter=400),
-}
+TRAINING = {"linear": {}, "poly": {}, "relu": {"max_iter": 400}}
+
+
+class _TrainedOnFirstUse(dict):
+    """The models the tests share, trained when a test first asks (not when pytest collects the
+    file: every xdist worker collects every file, and the MLP alone takes seconds)."""
+
+    def __missing__(self, kind):
+        self[kind] = train_regressor(LOG, kind, history=2, **TRAINING[kind])
+        return self[kind]
+
+
+MODELS = _TrainedOnFirstUse()
 
 
 def test_features_respect_segments():

@@ -2,13 +2,8 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 from lab.bench.loop import markdown_table, summarize, verdict
-
-SCARAB = str(Path(sys.executable).parent / "scarab")
 
 
 def _run(p99: float, floor_p99: float, overruns: int) -> dict:
@@ -34,14 +29,15 @@ def test_the_table_shows_each_configuration_against_its_floor_and_the_verdict():
     assert "FAIL" in failing and "load average 1.0/1.0/1.0 → 2.0/2.0/2.0" in failing
 
 
-def test_from_json_prints_the_table_and_refuses_what_is_not_a_result(tmp_path):
+def test_from_json_prints_the_table_and_refuses_what_is_not_a_result(tmp_path, scarab, capsys, error_line):
+    """`scarab bench loop --from-json` in-process (its main, as the entry point runs it)."""
     good = tmp_path / "loop.json"
     good.write_text(json.dumps(_result([_run(20, 10, 0)] * 3)))
-    r = subprocess.run([SCARAB, "bench", "loop", "--from-json", str(good)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0 and r.stdout.startswith("| configuration |"), r.stderr
+    status = scarab("bench", "loop", "--from-json", good)
+    out = capsys.readouterr()
+    assert status == 0 and out.out.startswith("| configuration |"), out.err
     for bad in ('{"schema": "scarab-walk/1"}', "[1", ""):
         path = tmp_path / "bad.json"
         path.write_text(bad)
-        r = subprocess.run([SCARAB, "bench", "loop", "--from-json", str(path)], capture_output=True, text=True,
-                           timeout=60)
-        assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not a bench loop result" in r.stderr, r.stderr
+        assert scarab("bench", "loop", "--from-json", path) == 2, bad
+        assert "not a bench loop result" in error_line(), bad  # one line, no traceback

@@ -4,8 +4,6 @@ segmentation never spans a gap, bad input gets a clear error. The withheld-effec
 tests/test_gap_withheld.py (slow)."""
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +18,6 @@ from lab.gap.segments import make_segments, split
 from lab.logio import JointLog, read_log
 from hal.ax12 import RAD_PER_TICK
 
-SCARAB = [str(Path(sys.executable).parent / "scarab")]
 FLOOR = RAD_PER_TICK / np.sqrt(12)  # RMS of a 10-bit reading's rounding
 
 
@@ -190,24 +187,20 @@ def test_checks_catch_missing_joints_short_logs_constant_joints_and_other_legs(l
     assert any("leg RR" in w for w in checks.reference_warnings(log, other))
 
 
-def _run(*args, cwd):
-    return subprocess.run([*SCARAB, "gap", *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300)
-
-
-def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, logs):
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, logs, scarab, error_line, monkeypatch):
     bad = tmp_path / "bad.csv"
     bad.write_text("# scarab-log v1 period=0.01 source=x\nt,set_coxa,meas_coxa\n0,0,0\n0.01,0,0\n")
     short = tmp_path / "short.csv"
     lines = Path(logs["vanilla"]).read_text().splitlines()
     short.write_text("\n".join(lines[:300]) + "\n")
-    cases = [  # each is a process start (~2-8 s here): the ones that cross the CLI's own code
+    cases = [  # the ones that cross the CLI's own code (`scarab gap` in-process: its main, no interpreter start)
         ([bad], "set_femur"),  # a bench-style log against the leg plant
         ([short, "--json", tmp_path / "short.json"], "too short"),
         ([logs["vanilla"], "--plant", "missing.toml"], "no such file"),
         ([logs["vanilla"], "--json", tmp_path / "no" / "out.json"], "does not exist"),
     ]
+    monkeypatch.chdir(tmp_path)  # relative paths resolve where the user stands
     for args, needle in cases:
-        p = _run(*args, cwd=tmp_path)
-        assert p.returncode == 2, (args, p.stderr)
-        assert needle in p.stderr and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+        assert scarab("gap", *args) == 2, args
+        assert needle in error_line(), args  # one line, no traceback
     assert not (tmp_path / "no").exists() and not (tmp_path / "short.json").exists()

@@ -140,3 +140,23 @@ def test_scarab_collect_makes_a_log_in_a_reality_and_names_a_bad_one(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--reality" in bad.stderr and "Traceback" not in bad.stderr
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_the_contact_table_shows_every_reality_with_its_sudden_change_rows():
+    """The markdown of `scarab realities contact`: the must-show rows of each reality, then its
+    rows after a sudden change with the first five swings and the holes apart."""
+    from lab.realities.contact import markdown_table
+
+    meets = {"recall": True, "premature": True, "median_latency": True, "all": True}
+    fails = {**meets, "premature": False, "all": False}
+    doc = {"realities": [{"reality": {"name": "stribeck#0"}, "benchmark": {"must_show": {
+        "rows": [{"scenario": "mod:mud(t)", "estimator": "oe", "variant": "adapted", "recall": 1.0,
+                  "premature_per_100_swings": 0.0, "median_latency": 2.0, "meets": meets}],
+        "sudden_change": {"rows": [{"scenario": "mod:mud(t)", "variant": "spikes", "swings": 40, "recall": 0.975,
+                                    "premature_per_100_swings": 2.5, "median_latency": 1.0, "meets": fails,
+                                    "first": {"recall": 0.9, "premature": 1},
+                                    "past_nominal": {"premature": 1, "swings": 6}}]},
+    }}}]}
+    table = markdown_table(doc)
+    assert "| stribeck#0 | mud(t) | oe (adapted) | 100.0 % | 0.0 | 2.0 | yes |" in table
+    assert "| stribeck#0 | mud(t) | spikes | 40 | 97.5 % | 2.5 | 1.0 | 90.0 %, 1 | 1 of 6 | no |" in table

@@ -12,10 +12,25 @@ from lab.lockstep_walk import WalkConfig, run_walk
 ROBOT = load_robot()
 
 
+@pytest.fixture(scope="module")
+def flat_walk():
+    """flat_walk(gait) -> one metre on flat ground with the recommended estimator, walked once
+    per gait for the module (the walk is deterministic: the tests below read the same run)."""
+    runs = {}
+
+    def walk(gait: str) -> dict:
+        if gait not in runs:
+            runs[gait] = run_walk(WalkConfig(terrain="flat", gait=gait, distance=1.0),
+                                  estimator=make_estimator("recommended", ROBOT))
+        return runs[gait]
+
+    return walk
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("gait", ["tripod", "wave", "pentapod"])
-def test_each_gait_walks_one_metre_on_flat_ground(gait):
-    r = run_walk(WalkConfig(terrain="flat", gait=gait, distance=1.0))
+def test_each_gait_walks_one_metre_on_flat_ground(flat_walk, gait):
+    r = flat_walk(gait)
     assert not r["fell"], r["fall"]
     assert r["reached"], f"walked only {r['distance_m']:.2f} m"
     assert r["touchdowns"]["premature"] == 0
@@ -48,8 +63,8 @@ def test_adaptive_tripod_detects_touchdowns_on_rough_terrain(rough_runs, seed):
 
 
 @pytest.mark.slow
-def test_no_premature_stop_on_flat_ground():
-    r = run_walk(WalkConfig(terrain="flat", distance=1.0), estimator=make_estimator("recommended", ROBOT))
+def test_no_premature_stop_on_flat_ground(flat_walk):
+    r = flat_walk("tripod")  # the default gait's metre, also walked by the test above
     assert r["touchdowns"]["premature"] == 0, r["touchdowns"]
     assert r["touchdowns"]["recall"] >= 0.95
 
