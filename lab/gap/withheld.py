@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -221,10 +222,12 @@ def main(argv=None) -> int:
     ap.add_argument("--offset-cases", action="store_true",
                     help="only the offsets: both meanings, femur and tibia, both signs (8 logs), and vanilla")
     ap.add_argument("--json", required=True)
+    ap.add_argument("--doc", metavar="MD", help="also rewrite the generated table of this markdown file (docs/gap.md)")
     a = ap.parse_args(argv)
     root = Path(a.dir)
     root.mkdir(parents=True, exist_ok=True)
     cases = [Case("vanilla", (), (), 1000)] + offset_cases(a.seed) if a.offset_cases else draw_cases(a.seed, a.draws, a.pairs)
+    started, load0, t0 = time.strftime("%Y-%m-%d %H:%M", time.gmtime()), os.getloadavg()[0], time.monotonic()
     cal = calibration_for(root)
     rows = []
     for c in cases:
@@ -233,8 +236,19 @@ def main(argv=None) -> int:
         print(f"{r['case']:22s} truth {','.join(r['truth']) or '-':34s} top1 {r['top1']:24s} "
               f"{'OK ' if r['top1_correct'] else '-- '} {r['status']:10s} shrink {r['shrink'] if r['shrink'] is None else round(r['shrink'], 2)} "
               f"gap {1000 * r['gap_before']:.2f} mrad {r['seconds']:.0f}s", file=sys.stderr, flush=True)
-    out = {"schema": "scarab-gap-withheld/1", "seed": a.seed, "calibration": cal, "rows": rows, "summary": summarize(rows)}
+    from hal.ax12 import RAD_PER_TICK
+    from lab.gap.diagnose import MIN_GAP_QUANTA
+
+    out = {"schema": "scarab-gap-withheld/1", "seed": a.seed, "draws": a.draws, "pairs": a.pairs,
+           "offset_cases": a.offset_cases, "min_gap": MIN_GAP_QUANTA * RAD_PER_TICK, "calibration": cal, "rows": rows,
+           "summary": summarize(rows),
+           "run": {"started_utc": started, "seconds": time.monotonic() - t0, "loadavg_start": load0,
+                   "loadavg_end": os.getloadavg()[0]}}
     Path(a.json).write_text(json.dumps(out, indent=1, default=float))
+    if a.doc:
+        from lab.gap.withheld_report import render, write_doc
+
+        write_doc(Path(a.doc), render(out))
     print(json.dumps(out["summary"], indent=1))
     return 0
 
