@@ -35,8 +35,8 @@ import numpy as np
 
 from lab.gap import checks
 from lab.gap.checks import GapInputError
-from lab.gap.fit import (SEARCH_ERRORS, Fitted, calibrate, fine_scan, grid_search, least_squares_fit, refusal,
-                         replay_many, residuals, residuals_by_owner, valid_mask, zoom_search)
+from lab.gap.fit import (SEARCH_ERRORS, Fitted, calibrate, fine_scan, grid_search, least_squares_fit, play_fit,
+                         refusal, replay_many, residuals, residuals_by_owner, valid_mask, zoom_search)
 from lab.gap.ladder import ladder_calibration
 from lab.gap.localize import localize
 from lab.gap.lockstep import side_by_side
@@ -60,6 +60,7 @@ MAX_FIT_SEGMENTS = 48  # fit on at most this many segments (spread over the log)
 MAX_HELD_SEGMENTS = 120
 RIVALS = 3  # candidates tried in place of a combination's first effect
 GRID_SEGMENTS = 24  # the grids only rank and start; least squares sees all fit segments
+PLAY_SEGMENTS = 24  # a play is searched on at most this many fit segments: where its joint's load reverses most
 GREEDY_POOL = 6  # candidates (by single score) tried as additions to the combination
 PER_JOINT_POOL = 2  # and per joint still open, the candidates that shrank its gap most
 UNEXPLAINED_GAP = 2.0  # times MIN_GAP_QUANTA above the reference floor: a gap a verdict must account for
@@ -183,7 +184,11 @@ def _diagnose(plant, target, reference, segment_length, progress, target_name, r
     fitted: list[Fitted] = list(grid)
 
     def refine(i):
+        opening = _play_segments(plant, fit_segs, sites[i])
+
         def fit(pl):
+            if opening:  # a play: searched where it opens (lab/gap/fit.py play_fit)
+                return play_fit(pl, fit_segs, opening, calibration, [], sites[i], resolution ** 2 / 12)
             g = fine_scan(pl, fit_segs, calibration, [], grid[i], sites[i])
             return least_squares_fit(pl, fit_segs, calibration, [], [sites[i]], g.effects[0][1], max_nfev=LS_NFEV)
         return _or_refused(fit, grid[i])
@@ -464,6 +469,20 @@ def _unexplained(before, attempt, attempt_after, explained, floor, shape, verdic
     if verdict.get("status") == "ambiguous":
         out["ambiguous"] = verdict["ambiguous"]
     return out
+
+
+def _play_segments(plant: Plant, segments: list, site) -> list:
+    """The segments where a backlash candidate's play opens: those where its joint's load
+    changes sign (the plant's `load_reversal`), at most PLAY_SEGMENTS with the largest swing,
+    in log order. Elsewhere the link rests on one tooth and the play does not show, so a search
+    on other segments picks a play by chance (docs/gap.md, "Backlash"). Empty for any other
+    candidate, a plant that cannot tell, or a log in which the load never reverses (then the
+    play is searched as any other parameter)."""
+    reversal = getattr(plant, "load_reversal", None)
+    if reversal is None or site.effect != "backlash" or len(site.params) != 1:
+        return []
+    swing = np.asarray(reversal(segments, site.site), dtype=float)
+    return [segments[i] for i in sorted(i for i in np.argsort(-swing)[:PLAY_SEGMENTS] if swing[i] > 0)]
 
 
 def _or_refused(fit: Callable[[Plant], Fitted], fallback: Fitted) -> Callable[[Plant], Fitted]:

@@ -6,7 +6,8 @@ plant's optional `simulate_many` (one numpy pass), else through `simulate` one s
 A coarse grid over the bounds comes first because several effects have cost surfaces that are
 flat far from the answer (a torque limit above every torque the log needs, a spring at zero
 stiffness); least squares then refines from the best grid point. Grids, zooms and scans pick a
-point by `segment_cost` (an L1 norm over segments), least squares minimises the SSE.
+point by `segment_cost` (an L1 norm over segments), least squares minimises the SSE; a backlash's
+play is searched apart, on the segments where it shows (`play_search`).
 """
 from __future__ import annotations
 
@@ -323,3 +324,73 @@ def fine_scan(plant: Plant, segments, calibration, fixed: Effects, found: Fitted
     i = int(np.argmin(cost))
     return Fitted([(e, list(v)) for e, v in sets[i]], float(np.sum(res[i] ** 2)), found.evaluations + len(sets), cost[i])
 
+
+PLAY_GRID = 25  # plays over a backlash candidate's whole range, on the segments where its load reverses
+PLAY_ZOOM = 41  # then around each of the best PLAY_STARTS grid minima, one PLAY_GRID step either side
+PLAY_STARTS = 2
+PLAY_SMOOTH = 5  # zoom points averaged: the cost the play is picked by is smooth in the play
+
+
+def log_segment_cost(r: np.ndarray, segments: Sequence[Segment], floor_ms: float) -> float:
+    """The sum over segments of rows x log RMS residual (the MS plus `floor_ms`, the sensor's
+    quantisation noise, so a segment replayed to its noise counts as that, not as 0). Why for a
+    play: a loose joint's segment either keeps its limit cycle's phase (a few mrad) or loses it
+    (tens, and more for a cycle out of phase than for none at all), so a sum of errors favours
+    a play too small to start the cycles. In log terms a segment whose error falls from 9 to 2
+    mrad (a ratio of 4.5) outweighs one that rises from 30 to 50, and the segments that keep
+    the phase decide (docs/gap.md, "Backlash")."""
+    n = np.array([len(s) - 1 for s in segments])
+    ends = np.cumsum(n)
+    sq = np.add.reduceat((r * r).sum(axis=1), np.r_[0, ends[:-1]]) if len(n) else np.zeros(0)
+    ms = sq / np.maximum(n * r.shape[1], 1) + floor_ms
+    return float(np.sum(n * 0.5 * np.log(ms)))
+
+
+def play_search(plant: Plant, segments, calibration, fixed: Effects, site: EffectSite, floor_ms: float,
+                grid: int = PLAY_GRID, zoom: int = PLAY_ZOOM, starts: int = PLAY_STARTS,
+                smooth: int = PLAY_SMOOTH) -> tuple[float, int]:
+    """(play, replays): a one-parameter backlash candidate's play by `log_segment_cost` on
+    `segments` (those where the joint's load reverses: only there does a play show). First
+    `grid` points over the whole range; then `zoom` points one grid step either side of each
+    of the best `starts` grid minima (a multi-start: the best grid point need not sit in the
+    deepest basin), each zoom's cost averaged over `smooth` neighbouring points. Why the
+    average: a segment that loses its cycle's phase scores at random from one play to the
+    next (a few per cent of the play apart), one that keeps it varies smoothly; the average
+    keeps the second and evens out the first."""
+    s = site.params[0]
+    step = (s.hi - s.lo) / (grid - 1)
+
+    def costs(values):
+        res = residuals_many(plant, segments, calibration, [list(fixed) + [(site, [float(v)])] for v in values])
+        c = np.array([log_segment_cost(r, segments, floor_ms) for r in res])
+        return np.where(np.isfinite(c), c, np.inf)
+
+    xs = np.linspace(s.lo, s.hi, grid)
+    cs = costs(xs)
+    padded = np.r_[np.inf, cs, np.inf]
+    minima = [i for i in range(grid) if np.isfinite(cs[i]) and cs[i] <= padded[i] and cs[i] <= padded[i + 2]]
+    if not minima:  # no finite replay anywhere: the start value (its held-out replay judges it)
+        return float(s.start), grid
+    best_x, best_c, n = float(s.start), np.inf, grid
+    for i in sorted(minima, key=lambda i: cs[i])[:starts]:
+        fine = np.linspace(max(s.lo, xs[i] - step), min(s.hi, xs[i] + step), zoom)
+        fc = costs(fine)
+        n += len(fine)
+        w = min(smooth, len(fine))
+        avg = np.convolve(np.pad(fc, w // 2, mode="edge"), np.ones(w) / w, "valid")[:len(fine)]
+        k = int(np.argmin(avg))
+        if avg[k] < best_c:
+            best_x, best_c = float(fine[k]), float(avg[k])
+    return best_x, n
+
+
+def play_fit(plant: Plant, fit_segments, opening, calibration, fixed: Effects, site: EffectSite,
+             floor_ms: float) -> Fitted:
+    """A backlash candidate fitted by `play_search` on `opening` (the fit segments where its
+    load reverses), scored on all `fit_segments` as the other candidates are. No least
+    squares after it: the SSE is rugged in the play at 0.001 rad and favours a play too
+    small to start the cycles (docs/gap.md, "Backlash")."""
+    play, n = play_search(plant, opening, calibration, fixed, site, floor_ms)
+    eff = list(fixed) + [(site, [play])]
+    r = residuals_many(plant, fit_segments, calibration, [eff])[0]
+    return Fitted([(e, list(v)) for e, v in eff], float(np.sum(r * r)), n + 1, segment_cost(r, fit_segments))

@@ -147,6 +147,30 @@ class LegPlant:
         *_, gf, gt = self._base_leg.terms(tuple(np.asarray(q, dtype=float).T), (0.0, 0.0, 0.0), _ARRAY)
         return np.column_stack([np.zeros(len(q)), gf, gt])
 
+    def load_reversal(self, segments: Sequence[Segment], joint: str) -> np.ndarray:
+        """Per segment, how far the joint's load swings to its smaller side: min(max, -min) of
+        the links' gravity and inertia torque on the joint, from the measured motion (5-row
+        running mean, then central differences; the history rows give the edges), N*m. It is
+        > 0 only where the load changes sign, i.e. where a play there opens: elsewhere the
+        link rests on one tooth and a replay does not depend on the play, so only these
+        segments can tell one play from another (docs/gap.md, "Backlash")."""
+        j = JOINT_NAMES.index(joint)
+        out = np.full(len(segments), -np.inf)
+        k = np.ones(5) / 5
+        for i, s in enumerate(segments):
+            h = 0 if s.before_meas is None else len(s.before_meas)
+            q = s.meas if not h else np.vstack([s.before_meas, s.meas])
+            if len(q) < 5:
+                continue
+            q = np.column_stack([np.convolve(np.pad(q[:, c], 2, mode="edge"), k, "valid") for c in range(3)])
+            qd = np.gradient(q, self.period, axis=0)
+            qdd = np.gradient(qd, self.period, axis=0)
+            dcc, dff, dft, dtt, hc, hf, ht, gf, gt = self._base_leg.terms(tuple(q.T), tuple(qd.T), _ARRAY, self._rods)
+            load = (dcc * qdd[:, 0] + hc, dff * qdd[:, 1] + dft * qdd[:, 2] + hf + gf,
+                    dft * qdd[:, 1] + dtt * qdd[:, 2] + ht + gt)[j][h:]
+            out[i] = min(load.max(), -load.min())
+        return out
+
     def check_log(self, log) -> list[str]:
         warnings = []
         legs = log.legs() if hasattr(log, "legs") else ()
