@@ -215,12 +215,10 @@ def build(spec: DatasetSpec, robot: Robot) -> tuple[FootPathBehaviour, BlockFixt
     return beh, BlockFixture(tuple(boxes))
 
 
-def collect(spec: DatasetSpec, robot: Robot | None = None,
-            progress: Callable[[float], None] | None = None) -> JointLog:
-    """Run the spec's behaviour in the world on the block; the recorded rows as a JointLog."""
-    robot = robot or load_robot()
-    beh, fixture = build(spec, robot)
-    world = World(robot, terrain=fixture, block=True, effects=parse_effects(spec.effects, robot), variant=spec.variant)
+def record_on_block(world: World, beh, progress: Callable[[float], None] | None = None) -> tuple:
+    """Run behaviour `beh` in `world` (on the block) from its initial joints -> (set, meas,
+    contact) of its leg from row `beh.record_from` on: row k holds the goal sent in tick k, the
+    position read at its start, and whether the leg touched anything in tick k-1."""
     world.reset(beh.initial_joints(), BLOCK_HEIGHT)
     leg, n = beh.leg, len(beh)
     cols = slice(3 * leg, 3 * leg + 3)
@@ -239,6 +237,17 @@ def collect(spec: DatasetSpec, robot: Robot | None = None,
         touched = bool(world.contacts()[leg])
         if progress and k % 2000 == 0:
             progress(k / n)
+    return set_q, meas_q, contact
+
+
+def collect(spec: DatasetSpec, robot: Robot | None = None,
+            progress: Callable[[float], None] | None = None) -> JointLog:
+    """Run the spec's behaviour in the world on the block; the recorded rows as a JointLog."""
+    robot = robot or load_robot()
+    beh, fixture = build(spec, robot)
+    world = World(robot, terrain=fixture, block=True, effects=parse_effects(spec.effects, robot), variant=spec.variant)
+    set_q, meas_q, contact = record_on_block(world, beh, progress)
+    rows = len(set_q)
     meta = {"period": repr(PERIOD), "source": f"scarab collect: {spec.behaviour} behaviour in the world on the block",
             "dataset": spec.name, "leg": spec.leg, "seed": str(spec.seed), "generator": str(GENERATOR_VERSION)}
     if spec.behaviour == "random":

@@ -58,6 +58,22 @@ def _realities(texts):
         raise UserError(str(exc)) from None
 
 
+def check_outputs(args) -> None:
+    """--json (and --markdown) must be writable before a suite starts, not after it ran."""
+    check_output_path(args.json)
+    if args.markdown:
+        check_output_path(args.markdown)
+
+
+def write_outputs(args, out: dict, table: str) -> int:
+    """The result to --json, the table to --markdown and to stdout."""
+    write_json_atomic(args.json, out)
+    if args.markdown:
+        write_text_atomic(args.markdown, table)
+    print(table, end="")
+    return 0
+
+
 def cmd_list(args) -> int:
     for r in _realities(args.realities):
         print(json.dumps(r.as_dict()) if args.json else r.describe())
@@ -71,17 +87,11 @@ def cmd_withheld(args) -> int:
     for name in ("draws", "pairs", "jobs"):
         if getattr(args, name) < (1 if name == "jobs" else 0):
             raise UserError(f"--{name} must be >= {1 if name == 'jobs' else 0}")
-    check_output_path(args.json)
-    if args.markdown:
-        check_output_path(args.markdown)
+    check_outputs(args)
     out = withheld.run_suite(realities, args.dir, withheld.SEED if args.seed is None else args.seed,
                              args.draws, args.pairs, args.jobs)
     table = withheld.markdown_table(out)
-    write_json_atomic(args.json, out)
-    if args.markdown:
-        write_text_atomic(args.markdown, table)
-    print(table, end="")
-    return 0
+    return write_outputs(args, out, table)
 
 
 def cmd_contact(args) -> int:
@@ -89,9 +99,7 @@ def cmd_contact(args) -> int:
     from scarabd.cliutil import Progress
 
     realities = _realities(args.realities)
-    check_output_path(args.json)
-    if args.markdown:
-        check_output_path(args.markdown)
+    check_outputs(args)
     progress = Progress("realities contact")
     try:
         out = contact.run_contact(realities, args.cache, quick=args.quick, include_ours=not args.no_ours,
@@ -99,8 +107,4 @@ def cmd_contact(args) -> int:
     finally:
         progress.done()
     table = contact.markdown_table(out)
-    write_json_atomic(args.json, out)
-    if args.markdown:
-        write_text_atomic(args.markdown, table)
-    print(table, end="")
-    return 0
+    return write_outputs(args, out, table)

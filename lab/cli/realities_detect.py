@@ -3,7 +3,7 @@ per reality, oe trained on free motion only (`--air-swings 0`), then `scarab det
 T1-T6-style continuous trials made in that reality (lab/experiments/continuous_trials.py)."""
 from __future__ import annotations
 
-from scarabd.cliutil import UserError, check_output_path, write_json_atomic, write_text_atomic
+from scarabd.cliutil import UserError, write_json_atomic
 
 
 def register(rs) -> None:
@@ -22,6 +22,7 @@ def register(rs) -> None:
 def cmd_detect(args) -> int:
     import sys
 
+    from lab.cli.realities import check_outputs, write_outputs
     from lab.experiments import continuous_trials
     from lab.realities.families import parse_realities
 
@@ -31,15 +32,8 @@ def cmd_detect(args) -> int:
         raise UserError(str(exc)) from None
     if args.no_ours and not realities:
         raise UserError("--no-ours leaves nothing to run; name --realities")
-    check_output_path(args.json)
-    if args.markdown:
-        check_output_path(args.markdown)
+    check_outputs(args)
     say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
     out = continuous_trials.run(realities, args.dir, include_ours=not args.no_ours, say=say,
                                 on_reality=lambda partial: write_json_atomic(args.json, partial))
-    table = continuous_trials.markdown_table(out)
-    write_json_atomic(args.json, out)
-    if args.markdown:
-        write_text_atomic(args.markdown, table)
-    print(table, end="")
-    return 0
+    return write_outputs(args, out, continuous_trials.markdown_table(out))

@@ -22,10 +22,10 @@ import numpy as np
 from gait.collection import circle_path, circle_start, trial_behaviour
 from gait.kinematics import robot_kinematics
 from gait.robot import JOINT_NAMES, LEG_NAMES, load_robot
-from hal.emulator.world import BLOCK_HEIGHT, World, standing_pose
+from hal.emulator.world import World, standing_pose
 from lab.datasets import (
     CIRCLE_CENTER, CIRCLE_DIAMETER, CIRCLE_TICKS, FEMUR_OBSTACLE_ONSET, PERIOD, BlockFixture, DatasetSpec,
-    build, femur_obstacle, foot_obstacle, write_dataset,
+    build, femur_obstacle, foot_obstacle, record_on_block, write_dataset,
 )
 from lab.logio import JointLog
 
@@ -85,22 +85,8 @@ def collect_trial(trial: Trial, world=None, leg: str = LEG, **kw) -> JointLog:
     robot = load_robot() if world is None else world.robot
     beh, fixture = trial_setup(trial, robot, leg, **kw)
     w = World(robot, terrain=fixture, block=True, variant=None if world is None else world.variant)
-    w.reset(beh.initial_joints(), BLOCK_HEIGHT)
-    i, n = beh.leg, len(beh)
-    cols = slice(3 * i, 3 * i + 3)
-    rows = n - beh.record_from
-    set_q, meas_q = np.empty((rows, 3)), np.empty((rows, 3))
-    contact = np.zeros(rows, dtype=bool)
-    touched = False
-    for k in range(n):
-        measured = w.measured()
-        goals = beh.step(measured)
-        r = k - beh.record_from
-        if r >= 0:
-            set_q[r], meas_q[r], contact[r] = goals[cols], measured[cols], touched
-        w.set_goals(goals)
-        w.step(PERIOD)
-        touched = bool(w.contacts()[i])
+    set_q, meas_q, contact = record_on_block(w, beh)
+    rows = len(set_q)
     meta = {"period": repr(PERIOD), "source": f"continuous trial {trial.name}: {trial.description}",
             "dataset": trial.name, "leg": leg, "obstacle": trial.obstacle or "none",
             "reality": OURS if world is None else world.name}

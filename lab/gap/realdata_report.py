@@ -317,24 +317,14 @@ def markdown(record: dict) -> str:
           "| set | reference | winner | its structure parameters | floor (held-out, mrad) | M1's (mrad) | "
           "quantisation floor (mrad) | floor / quantisation | |",
           "|---|---|---|---|---:|---:|---:|---:|---|"]
-    seen = set()
-    for t in tests:
-        key = (t["plant"], t["reference_log"])
-        if key in seen:
-            continue
-        seen.add(key)
+    for t in _one_per_reference(tests):
         lad = t["ladder"]
         L.append(f"| {t['set']} | {_ref_words(t)} | **{lad['winner']['structure']}** | "
                  f"{_params(lad['winner']['structure_params']) or '—'} | {_mrad(lad['floor_rad'])} | "
                  f"{_mrad(lad['m1']['held_rmse_rad'])} | {_mrad(lad['quantisation_floor_rad'])} | "
                  f"{lad['floor_ratio']:.0f}x | {'provisional' if lad['provisional'] else 'fits'} |")
     L += ["", "Every rung, per reference (held-out RMSE on the reference in mrad, criterion C; kept ✓):", ""]
-    seen = set()
-    for t in tests:
-        key = (t["plant"], t["reference_log"])
-        if key in seen:
-            continue
-        seen.add(key)
+    for t in _one_per_reference(tests):
         lad = t["ladder"]
         cells = []
         for r in lad["structures"]:
@@ -397,6 +387,17 @@ def _import_words(m: dict) -> str:
     if m.get("input_volts_unit") and m["input_volts_unit"] != "1V":
         out.append(f"input_volts read in {m['input_volts_unit']} units (median {m['input_volts_median']} V)")
     return " Import: " + "; ".join(out) + "."
+
+
+def _one_per_reference(tests: list) -> list:
+    """The first test of each (plant, reference log): its ladder is the reference's."""
+    seen, out = set(), []
+    for t in tests:
+        key = (t["plant"], t["reference_log"])
+        if key not in seen:
+            seen.add(key)
+            out.append(t)
+    return out
 
 
 def _ref_words(t: dict) -> str:

@@ -57,6 +57,20 @@ def bench_log(plant=None, n: int = 2400, effects: Sequence = (), calibration: Ma
                     np.arange(n) * plant.period, None, (plant.joint,), goal[:, None], meas[:, None])
 
 
+def lagging_leg_segments(n_seg: int, n: int, seed: int = 0) -> list[Segment]:
+    """Leg-plant segments of lagging sine motions (each joint's reading one tick behind its
+    goal), n rows after 30 rows of history each: no world needed."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n_seg):
+        t = np.arange(n + 30) * 0.01
+        goal = np.column_stack([0.3 * np.sin(rng.uniform(1, 4) * t + rng.uniform(0, 6)),
+                                -0.4 + 0.3 * np.sin(rng.uniform(1, 4) * t), 0.9 + 0.4 * np.sin(rng.uniform(1, 4) * t)])
+        meas = np.vstack([goal[:1], goal[:-1]])
+        out.append(Segment(goal[30:], meas[30:], i * 2.0, {}, goal[:30], meas[:30]))
+    return out
+
+
 def site_of(plant, key: str):
     return next(s for s in plant.effect_sites() if s.key == key)
 

@@ -23,6 +23,7 @@ from lab.gap import withheld
 from lab.gap.fit import residuals
 from lab.gap.leg_plant import LegPlant
 from lab.gap.plant import Segment
+from tests.lab.gap_synth import lagging_leg_segments
 from lab.gap.segments import make_segments
 from lab.logio import read_log
 
@@ -39,19 +40,6 @@ def _site(plant, effect, joint):
     return next(s for s in plant.effect_sites() if s.key == f"{effect}:{joint}")
 
 
-def _synthetic_segments(n_seg=6, n=30, seed=0):
-    """Lagging sine motions with 30 rows of history each (no world needed)."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for i in range(n_seg):
-        t = np.arange(n + 30) * 0.01
-        goal = np.column_stack([0.3 * np.sin(rng.uniform(1, 4) * t + rng.uniform(0, 6)),
-                                -0.4 + 0.3 * np.sin(rng.uniform(1, 4) * t), 0.9 + 0.4 * np.sin(rng.uniform(1, 4) * t)])
-        meas = np.vstack([goal[:1], goal[:-1]])
-        out.append(Segment(goal[30:], meas[30:], i * 2.0, {}, goal[:30], meas[:30]))
-    return out
-
-
 def _shifted(segments, shift):
     return [Segment(s.set, s.meas + shift, s.t0, s.info, s.before_set, s.before_meas + shift) for s in segments]
 
@@ -60,7 +48,7 @@ def _shifted(segments, shift):
 def test_a_reading_offset_shifts_the_report_and_not_the_loop(plant, with_play):
     # Readings shifted by the offset, replayed with it: the replay of the unshifted readings,
     # shifted (the start state and, with a backlash, the history fit see the loop's reading).
-    segs = _synthetic_segments()
+    segs = lagging_leg_segments(6, 30)
     shift = np.array([0.0, 0.0, 0.05])
     base = [(_site(plant, "backlash", "femur"), [0.08])] if with_play else []
     plain = plant.simulate(segs, {}, base)

@@ -15,6 +15,7 @@ from lab.gap.fit import least_squares_fit
 from lab.gap.leg_plant import LegPlant
 from lab.gap.lockstep import side_by_side
 from lab.gap.plant import Segment
+from tests.lab.gap_synth import lagging_leg_segments
 from lab.gap.replay_memo import ReplayMemo
 from pathlib import Path
 
@@ -106,21 +107,9 @@ def test_the_coupled_solve_gives_each_row_the_dense_solve_of_its_own_constraints
     assert touching > rows // 10  # the teeth push in many rows
 
 
-def _leg_segments(n_seg=8, n=25, seed=0):
-    rng = np.random.default_rng(seed)
-    out = []
-    for i in range(n_seg):
-        t = np.arange(n + 30) * 0.01
-        goal = np.column_stack([0.3 * np.sin(rng.uniform(1, 4) * t + rng.uniform(0, 6)),
-                                -0.4 + 0.3 * np.sin(rng.uniform(1, 4) * t), 0.9 + 0.4 * np.sin(rng.uniform(1, 4) * t)])
-        meas = np.vstack([goal[:1], goal[:-1]])  # a lagging leg
-        out.append(Segment(goal[30:], meas[30:], i * 2.0, {}, goal[:30], meas[:30]))
-    return out
-
-
 def test_a_sets_replay_does_not_depend_on_the_sets_sharing_its_pass(monkeypatch):
     plant = LegPlant()
-    segs = _leg_segments()
+    segs = lagging_leg_segments(8, 25)
     by = {s.key: s for s in plant.effect_sites()}
     sets = [[], [(by["spring:femur"], [0.3, -0.5])], [(by["delay:all"], [0.03])],
             [(by["viscous_friction:tibia"], [-0.15]), (by["torque_limit:coxa"], [0.2])]]
