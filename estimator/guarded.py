@@ -127,10 +127,14 @@ class GuardedEstimator:
     @staticmethod
     def _invalid(est) -> str | None:
         expected, error = est.expected, est.error
-        if getattr(expected, "shape", None) != (3,) or getattr(error, "shape", None) != (3,):
+        try:
+            if len(expected) != 3 or len(error) != 3 or getattr(expected, "ndim", 1) != 1 or getattr(error, "ndim", 1) != 1:
+                return "returned a malformed estimate (expected and error must be 3 numbers)"
+            # A NaN or inf anywhere makes the sum non-finite; far cheaper than np.isfinite on (3,)
+            total = math.fsum(expected) + math.fsum(error)
+        except (TypeError, ValueError):
             return "returned a malformed estimate (expected and error must be 3 numbers)"
-        # A NaN or inf anywhere makes the float sum non-finite; 4x cheaper than np.isfinite on (3,)
-        if not math.isfinite(sum(expected.tolist()) + sum(error.tolist())):
+        if not math.isfinite(total):
             return "returned non-finite values"
         return None
 

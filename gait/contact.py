@@ -8,17 +8,20 @@ error statistics, a CUSUM, ...
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Protocol
+from typing import NamedTuple, Protocol, Sequence
 
 import numpy as np
 
 
 class Estimate(NamedTuple):
     """One leg's answer at one tick (immutable; a named tuple: each swinging leg makes one per
-    tick, and a frozen dataclass costs three times as much to build)."""
+    tick, and a frozen dataclass costs three times as much to build). `expected` and `error` are
+    3 floats each, as any sequence: a tuple of floats (the per-tick estimators: building two
+    (3,) arrays costs more than their whole decision, most of all on a cold cache) or a (3,)
+    array (the numpy estimators)."""
 
-    expected: np.ndarray  # (3,) expected joint positions of a free leg, rad
-    error: np.ndarray  # (3,) expected - measured, rad
+    expected: Sequence[float]  # 3 expected joint positions of a free leg, rad
+    error: Sequence[float]  # 3: expected - measured, rad
     contact: bool
 
 

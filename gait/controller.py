@@ -453,8 +453,8 @@ class Controller:
             legs[LEG_NAMES[st.index]] = {
                 "state": st.state._value_,
                 "contact": bool(st.contact),
-                "expected": None if est is None else est.expected.tolist(),
-                "error": None if est is None else est.error.tolist(),
+                "expected": None if est is None else [float(v) for v in est.expected],
+                "error": None if est is None else [float(v) for v in est.error],
             }
         settings, v, estimator = self.settings, self.velocity, self.estimator
         return {

@@ -47,6 +47,7 @@ class LockstepWalk:
     contact: list = field(default_factory=list)  # (6,) ground truth, walking and stopping ticks
     tilt: list = field(default_factory=list)  # walking ticks
     goals: list = field(default_factory=list)  # (18,) every tick from the first, if recorded
+    readings: list = field(default_factory=list)  # (18,) positions read, every tick from the first, if recorded
 
     def observable(self) -> np.ndarray:
         """Ground-truth contacts indexed by controller tick (tick numbers start at 1)."""
@@ -74,6 +75,7 @@ def walk_in_world(
     max_time: Callable[[float], float] | None = None,
     history: int = 256,
     record_goals: bool = False,
+    record_readings: bool = False,
     progress: Callable[[float], None] | None = None,
     world_robot: Robot | None = None,
     variant=None,
@@ -81,15 +83,20 @@ def walk_in_world(
     """speed None = the fastest the gait allows; max_time(vx) = seconds of walking allowed at the
     clamped forward speed vx (default: three times the nominal time, plus 10 s). The controller
     is told `robot`; the world is built from `world_robot` (default: the same) and `variant`
-    (a test reality's structures), as a real robot differs from its description."""
+    (a test reality's structures), as a real robot differs from its description. record_goals /
+    record_readings keep every tick's goals / read positions (`LockstepWalk.goals`, `.readings`)."""
     world = World(world_robot or robot, terrain=parse_terrain(terrain, seed), effects=effects, variant=variant)
     ctl = Controller(robot, estimator, gait=gait, mode=mode, swing=swing, history=history)
     hal = WorldLockstepHAL(world)
     goals_log: list = []
+    readings_log: list = []
     wall0 = time.perf_counter()
 
     def tick() -> None:
-        goals = ctl.step(hal.read().position)
+        measured = hal.read().position
+        if record_readings:
+            readings_log.append(np.array(measured, dtype=float))
+        goals = ctl.step(measured)
         if record_goals:
             goals_log.append(np.array(goals, dtype=float))
         hal.write(goals)
@@ -107,7 +114,7 @@ def walk_in_world(
     start = world.trunk_position().copy()
     start_tick = ctl.tick
     limit = max_time(v.vx) if max_time else 3.0 * distance / max(v.vx, 1e-3) + 10.0
-    run = LockstepWalk(ctl, world, v, start_tick, 0, 0.0, None, 0.0, goals=goals_log)
+    run = LockstepWalk(ctl, world, v, start_tick, 0, 0.0, None, 0.0, goals=goals_log, readings=readings_log)
     while True:
         tick()
         run.contact.append(world.contacts().copy())

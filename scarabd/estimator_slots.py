@@ -144,7 +144,7 @@ class EstimatorSlots:
                 shadow.start_swing(leg, measured, goal)
             s = shadow.update(leg, goal, measured, checking)
             if self.shadow[leg] is shadow:  # not dropped by a failure during that call
-                self.shadow_estimates[leg] = (s.expected.tolist(), s.error.tolist(), bool(checking and s.contact))
+                self.shadow_estimates[leg] = ([float(v) for v in s.expected], [float(v) for v in s.error], bool(checking and s.contact))
         return est
 
     # --- commands (between ticks) -------------------------------------------------------------------
