@@ -48,6 +48,7 @@ class LockstepWalk:
     tilt: list = field(default_factory=list)  # walking ticks
     goals: list = field(default_factory=list)  # (18,) every tick from the first, if recorded
     readings: list = field(default_factory=list)  # (18,) positions read, every tick from the first, if recorded
+    contact_at_start: np.ndarray | None = None  # (6,) what touched in the last tick before walking
 
     def observable(self) -> np.ndarray:
         """Ground-truth contacts indexed by controller tick (tick numbers start at 1)."""
@@ -114,7 +115,8 @@ def walk_in_world(
     start = world.trunk_position().copy()
     start_tick = ctl.tick
     limit = max_time(v.vx) if max_time else 3.0 * distance / max(v.vx, 1e-3) + 10.0
-    run = LockstepWalk(ctl, world, v, start_tick, 0, 0.0, None, 0.0, goals=goals_log, readings=readings_log)
+    run = LockstepWalk(ctl, world, v, start_tick, 0, 0.0, None, 0.0, goals=goals_log, readings=readings_log,
+                       contact_at_start=world.contacts().copy())
     while True:
         tick()
         run.contact.append(world.contacts().copy())

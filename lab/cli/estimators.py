@@ -19,6 +19,7 @@ swings in the air come from `scarabctl calibrate` or `scarab calibrate` (docs/de
 """
 from __future__ import annotations
 
+import sys
 import time
 
 import numpy as np
@@ -219,6 +220,15 @@ def cmd_train(args) -> int:
 # --- detect --------------------------------------------------------------------------------------
 
 
+def _finite_rows(a: np.ndarray) -> list:
+    """Rows of `a` rounded to 6 decimals for the JSON, a non-finite value as null (a model's free
+    run of a joint its decision does not check can diverge on a long trajectory)."""
+    rounded = np.round(a, 6).tolist()
+    if np.isfinite(a).all():
+        return rounded
+    return [[v if np.isfinite(v) else None for v in row] for row in rounded]
+
+
 def cmd_detect(args) -> int:
     from lab.experiments.replay import episodes, free_rows_flagged, replay, runs, score, set_continuous
     from estimator.registry import EstimatorSpecError, make_estimator
@@ -250,12 +260,17 @@ def cmd_detect(args) -> int:
     for leg in legs:
         part = log.select_leg(leg)
         try:
-            r = replay(estimator, part, leg, restart_every=args.restart_every, sum_threshold=args.sum_threshold)
+            with np.errstate(over="ignore", invalid="ignore"):  # a diverging free run: said below, once
+                r = replay(estimator, part, leg, restart_every=args.restart_every, sum_threshold=args.sum_threshold)
         except ValueError as exc:
             raise UserError(f"{args.log}: {exc}") from None
         truth = part.contact
         sc = score(r.flag, truth) if truth is not None else None
         flagged = np.flatnonzero(r.flag)
+        for j in np.flatnonzero(~np.isfinite(r.expected).all(axis=0)):
+            first = int(np.argmax(~np.isfinite(r.expected[:, j])))
+            print(f"scarab detect: warning: {leg}: the model's free run of {log.joints[j]} leaves the float range "
+                  f"from row {first} on; its expected and error are null there", file=sys.stderr)
         results.append({
             "leg": leg, "rows": len(part), "flagged_rows": int(len(flagged)),
             "first_flag_t": float(part.t[flagged[0]]) if len(flagged) else None,
@@ -264,8 +279,8 @@ def cmd_detect(args) -> int:
             "episodes": None if truth is None else episodes(r.flag, truth),
             "free_rows_flagged": None if truth is None else free_rows_flagged(r.flag, truth),
             "t": part.t.tolist(),
-            "expected": np.round(r.expected, 6).tolist(),
-            "error": np.round(r.error, 6).tolist(),
+            "expected": _finite_rows(r.expected),
+            "error": _finite_rows(r.error),
             "contact": r.flag.astype(int).tolist(),
             "ground_truth": None if truth is None else truth.astype(int).tolist(),
         })

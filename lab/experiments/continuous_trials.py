@@ -7,9 +7,17 @@ our world), collect the trials (the seed's 10 cm foot circle, section 5.9, run C
 without a stop: free, through foot plates at three heights, with a bar on the femur's way;
 and the deployment triangle over a plate), detect on each as one long trajectory and score
 every contact episode (`lab.experiments.replay.episodes`, `free_rows_flagged`).
-Measurements and why each choice: docs/design/oe-estimator.md, "Continuous mode".
 
-    scarab realities detect [--realities R ...] [--no-ours] --json PATH [--markdown PATH]
+With a walk (`walk` metres), per reality also a walking robot's all-leg log: the gait's swing on
+the block made in that world (the `triangle` dataset, as `scarab collect --dataset triangle`),
+oe trained on it alone (`--air-swings 0`), the robot walking WALK_TERRAINS with the adaptive
+tripod gait in that world (its touchdowns decided by that model, or by the shipped one if the
+robot does not complete the walk with it: the result says which), and `scarab detect` with the
+reality-trained model on every leg (`lab.experiments.walking_trials`).
+Measurements and why each choice: docs/design/oe-estimator.md, "Continuous mode" and "A walking
+robot's log in every test reality".
+
+    scarab realities detect [--realities R ...] [--no-ours] [--walk METRES] --json PATH [--markdown PATH]
 """
 from __future__ import annotations
 
@@ -28,6 +36,7 @@ from lab.datasets import (
     build, femur_obstacle, foot_obstacle, record_on_block, write_dataset,
 )
 from lab.logio import JointLog
+from scarabd.cliutil import write_json_atomic
 
 SCHEMA = "scarab-realities-detect/1"
 OURS = "ours"
@@ -39,6 +48,14 @@ FREE_TARGETS = 600  # random targets of the free-motion log (~20k rows, ~3 min o
 FREE_SEED = 1
 WITHIN = 3  # ticks: the must-show's latency bound
 MAX_FREE_FLAGGED = 0.02  # of the free rows: the must-show's false-alarm bound
+# The walking log. Why the triangle: the decision levels are set on the training log's own free
+# motion, and the gait's swing is what the walk's free rows are; random targets at 3 mm a tick
+# give levels 4-18x wider, and no stance is found within 3 rows (docs/detect.md).
+WALK_DATASET = "triangle"  # lab.datasets.catalogue(): the deployment triangle at the gait's speed
+WALK_TERRAINS = ("flat", "rough")
+WALK_SEED = 0  # terrain seed
+WALK_GAIT = "tripod"
+SHIPPED = "recommended"  # the gait's estimator when the robot cannot walk on the reality-trained one
 
 
 @dataclass(frozen=True)
@@ -141,16 +158,30 @@ def trial_row(trial: Trial, detect_doc: dict) -> dict:
     }
 
 
-def run_reality(world, root: str | Path, trials=TRIALS, say=None, free: DatasetSpec | None = None) -> dict:
+def run_reality(world, root: str | Path, trials=TRIALS, say=None, free: DatasetSpec | None = None,
+                walk: float = 0.0, terrains=WALK_TERRAINS, walk_train: DatasetSpec | None = None) -> dict:
     """One reality (None: ours): free log (`free`, default `free_spec()`), `scarab train --kind
-    oe --air-swings 0` on it, the trials, `scarab detect` on each; logs, model and detect results
-    kept under `root`."""
-    from lab.datasets import DatasetCache
-
+    oe --air-swings 0` on it, the trials, `scarab detect` on each; with `walk` > 0, the walking
+    logs (`run_walks`, trained on `walk_train`); logs, models and detect results kept under `root`. No trials: no free
+    log either (`levels`, `meets` null)."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     name = OURS if world is None else world.name
+    out = {"reality": {"name": name, **({} if world is None else world.as_dict())}}
+    if trials:
+        out.update(_run_trials(world, root, name, trials, say, free))
+    else:
+        out.update({"free_log": None, "levels": None, "trials": [], "meets": None})
+    if walk > 0:
+        out["walk"] = run_walks(world, root, walk, terrains, say, walk_train)
+    out["seconds"] = time.monotonic() - t0
+    return out
+
+
+def _run_trials(world, root: Path, name: str, trials, say, free: DatasetSpec | None) -> dict:
+    from lab.datasets import DatasetCache
+
     cache = DatasetCache(root=root / "datasets", world=world)
     spec = free or free_spec()
     cache.ensure([spec])
@@ -175,10 +206,106 @@ def run_reality(world, root: str | Path, trials=TRIALS, say=None, free: DatasetS
             say(f"{name} {trial.name}: {r['found_within']}/{r['episodes']} within {WITHIN} ticks, "
                 f"free rows flagged {100 * (r['free_flagged_fraction'] or 0):.1f} %")
     train = _read_json(root / "train.json")
-    return {"reality": {"name": name, **({} if world is None else world.as_dict())},
-            "free_log": {"rows": int(train["rows"]), "spec": spec.name},
+    return {"free_log": {"rows": int(train["rows"]), "spec": spec.name},
             "levels": train["decision"], "trials": rows,
-            "meets": all(r["meets"] for r in rows), "seconds": time.monotonic() - t0}
+            "meets": all(r["meets"] for r in rows)}
+
+
+# --- the walking log --------------------------------------------------------------------------------
+
+
+def run_walks(world, root: str | Path, distance: float, terrains=WALK_TERRAINS, say=None,
+              train_spec: DatasetSpec | None = None) -> dict:
+    """The walking part of one reality (None: ours): the training log (`train_spec`, default the
+    catalogue's WALK_DATASET) made on the block in that world, `scarab train --kind oe
+    --air-swings 0` on it alone, a walk of `distance` m per terrain in that world, `scarab detect`
+    on each with that model; per walk the per-leg `walk_summary` and the late stances."""
+    from lab.datasets import DatasetCache, catalogue
+
+    root = Path(root)
+    name = OURS if world is None else world.name
+    spec = train_spec or catalogue()[WALK_DATASET]
+    cache = DatasetCache(root=root / "datasets", world=world)
+    cache.ensure([spec])
+    train_path = cache.path(spec)
+    model = root / f"{spec.name}.oe"
+    if say:
+        say(f"{name}: training oe on {train_path.name} (--air-swings 0) for the walks")
+    if _scarab(["train", train_path, "--kind", "oe", "--air-swings", "0", "-o", model,
+                "--json", root / f"{spec.name}.train.json"]) != 0:
+        raise RuntimeError(f"{name}: scarab train {train_path} failed")
+    train = _read_json(root / f"{spec.name}.train.json")
+    walks = [walk_row(world, root, model, distance, terrain, say) for terrain in terrains]
+    return {"training": {"dataset": spec.name, "rows": int(train["rows"]), "levels": train["decision"]},
+            "model": model.name, "distance_m": distance, "gait": WALK_GAIT, "seed": WALK_SEED, "walks": walks}
+
+
+def walk_row(world, root: Path, model: Path, distance: float, terrain: str, say=None) -> dict:
+    """One walk in the world and `scarab detect` on it with `model`. The gait decides touchdowns
+    with `model` (as on a robot calibrated with its own swings); if the robot does not complete
+    the walk with it, with the shipped model (`gait_estimator` says which, `trained_walk_failed`
+    why). A walk that fails with both is reported (`failed`), not raised. A walk kept under `root`
+    is reused only if it was made with the same model (its arrays: the gait's decisions depend on
+    them; the file's date and timings do not matter)."""
+    from lab.experiments.walking_trials import late_stances, walk_summary
+
+    name = OURS if world is None else world.name
+    stem = f"walk-{terrain}-{distance:g}m"
+    log_path, info_path, out = (root / f"{stem}{ext}" for ext in (".csv", ".walk.json", ".detect.json"))
+    sha = _model_sha256(model)
+    kept = _read_json(info_path) if info_path.is_file() else {}
+    if not (kept.get("model_sha256") == sha and (kept.get("failed") is not None or log_path.is_file())):
+        if say:
+            say(f"{name}: walking {distance:g} m ({terrain}, {WALK_GAIT})")
+        write_json_atomic(info_path, {**_walk(world, model, distance, terrain, log_path), "model_sha256": sha})
+    info = _read_json(info_path)
+    row = {"terrain": terrain, **info, "legs": None, "late": None}
+    if info["failed"] is not None:
+        if say:
+            say(f"{name} walk {terrain}: {info['failed']}")
+        return row
+    if _scarab(["detect", log_path, "--estimator", f"oe:{model}", "--json", out]) != 0:
+        raise RuntimeError(f"{name}: scarab detect {log_path} failed")
+    doc = _read_json(out)
+    row["legs"], row["late"] = walk_summary(doc), late_stances(doc)
+    if say:
+        a = row["legs"]["all"]
+        say(f"{name} walk {terrain}: {a['found_within']}/{a['stances']} stances within {WITHIN} rows, "
+            f"free rows flagged {100 * (a['free_flagged'] or 0):.1f} % (gait: {info['gait_estimator']})")
+    return row
+
+
+def _walk(world, model: Path, distance: float, terrain: str, path: Path) -> dict:
+    from estimator.registry import make_estimator
+    from lab.experiments.walking_trials import WalkFailed, walk_log
+
+    robot = load_robot()  # what the controller is told; the world is the reality's
+    kw = dict(distance=distance, terrain=terrain, seed=WALK_SEED, gait=WALK_GAIT,
+              world_robot=None if world is None else world.robot, variant=None if world is None else world.variant)
+    info = {"gait_estimator": "reality-trained", "trained_walk_failed": None, "failed": None}
+    try:
+        log = walk_log(robot, make_estimator(f"oe:{model}", robot), **kw)
+    except WalkFailed as exc:
+        info.update(gait_estimator="shipped", trained_walk_failed=str(exc))
+        try:
+            log = walk_log(robot, make_estimator(SHIPPED, robot), **kw)
+        except WalkFailed as exc2:
+            info["failed"] = f"the walk failed with either model: {exc}; shipped: {exc2}"
+            return {**info, "walked_m": None, "ticks": None}
+    write_dataset(path, log)
+    return {**info, "walked_m": float(log.meta["walk_m"]), "ticks": len(log) // len(LEG_NAMES)}
+
+
+def _model_sha256(path: Path) -> str:
+    import hashlib
+
+    from estimator.model_store import load_model
+
+    h = hashlib.sha256()
+    for name, a in sorted(load_model(path).arrays.items()):
+        h.update(name.encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def _read_json(path: Path) -> dict:
@@ -188,22 +315,24 @@ def _read_json(path: Path) -> dict:
 
 
 def run(realities, root: str | Path, *, include_ours: bool = True, trials=TRIALS, say=None, on_reality=None,
-        free: DatasetSpec | None = None) -> dict:
+        free: DatasetSpec | None = None, walk: float = 0.0, terrains=WALK_TERRAINS,
+        walk_train: DatasetSpec | None = None) -> dict:
     """The scarab-realities-detect/1 document over our world (unless not `include_ours`) and
-    each of `realities`; `on_reality(doc so far)` after each."""
+    each of `realities`, with the walking logs if `walk` > 0 m; `on_reality(doc so far)` after each."""
     worlds = ([(OURS, None)] if include_ours else []) + [(r.name, r) for r in realities]
     t0 = time.monotonic()
     out = []
     for name, world in worlds:
-        out.append(run_reality(world, Path(root) / name.replace("#", "_"), trials, say, free))
+        folder = Path(root) / name.replace("#", "_")
+        out.append(run_reality(world, folder, trials, say, free, walk, terrains, walk_train))
         if on_reality is not None:
-            on_reality(_document(out, t0, complete=False))
-    return _document(out, t0, complete=True)
+            on_reality(_document(out, t0, complete=False, walk=walk))
+    return _document(out, t0, complete=True, walk=walk)
 
 
-def _document(out: list, t0: float, complete: bool) -> dict:
+def _document(out: list, t0: float, complete: bool, walk: float = 0.0) -> dict:
     return {"schema": SCHEMA, "within_ticks": WITHIN, "max_free_flagged": MAX_FREE_FLAGGED,
-            "circles": CIRCLES, "triangle_cycles": TRIANGLE_CYCLES, "complete": complete,
+            "circles": CIRCLES, "triangle_cycles": TRIANGLE_CYCLES, "walk_m": walk, "complete": complete,
             "seconds": time.monotonic() - t0, "realities": out}
 
 
@@ -224,4 +353,28 @@ def markdown_table(doc: dict) -> str:
                 f"{num(None if r['flagged_beyond_grace'] is None else 100 * r['flagged_beyond_grace'], '{:.1f}')} % | "
                 f"{r['drops']} | {num(None if r['sustained_recall'] is None else 100 * r['sustained_recall'], '{:.0f}')} % | "
                 f"{'yes' if r['meets'] else 'no'} |")
+    walks = walk_table(doc)
+    return "\n".join(lines) + "\n" + ("\n" + walks if walks else "")
+
+
+def walk_table(doc: dict) -> str:
+    """The walking logs, a row per reality, walk and leg (and all legs); empty without walks."""
+    fams = [f for f in doc["realities"] if f.get("walk")]
+    if not fams:
+        return ""
+    mm = lambda d: "-" if d["median"] is None else f"{d['median']:g} / {d['max']}"  # noqa: E731
+    lines = ["| reality | walk | gait's estimator | leg | stances | found within 3 rows | latency median / max "
+             "| release median / max | free rows flagged |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for fam in fams:
+        w = fam["walk"]
+        for r in w["walks"]:
+            head = f"| {fam['reality']['name']} | {r['terrain']} {w['distance_m']:g} m"
+            if r["failed"] is not None:
+                lines.append(f"{head} | - | - | - | - | - | - | {r['failed']} |")
+                continue
+            for leg, s in r["legs"].items():
+                ff = "-" if s["free_flagged"] is None else f"{100 * s['free_flagged']:.1f} % of {s['free_rows']}"
+                lines.append(f"{head} | {r['gait_estimator']} | {leg} | {s['stances']} | {s['found_within']} | "
+                             f"{mm(s['latency'])} | {mm(s['release'])} | {ff} |")
     return "\n".join(lines) + "\n"

@@ -40,7 +40,8 @@ def test_trials_repeat_the_loop_through_the_same_obstacle():
 
 
 @pytest.mark.parametrize("argv", [["realities", "detect", "--no-ours"],
-                                  ["realities", "detect", "--realities", "banana"]])
+                                  ["realities", "detect", "--realities", "banana"],
+                                  ["realities", "detect", "--walk", "-1"]])
 def test_bad_input_is_one_line(argv, tmp_path, capsys):
     assert main(argv + ["--json", str(tmp_path / "o.json")]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
