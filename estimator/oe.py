@@ -28,8 +28,8 @@ from estimator.freerun import E_FULL, N_FEATURES, GravityShape, LegModel
 from estimator.freerun_adapt import MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
 from estimator.oe_decision import (  # noqa: F401 (Calibration, FootLever: part of this module's API)
     DRIFT_QUANTILE, H_SAFETY, R_MAX_SAFETY, Calibration, FootLever, calibrate, confirm_step, default_lever,
-    lever_scale, lever_signed, lever_signed_reach, own_levels_job, spike_in, upward_push, upward_push_reach,
-    widening,
+    lever_scale, lever_signed, lever_signed_reach, misfit_step, own_levels_job, spike_in, upward_push,
+    upward_push_reach, widening,
 )
 from gait.contact import Estimate
 from gait.robot import JOINT_NAMES
@@ -49,6 +49,12 @@ BACK = 3  # channel of joint j counted the other way: BACK + j (continuous mode,
 # Continuous mode: ticks in a row a held contact's one-step residual must stay within the free
 # drift before the flag releases (docs/design/oe-estimator.md, "Continuous mode").
 RELEASE_TICKS = 2
+# The misfit baseline's rate (`oe_decision.misfit_step`): how far a tick, as a share of the drift,
+# a channel's baseline may come back towards 0. A misfit that follows the pose moves slowly (a band
+# on the femur: ~0.5 mrad a tick against a drift of ~5), a touchdown at the joint's speed along
+# its lever (5-20 mrad a tick); at 0.25 free descents of a synthetic band raised alarms, at 0.5
+# none (docs/design/oe-estimator.md, "A femur band after a sudden change"). None: no baseline.
+MISFIT_RATE = 0.5
 
 
 class _LegState:
@@ -59,7 +65,8 @@ class _LegState:
     __slots__ = ("th", "w", "last_measured", "r1", "r2", "r3", "cusum", "cusum0", "over1", "over2",
                  "x1", "x2", "x3", "s1", "s2", "s3", "pend", "ref", "reach1", "free", "free_cusum", "off_ticks", "base", "levels",
                  "widening", "push_off", "contact", "spike_seen", "ticks", "checking", "goals", "meas",
-                 "anchor", "descent", "descent_th", "detected", "handed_over", "held", "calm", "catchup", "episodes")
+                 "anchor", "descent", "descent_th", "detected", "handed_over", "held", "calm", "catchup", "episodes",
+                 "mb", "mx1", "mx2")
 
     def __init__(self, measured: list[float]):
         self.th = list(measured)
@@ -104,6 +111,9 @@ class _LegState:
         self.descent_th: tuple | None = None  # the position the descent was re-anchored on
         self.detected: int | None = None
         self.handed_over = False  # its free segment went to the adaptation worker
+        self.mb = [0.0] * CHANNELS  # the misfit baseline per channel (`oe_decision.misfit_step`)
+        self.mx1 = [0.0] * CHANNELS  # and the last two samples before it
+        self.mx2 = [0.0] * CHANNELS
 
     @property
     def recorded(self) -> int:
@@ -478,6 +488,8 @@ class FreeRunEstimator:
             # velocity stays the model's own: no measured derivative (10-bit, noisy) enters the
             # free run.
             st.th = robust_anchor(st.th, st.r1, st.r2, st.r3, st.last_measured)
+            for c in range(CHANNELS):  # the misfit baseline measures from the anchor on
+                st.mb[c] = st.mx1[c] = st.mx2[c] = 0.0
             if self.adapt and st.ticks == LIFT_OFF_TICKS:
                 st.goals, st.meas, st.anchor = array("d"), array("d"), (tuple(st.th), tuple(st.w))
             if checking and not st.checking and st.goals is not None:
@@ -507,7 +519,8 @@ class FreeRunEstimator:
             persist = leg in self._spiky
             d = lever_signed_reach(r, v, th, self._lf, self._a_f, self._a_t)
             for j in self._checked:
-                if confirm_step(st, j, d[j], d[j + 3], drift[j], h[j], r_max[j], persist):
+                x = d[j] if MISFIT_RATE is None else misfit_step(st, j, d[j], MISFIT_RATE * drift[j])
+                if confirm_step(st, j, x, d[j + 3], drift[j], h[j], r_max[j], persist):
                     contact = True
             if push is not None and not st.push_off:
                 p, reach = upward_push_reach(r, v, th, self._a_f, self._a_t)

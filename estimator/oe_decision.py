@@ -2,10 +2,12 @@
 
 A residual r = expected - measured counts the way a touchdown turns the joint (`FootLever`:
 the ground can only push the foot up), d = -r * lever; a one-sided CUSUM on d with drift `drift`
-and threshold `cusum_h`, or one d above `r_max`, is a contact. The levels are never hand-set:
-`calibrate` takes them from the model's own residuals on free descents, `own_levels_job` from
-an adapted leg's recent free descents (capped at the trained levels), together with those of the
-`upward_push` test that weighs femur and tibia together. Decisions and measurements:
+and threshold `cusum_h`, or one d above `r_max`, is a contact; in a swing's descent d is measured
+from its misfit baseline (`misfit_step`), so a leg its model leads is judged from where it is.
+The levels are never hand-set: `calibrate` takes them from the model's own residuals on free
+descents, `own_levels_job` from an adapted leg's recent free descents (capped at the trained
+levels), together with those of the `upward_push` test that weighs femur and tibia together.
+Decisions and measurements:
 docs/design/oe-estimator.md.
 """
 from __future__ import annotations
@@ -239,6 +241,32 @@ def confirm_step(st, c: int, x: float, reach: float, drift: float, h: float, r_m
     st.over2[c] = st.over1[c]
     st.over1[c] = over
     return fire
+
+
+def misfit_step(st, c: int, x: float, rate: float) -> float:
+    """Sample x of decision channel c measured from the leg's misfit baseline: what the decision
+    counts. The baseline (<= 0) follows the channel down, the way no contact moves it (the median
+    of its last three samples, so not a one-tick spike), and comes back up by no more than `rate`
+    a tick. A leg whose model leads it (a band on the femur: its channel sits 40-70 mrad the
+    non-contact way through the descent, and drifts back slowly as the pose changes) is then
+    judged by how fast its channel comes back: a touchdown at the speed the joint moved along its
+    lever, a misfit that follows the pose slowly. Where the model fits, the channel stays within
+    its free residual, and so does the baseline: a sample then reads at most that much higher
+    than without it (measured: no decision changed on the unmodified leg's walks). In floats,
+    O(1), no allocation, on the leg's state `st` (mb: the baseline; mx1, mx2: the last two
+    samples).
+    Why: docs/design/oe-estimator.md, "A femur band after a sudden change"."""
+    x1, x2 = st.mx1[c], st.mx2[c]
+    med = max(min(x, x1), min(max(x, x1), x2))
+    b = st.mb[c] + rate
+    if med < b:
+        b = med
+    if b > 0.0:
+        b = 0.0
+    st.mb[c] = b
+    st.mx2[c] = x1
+    st.mx1[c] = x
+    return x - b
 
 
 def spike_in(r1, r2, r, w) -> bool:
