@@ -335,6 +335,7 @@ class FreeRunEstimator:
         self._levels: dict[int, tuple] = {}  # per leg, once its adaptation has own levels
         self._push: dict[int, tuple] = {}  # per leg, with them: (drift, h, r_max) of the push test
         self._checked = [j for j in range(3) if cal.checked[j]]
+        self._unchecked = [j for j in range(3) if not cal.checked[j]]
         self._push_checked = bool(cal.checked[1] and cal.checked[2])  # the push reads both
         self._worker = worker
         self._key = next(_ESTIMATOR_IDS)
@@ -548,7 +549,7 @@ class FreeRunEstimator:
             ad = self._adapt.get(leg)
             if ad is not None and ad.busy:
                 ad.work()
-        return Estimate(np.array(th), np.array(r), contact)
+        return Estimate(tuple(th), tuple(r), contact)
 
     def update_continuous(self, leg: int, goal: np.ndarray, measured: np.ndarray, checking: bool) -> Estimate:
         """One tick of any motion of `leg`, with no swing boundary needed (`scarab detect`): the
@@ -585,13 +586,20 @@ class FreeRunEstimator:
         y = measured.tolist() if isinstance(measured, np.ndarray) else [float(v) for v in measured]
         u = goal.tolist() if isinstance(goal, np.ndarray) else [float(v) for v in goal]
         th = st.last_measured if st.held or st.catchup else st.th
+        for j in self._unchecked:
+            # A joint outside the decision runs one tick from its last reading, from rest: a
+            # model's free run of a joint it does not check may be unstable (a velocity gain
+            # above 1: harmless over a swing, a runaway to inf over a long log). No other joint
+            # reads its state (`free_velocities`), so the decision does not change.
+            th[j] = st.last_measured[j]
+            st.w[j] = 0.0
         v = st.w = model.free_velocities(th, st.w, u)
         th = st.th = [th[0] + v[0], th[1] + v[1], th[2] + v[2]]
         r = [th[0] - y[0], th[1] - y[1], th[2] - y[2]]
         st.ticks += 1
         st.last_measured = y
         if not checking:
-            return Estimate(np.array(th), np.array(r), st.held)
+            return Estimate(tuple(th), tuple(r), st.held)
         drift, h, r_max = self._trained_levels
         if st.held:
             calm = True
@@ -604,7 +612,7 @@ class FreeRunEstimator:
                 st.calm = 0
                 _clear_decision(st)
                 st.catchup = True
-            return Estimate(np.array(th), np.array(r), st.held)
+            return Estimate(tuple(th), tuple(r), st.held)
         if st.catchup:
             caught = True
             for j in range(3):
@@ -627,7 +635,7 @@ class FreeRunEstimator:
             st.held = True
             st.calm = 0
             st.episodes += 1
-        return Estimate(np.array(th), np.array(r), contact)
+        return Estimate(tuple(th), tuple(r), contact)
 
     def episodes(self, leg: int) -> int:
         """Continuous mode: contacts of `leg` detected since its last `start_swing`."""
@@ -767,7 +775,7 @@ def time_update(model: FreeRunModel, n: int = 2000, *, adapting: bool = True, re
         if k == 0:
             est.start_swing(0, state["meas"], goals[0])
         e = est.update(0, goals[k], state["meas"], k >= 80)
-        state["meas"] = e.expected + 0.003
+        state["meas"] = np.add(e.expected, 0.003)
 
     for _ in range(200):  # two swings: the adaptation's queue is in its steady state
         call()

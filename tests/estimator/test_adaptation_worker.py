@@ -25,7 +25,7 @@ def drive(est: FreeRunEstimator, swings: int, after_submit=None, leg: int = 0) -
             after_submit()
         for k in range(SWING):
             e = est.update(leg, goals[k], meas, k >= 80)
-            meas = e.expected + 0.003
+            meas = np.add(e.expected, 0.003)
 
 
 @pytest.fixture

@@ -95,7 +95,7 @@ def test_the_shipped_default_model_loads_with_validation_and_serves_every_leg():
     assert all(e.adapt for e in est.estimators) and registry.OE_ADAPT  # adapting by default: see OE_ADAPT
     q = np.array([0.0, 0.3, -0.3])
     est.start_swing(4, q, q)
-    assert est.update(4, q, q, False).expected.shape == (3,)
+    assert len(est.update(4, q, q, False).expected) == 3
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -67,7 +67,7 @@ def test_the_per_tick_decision_counts_what_the_calibration_counts():
         est.start_swing(0, q, q)
         meas = q + rng.normal(0, 0.01, 3)
         e = est.update(0, q + rng.normal(0, 0.05, 3), meas, checking=True)
-        expected = np.maximum(directional(e.error, LEVER.directions(e.expected)), 0.0)
+        expected = np.maximum(directional(np.asarray(e.error), LEVER.directions(e.expected)), 0.0)
         assert np.allclose(est._legs[0].cusum[:3], expected, atol=1e-12)
 
 

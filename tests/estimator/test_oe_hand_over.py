@@ -48,7 +48,7 @@ def swing(est, leg=0, stuck_from=None, ticks=100, descent=80):
             held = meas if held is None else held
             meas = held
         else:
-            meas = e.expected + 0.001
+            meas = np.add(e.expected, 0.001)
     return None
 
 

@@ -55,7 +55,7 @@ def _model():
         for k in range(len(goals)):
             e = probe.update(0, goals[k], meas[k], k >= ASCENT)
             if k >= ASCENT:
-                r.append(e.error.copy())
+                r.append(np.array(e.error))
                 v.append(lever.directions(e.expected))
         res.append(np.array(r))
         dirs.append(np.array(v))

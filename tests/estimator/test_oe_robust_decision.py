@@ -167,7 +167,7 @@ def test_the_same_readings_raise_the_push_test_when_it_stays_on():
         for k in range(len(goals)):
             e = est.update(0, goals[k], meas[k], k >= ASCENT)
             if k >= ASCENT:
-                p = upward_push(e.error.tolist(), e.expected.tolist(), lever.femur, lever.tibia)
+                p = upward_push(list(e.error), list(e.expected), lever.femur, lever.tibia)
                 s = max(0.0, s + p - drift_p)
                 if s > h_p or p > r_max_p:
                     fired += 1
