@@ -26,6 +26,15 @@ searched on a grid), the servo's torque (current) limit, transport delay, and th
 offset. The encoder's resolution is the plant's and is checked against the reference (the
 smallest step of its readings), its noise measured on still stretches; neither is fitted.
 
+Rungs of the leg plant (`leg_rungs`, per servo type, shared by the three joints), on top of its
+M1 (torque scale, gear damping and friction, transport delay): the compliance curve as fitted
+(first: a wrong curve is otherwise absorbed by the friction rungs), Stribeck friction,
+load-dependent friction, its direction asymmetry, gear play on every joint (refused below one
+tick of the reading). A rung may ask for its own search (`Rung.grid`, `nfev`, `starts`,
+`profile`, `companion`, `fit_segments`): a leg replay costs ~50x a bench one, and the leg's
+registers move the M1 optimum far. The leg plant's ladder and its measurements:
+docs/design/gap-ladder.md, "The leg plant's ladder".
+
 The floor: the winner's held-out RMSE on the reference, next to the reading's quantisation
 floor resolution / sqrt(12). A floor above PROVISIONAL_RATIO times the quantisation floor is a
 plant that cannot fit its reference: said in one line (`line`), and every verdict on top of it
@@ -41,6 +50,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 from scipy.optimize import least_squares
 
+from hal.ax12 import quantize_slope
 from lab.gap.fit import FD_STEP, residuals, valid_mask
 from lab.gap.plant import ParamSpec, Plant, Segment
 from lab.gap.replay_memo import ReplayMemo
@@ -71,6 +81,20 @@ class Rung:
     discrete: tuple[tuple[str, tuple[float, ...]], ...] = ()
     neutral_from: Mapping[str, str] = field(default_factory=dict)  # param -> key whose value is its neutral start
     needs: tuple[ParamSpec, ...] = ()  # parameters freed with it when the model lacks them
+    grid: int = 0  # starting points per new parameter (0: GRID_1D for one, GRID_ND for several)
+    nfev: int = 0  # least-squares evaluations (0: the ladder's); a costly rung asks for fewer
+    starts: int = 0  # least squares from this many best starts (0: STARTS)
+    # more starts per grid point, the model's other values moved to match it (a register that
+    # trades off against continuous parameters): (point, model's values) -> points
+    companion: Callable[[dict, dict], list[dict]] | None = None
+    # least squares from the best start of every value of this register (a profile over it),
+    # instead of from the `starts` best: the best start by its SSE at the model's continuous
+    # values favours the register the model below was fitted with
+    profile: str | None = None
+    fit_segments: int = 0  # grid and least squares on at most this many fit segments (0: all); scored on all
+    # (key, least value): a fit below it is not a structure the reading can show, and the rung
+    # is not kept whatever its criterion (a play under one tick buys its score elsewhere)
+    resolvable: tuple[str, float] | None = None
 
     @property
     def keys(self) -> tuple[str, ...]:
@@ -104,6 +128,56 @@ def bench_rungs(plant) -> tuple[Rung, ...]:
         Rung("offset", "encoder offset (gravity's zero against the reading's)", (P("offset", -0.2, 0.2, 0.0, "rad"),)),
     ]
     return tuple(rungs)
+
+
+def leg_rungs(plant) -> tuple[Rung, ...]:
+    """The leg plant's ladder (lab/gap/leg_plant.py STRUCTURE_DEFAULTS are the keys), every
+    number per servo type, shared by the three joints: the firmware's compliance curve as
+    fitted (margin, slope, punch: integer registers on a grid; first, as a wrong curve is
+    otherwise absorbed by the friction rungs), Stribeck gear friction (the world's Stribeck
+    law), load-dependent gear friction (the world's load law: per N*m of motor torque), its
+    direction asymmetry (the links' load on the joint weighted apart, BAM M5's directional
+    term), gear play on every joint (last: with play every replay runs at 1 kHz with the
+    start-state fit). The base M1 is the plant's calibration (torque scale, gear damping and
+    friction, transport delay); the encoder is checked, not fitted."""
+    P = ParamSpec
+    load = P("load_mu", 0.0, 0.3, 0.0, "")
+    margin, slope, punch = plant.compliance
+    scale = next(p for p in plant.calibration_params() if p.name == "torque_scale")
+    nominal = {p.name: p.start for p in plant.calibration_params()}
+
+    def register_starts(point: dict, values: dict) -> list[dict]:
+        """Registers move the M1 optimum far (a softer curve reads as a delay, a stiffer as
+        torque scale): the grid point also from the plant's nominal M1 values, and with the
+        torque scale that keeps the model's drive per tick of error (the slope's register
+        and the scale trade off), with the model's delay and with none (the leg's delay is
+        whole 2 ms steps: least squares does not move it)."""
+        below = values.get("compliance_slope", math.nan)
+        below = slope if math.isnan(below) else below
+        ratio = quantize_slope(point["compliance_slope"]) / quantize_slope(below)
+        kept = float(np.clip(values["torque_scale"] * ratio, scale.lo, scale.hi))
+        return [dict(point, **nominal)] + [dict(point, torque_scale=kept, delay=d) for d in dict.fromkeys((point["delay"], 0.0))]
+
+    return (
+        # first: the firmware's curve is the leg's largest structural unknown, and the friction
+        # rungs absorb a wrong one (docs/design/gap-ladder.md, "The leg plant's ladder")
+        Rung("compliance", "the AX-12 compliance curve as fitted (margin, slope, punch)", discrete=(
+            ("compliance_margin", _first(margin, (0, 1, 2, 3, 4))),
+            ("compliance_slope", _first(slope, (8, 16, 32, 64, 128))),
+            ("punch", _first(punch, (0, 16, 32, 48, 64, 96, 128)))),
+             companion=register_starts, profile="compliance_slope", nfev=10),
+        Rung("stribeck", "Stribeck gear friction (BAM M2)",
+             (P("stribeck", 0.0, 0.3, 0.0, "N*m"), P("stribeck_v", 0.02, 1.0, 0.1, "rad/s"))),
+        Rung("load", "load-dependent gear friction (BAM M3: per N*m of motor torque)", (load,)),
+        Rung("directional", "direction-asymmetric load friction (BAM M5: the links' load apart from the motor's torque)",
+             (P("load_mu_ext", -0.3, 0.3, 0.0, ""),), needs=(load,)),
+        # with play every replay runs at 1 kHz with the start-state fit (~10x a rigid one):
+        # a coarse grid and a short refit from the best start, on 12 fit segments; a play
+        # under one tick is refused (on our own world's reference 0.4 mrad won by the 1 kHz
+        # step's accuracy, not by any play)
+        Rung("backlash", "gear play (every joint)", (P("backlash", 0.0, 0.03, 0.0, "rad"),), grid=3, nfev=4, starts=1,
+             fit_segments=12, resolvable=("backlash", float(plant.resolution))),
+    )
 
 
 def _first(value, values) -> tuple[float, ...]:
@@ -151,7 +225,7 @@ class _Scorer:
         self.replays = 0
 
     def residuals(self, segments, calibrations: Sequence[Mapping[str, float]]) -> list[np.ndarray]:
-        self.replays += len(calibrations)
+        self.count(len(calibrations))
         sims = self.plant.simulate_pairs(segments, [(c, []) for c in calibrations])
         return [residuals(s, segments) for s in sims]
 
@@ -163,6 +237,22 @@ class _Scorer:
     def criterion(self, held_mse: float, k: int) -> float:
         n = max(self.n_eff, 1)
         return n * math.log(max(held_mse, 1e-18)) + k * math.log(n)
+
+    def on(self, n: int) -> "_Scorer":
+        """The same scorer with its fit part subsampled to at most n segments (0: all)."""
+        if not n or n >= len(self.fit):
+            return self
+        sub = _Scorer.__new__(_Scorer)
+        sub.__dict__.update(self.__dict__)
+        sub.fit = subsample(self.fit, n)
+        sub.fit_valid = valid_mask(sub.fit)
+        sub.parent = self
+        return sub
+
+    def count(self, k: int) -> None:
+        self.replays += k
+        if getattr(self, "parent", None) is not None:
+            self.parent.count(k)
 
     def score(self, m: _Model) -> _Model:
         r_fit = self.residuals(self.fit, [m.values])[0]
@@ -217,7 +307,7 @@ def _least_squares(sc: _Scorer, specs: list[ParamSpec], values: dict[str, float]
     return cal(res.x) if 2 * res.cost <= c0 else cal(u0)
 
 
-def _starts(rung: Rung, new: list[ParamSpec], values: dict[str, float]) -> list[dict[str, float]]:
+def _starts(rung: Rung, new: list[ParamSpec], values: dict[str, float], companions: bool = True) -> list[dict[str, float]]:
     """Starting points of a rung: its neutral point (the model below, unchanged) first, then a
     coarse grid over its new parameters, the others at the model's values."""
     neutral = dict(values)
@@ -228,7 +318,7 @@ def _starts(rung: Rung, new: list[ParamSpec], values: dict[str, float]) -> list[
         neutral[key] = options[0]
     axes = []
     for p in new:
-        n = GRID_1D if len(new) == 1 else GRID_ND
+        n = rung.grid or (GRID_1D if len(new) == 1 else GRID_ND)
         axes.append([p.lo + (i + 0.5) / n * (p.hi - p.lo) for i in range(n)])
     for key, options in rung.discrete:
         axes.append(list(options))
@@ -238,6 +328,8 @@ def _starts(rung: Rung, new: list[ParamSpec], values: dict[str, float]) -> list[
         v = dict(neutral)
         v.update(dict(zip(names, point)))
         out.append(v)
+        if companions and rung.companion is not None:
+            out.extend(c for c in rung.companion(v, values) if c != v)
     return out
 
 
@@ -247,18 +339,28 @@ def _climb(sc: _Scorer, below: _Model, rung: Rung, nfev: int) -> _Model:
     have = {p.name for p in below.specs}
     new = [p for p in rung.needs if p.name not in have] + [p for p in rung.params if p.name not in have]
     starts = _starts(rung, new, below.values)
+    part = sc.on(rung.fit_segments)  # grid and least squares; the model is scored on all of sc
     sse = []
     for i in range(0, len(starts), 64):
-        for r in sc.residuals(sc.fit, starts[i:i + 64]):
+        for r in part.residuals(part.fit, starts[i:i + 64]):
             s = float(np.sum(r * r))
             sse.append(s if np.isfinite(s) else math.inf)
     specs = below.specs + new
     discrete = below.discrete + tuple(k for k, _ in rung.discrete)
+    nfev = rung.nfev or nfev
     best = None
-    for i in np.argsort(sse, kind="stable")[:STARTS]:
+    order = np.argsort(sse, kind="stable")
+    if rung.profile:  # the best start of each value of the profiled register
+        seen: dict = {}
+        for i in order:
+            seen.setdefault(starts[i][rung.profile], i)
+        chosen = sorted(seen.values(), key=lambda i: sse[i])
+    else:
+        chosen = order[:rung.starts or STARTS]
+    for i in chosen:
         if not np.isfinite(sse[i]):
             continue
-        model = sc.score(_Model(below.rungs + (rung.name,), specs, _least_squares(sc, specs, starts[i], nfev), discrete))
+        model = sc.score(_Model(below.rungs + (rung.name,), specs, _least_squares(part, specs, starts[i], nfev), discrete))
         if best is None or model.fit_sse < best.fit_sse:
             best = model
     if best is None:
@@ -266,13 +368,12 @@ def _climb(sc: _Scorer, below: _Model, rung: Rung, nfev: int) -> _Model:
     for _ in range(DISCRETE_ROUNDS if rung.discrete else 0):
         # integer registers and continuous parameters trade off: search the registers again
         # around the refitted continuous values, refit, until the registers stay
-        again = _Model(below.rungs, best.specs, dict(best.values), below.discrete)
-        grid = [dict(best.values, **{k: v[k] for k, _ in rung.discrete}) for v in _starts(rung, [], again.values)]
-        sse = [float(np.sum(r * r)) for r in sc.residuals(sc.fit, grid)]
+        grid = _starts(rung, [], dict(best.values), companions=False)
+        sse = [float(np.sum(r * r)) for r in part.residuals(part.fit, grid)]
         pick = grid[int(np.nanargmin(sse))]
         if all(pick[k] == best.values[k] for k, _ in rung.discrete):
             break
-        model = sc.score(_Model(best.rungs, specs, _least_squares(sc, specs, pick, nfev), discrete))
+        model = sc.score(_Model(best.rungs, specs, _least_squares(part, specs, pick, nfev), discrete))
         if model.fit_sse >= best.fit_sse:
             break
         best = model
@@ -314,15 +415,19 @@ def fit_ladder(plant: Plant, fit: Sequence[Segment], held: Sequence[Segment], *,
     """Climb the ladder on the reference's fit part, choose on its held-out part. Returns the
     JSON-ready record (`calibration.ladder`); `params` is the winner's calibration dict."""
     tick = progress or (lambda f: None)
+    base = getattr(plant, "plant", plant)  # through a ReplayMemo
+    # a plant may ask for a longer base fit (unless the caller sets the budget): a rung must not
+    # win by refitting an M1 that had not converged
+    m1_nfev = nfev or getattr(base, "ladder_m1_nfev", 0) or LS_NFEV
     nfev = nfev or LS_NFEV
     rungs = list(rungs_for(plant) if rungs is None else rungs)
     resolution = float(getattr(plant, "resolution", 0.0) or 0.0)
     sc = _Scorer(plant, fit, held)
     base_specs = list(plant.calibration_params())
     m1 = _Model((M1,), base_specs, {p.name: p.start for p in base_specs})
-    m1.values = _least_squares(sc, base_specs, m1.values, nfev)
+    m1.values = _least_squares(sc, base_specs, m1.values, m1_nfev)
     best = sc.score(m1)
-    rows = [_row(best, M1, "the plant's calibration (bench: Coulomb + viscous friction, BAM M1)", True,
+    rows = [_row(best, M1, getattr(base, "m1_title", "the plant's calibration (bench: Coulomb + viscous friction, BAM M1)"), True,
                  "the base of the ladder", sc)]
     too_few = len(sc.held) < MIN_HELD_SEGMENTS
     for i, rung in enumerate(rungs):
@@ -341,6 +446,10 @@ def fit_ladder(plant: Plant, fit: Sequence[Segment], held: Sequence[Segment], *,
         ok = cand.criterion < best.criterion
         why = (f"C {best.criterion:.1f} -> {cand.criterion:.1f} (held-out RMSE {1000 * best.held_rmse:.2f} -> "
                f"{1000 * cand.held_rmse:.2f} mrad, k {best.k} -> {cand.k})")
+        if ok and rung.resolvable and cand.values.get(rung.resolvable[0], 0.0) < rung.resolvable[1]:
+            ok = False
+            why += (f"; not kept: {rung.resolvable[0]} {cand.values[rung.resolvable[0]]:.4g} is below "
+                    f"{rung.resolvable[1]:.4g}, less than the reading can show")
         rows.append(_row(cand, rung.name, rung.title, ok, why, sc))
         if ok:
             best = cand
@@ -396,6 +505,7 @@ def ladder_calibration(plant: Plant, ref_segments: Sequence[Segment], *, fit_lim
     rungs = list(rungs_for(plant) if rungs is None else rungs)
     if not rungs:
         return None
+    fit_limit, held_limit = getattr(getattr(plant, "plant", plant), "ladder_segments", (fit_limit, held_limit))  # a costly plant's
     fit_part, held_part = split(list(ref_segments))
     fit_part, held_part = subsample(fit_part, fit_limit), subsample(held_part, held_limit)
     record = fit_ladder(plant, fit_part, held_part, rungs=rungs)

@@ -7,6 +7,12 @@ implicit (`LegSteps.coupled_step`, `lab.gap.soft_constraints`), at the world's 1
 replays goal ticks from a start state; `lab.gap.leg_plant.LegPlant` folds calibration and effects
 into the per-row parameters it runs on. The state is held joint-major, (3, R): every per-joint
 operation runs on a contiguous row, and whatever is constant over a replay is computed once.
+The gear's learned structure (the reference's ladder, lab/gap/ladder.py `leg_rungs`) acts where
+its Coulomb friction does: Stribeck friction as the world's Stribeck law has it (the friction
+limit at the breakaway level, the loss along the motion given back as a push), load-dependent
+friction raising the limit by |load_mu tau_m + load_mu_ext tau_load| (motor torque and the
+links' load on the joint), and compliance curves per row; with every structure at its neutral
+value a replay takes exactly the code path it took before the ladder.
 Why each modelling choice, with the measurements: docs/design/gap-leg-plant.md.
 """
 from __future__ import annotations
@@ -72,6 +78,19 @@ class LegSteps:
         self.jr = jr = plant._armature
         sign = plant._sign
         self.lut = plant._lut
+        lut_id = np.asarray(p.lut_id)
+        self.lut_base = None
+        if lut_id.any():  # fitted compliance registers: each row indexes its own curve
+            self.lut = plant.compliance_flat()
+            self.lut_base = np.ascontiguousarray(np.broadcast_to(lut_id * len(plant._lut), (3, rows)))
+        self.stribeck_on = bool(np.any(np.asarray(p.stribeck) > 0))
+        self.load_on = bool(np.any(np.asarray(p.load_mu) != 0) or np.any(np.asarray(p.load_mu_ext) != 0))
+        self.structured = self.stribeck_on or self.load_on
+        if self.stribeck_on:
+            self.strib = _rows(p.stribeck, rows)
+            self.inv_vs = _rows(1.0 / np.asarray(p.stribeck_v, dtype=float), rows)
+        if self.load_on:
+            self.load_mu, self.load_mu_ext = _rows(p.load_mu, rows), _rows(p.load_mu_ext, rows)
         self.drive = _rows(sign * p.drive, rows)  # torque per compliance-curve volt, signed
         self.brake = _rows(p.brake, rows)
         self.bias = _rows(CENTER_TICK + 0.5 + sign * (plant._map_offset + p.offset) / RAD_PER_TICK, rows)
@@ -108,6 +127,9 @@ class LegSteps:
         has_play, rigid0, jr = self.has_play, self.rigid0, self.jr
         fric_l = np.where(rigid0, self.fric_rigid, self.fric_link)
         fric_m = np.where(has_play, self.fric_motor, 0.0)
+        if self.structured:  # the gear's limits change per step (`_set_limits`): every gear constraint exists
+            self.base_l, self.base_m = fric_l, fric_m
+            fric_l, fric_m = fric_l + rigid0, fric_m + has_play
         self.damp_l = np.where(rigid0, self.damp_rigid, self.damp_link)
         self.dt_damp_l = self.dt * self.damp_l
         self.arm = np.where(rigid0, jr, 0.0)  # a rigid joint's link carries its rotor
@@ -115,6 +137,8 @@ class LegSteps:
         z = np.zeros(rows)
         ml0 = link_inverse(*self._link_inertia(self.terms((z, z, z), (z, z, z))))
         self.solve = solve = CoupledSolve(fric_l, fric_m, self.loose, self.half, self.im, ml0)
+        if self.structured:
+            self.base_mk = [solve.gather(self.base_m, k) for k in range(len(self.loose))]
         self.motor_inertia_dt = [solve.gather(jr + self.dt * self.damp_motor, k) for k in range(len(self.loose))]
 
     def _link_inertia(self, dm):
@@ -150,7 +174,10 @@ class LegSteps:
         np.maximum(pos, 0, out=pos)
         np.minimum(pos, MAX_TICK, out=pos)
         np.subtract(goal, pos, out=pos)  # the error, plus MAX_TICK: the curve's index
-        tau = self.drive * self.lut.take(pos.astype(np.intp))
+        index = pos.astype(np.intp)
+        if self.lut_base is not None:
+            index += self.lut_base
+        tau = self.drive * self.lut.take(index)
         tau -= self.brake * (np.where(self.has_play, vm, v) if self.any_play else v)
         if self.capped:
             np.maximum(tau, self.neg_cap, out=tau)
@@ -162,10 +189,29 @@ class LegSteps:
         link's rod inertia about its centre)."""
         return self.p.leg.terms((q[0], q[1], q[2]), (v[0], v[1], v[2]), _ARRAY, inertia=self.p.inertia)
 
+    def gear_structure(self, tau, dm, speed):
+        """The learned gear structure this step: (the friction limit's rise, the Stribeck push
+        along the motion), (3, R) each; `speed` the gear's (the motor's where there is play)."""
+        extra = np.zeros_like(tau)
+        push = None
+        if self.stribeck_on:  # the limit at breakaway, the loss along the motion given back
+            extra += self.strib
+            push = self.strib * (1.0 - np.exp(-np.square(speed * self.inv_vs))) * np.sign(speed)
+        if self.load_on:
+            hc, hf, ht, gf, gt = dm[4:]
+            load = np.stack([-hc, -(hf + gf), -(ht + gt)])  # the links' load on each joint
+            extra += np.abs(self.load_mu * tau + self.load_mu_ext * load)
+        return extra, push
+
     def step(self, tau, dm, q, v, qm, vm) -> None:
         """Advance links (q, v) and motors (qm, vm) in place by one physics step."""
         if not self.any_play:
-            v[:] = self._link_velocity(tau, v, dm, q, (self.jr,) * 3, self.rigid_dt_fric, self.damp_rigid)
+            if self.structured:
+                extra, push = self.gear_structure(tau, dm, v)
+                v[:] = self._link_velocity(tau if push is None else tau + push, v, dm, q, (self.jr,) * 3,
+                                           (self.fric_rigid + extra) * self.dt, self.damp_rigid)
+            else:
+                v[:] = self._link_velocity(tau, v, dm, q, (self.jr,) * 3, self.rigid_dt_fric, self.damp_rigid)
             q += self.dt * v
         elif self.plant.coupled:
             self.coupled_step(tau, dm, q, v, qm, vm)
@@ -197,6 +243,19 @@ class LegSteps:
         damp = np.where(rigid, self.damp_rigid, self.damp_link)
         return self._link_velocity(np.where(rigid, tau, 0.0), v0, dm, q, np.where(rigid, self.jr, 0.0),
                                    fric * self.dt, damp)
+
+    def _set_limits(self, extra) -> None:
+        """The coupled solve's gear friction limits this step: a rigid joint's on its link, a
+        loose joint's on its motor, each its base limit plus the structure's rise `extra`."""
+        solve = self.solve
+        for c, (kind, j) in enumerate(solve.cons):
+            if kind == "L":
+                lim = self.base_l[j] + np.where(self.rigid0[j], extra[j], 0.0)
+            elif kind == "M":
+                lim = self.base_mk[j] + solve.gather(extra, j)
+            else:
+                continue
+            solve.lo[c], solve.hi[c] = -lim, lim
 
     def uncoupled_play_step(self, tau, dm, q, v, qm, vm) -> None:
         """Play, solved one by one (`coupled = False`): motor and link move apart until a tooth
@@ -234,6 +293,11 @@ class LegSteps:
         driven through the play (its tooth), not by the servo directly."""
         dt, has_play, solve = self.dt, self.has_play, self.solve
         hc, hf, ht, gf, gt = dm[4:]
+        if self.structured:
+            extra, push = self.gear_structure(tau, dm, np.where(has_play, vm, v))
+            self._set_limits(extra)
+            if push is not None:
+                tau = tau + push
         slip = np.where(has_play, PLAY_DAMPING * (v - vm), 0.0)  # the world's damping in the play
         link_tau = np.where(self.rigid0, tau, 0.0) - self.damp_l * v - slip
         if self.sprung:

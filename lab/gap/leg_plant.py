@@ -10,11 +10,15 @@ world means them: `offset`, the link sits off its reading (the loop closes on th
 only the gravity load moves), and `reading_offset`, only the reported angle is shifted (the loop
 holds the true angle: a constant set-minus-measured bias at rest). With a backlash it fits the
 hidden motor state at a segment's start on the log's rows before it (`_start_state`).
-`--reference` calibrates a torque scale, gear damping and friction, and a transport delay.
-Why a numpy plant, and what each modelling choice was measured against: docs/design/gap-leg-plant.md.
+`--reference` calibrates a torque scale, gear damping and friction, and a transport delay (M1),
+then climbs the reference's ladder of structures (lab/gap/ladder.py `leg_rungs`): Stribeck and
+load-dependent gear friction, its direction asymmetry, gear play, and the firmware's compliance
+curve as fitted; the winner's structure keys (STRUCTURE_DEFAULTS) are the nominal leg every
+effect acts on. Why a numpy plant, and what each modelling choice was measured against: docs/design/gap-leg-plant.md.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
@@ -35,6 +39,14 @@ MOTOR_SPEED_GUESSES = (-1.0, 0.0, 1.0)  # rad/s, motor speed relative to the lin
 MIN_HISTORY = 10  # rows of history needed to fit them
 EASIER_GEAR = 0.9  # a candidate's negative gear friction or damping: at most this share of the nominal gear's
 GUESS_TIE = (1e-6, 1e-12)  # guesses within this (relative, absolute) of the best history match tie
+# Structure parameters beyond M1 that a calibration may carry (the reference's ladder,
+# lab/gap/ladder.py `leg_rungs`), per servo type (shared by the three joints), at their neutral
+# value when absent: Stribeck friction (N*m above the Coulomb level at rest, falling over
+# `stribeck_v` rad/s), load-dependent gear friction (N*m per N*m of motor torque; `load_mu_ext`
+# per N*m of the links' load on the joint: the direction asymmetry), gear play on every joint
+# (rad), and the firmware's compliance registers (NaN: the robot description's).
+STRUCTURE_DEFAULTS = {"stribeck": 0.0, "stribeck_v": 0.1, "load_mu": 0.0, "load_mu_ext": 0.0, "backlash": 0.0,
+                      "compliance_margin": math.nan, "compliance_slope": math.nan, "punch": math.nan}
 
 
 @dataclass(frozen=True)
@@ -56,6 +68,11 @@ class _Folded:
     offset: np.ndarray  # (3,) rad the link sits off its reading (loop and sensor agree: a slipped horn)
     reading_offset: np.ndarray  # (3,) rad added to the reported angle only (the loop holds the true one)
     delay_steps: int
+    stribeck: np.ndarray | float = 0.0  # N*m of breakaway friction above the Coulomb level (the gear's)
+    stribeck_v: np.ndarray | float = 0.1  # rad/s over which it falls
+    load_mu: np.ndarray | float = 0.0  # gear friction per N*m of motor torque
+    load_mu_ext: np.ndarray | float = 0.0  # per N*m of the links' load on the joint (BAM's directional term)
+    lut_id: np.ndarray | int = 0  # which compliance curve (LegPlant.compliance_lut; 0: the robot's)
 
 
 class LegPlant:
@@ -81,13 +98,56 @@ class LegPlant:
         self._sign = np.array([j.sign for j in spec.joints], dtype=float)
         self._map_offset = np.array([j.offset for j in spec.joints], dtype=float)
         # compliance curve as the firmware applies it, drive voltage per integer tick error
+        self.compliance = (int(s.compliance_margin), int(s.compliance_slope), int(s.punch))
+        self._lut = self._curve(*self.compliance)
+        self._luts = {self.compliance: 0}  # registers -> index into compliance_tables (0: the robot's)
+        self.compliance_tables = [self._lut]
+        self._flat = self._lut
+        self._stall = s.stall_torque * s.supply_voltage / 12.0
+
+    def _curve(self, margin: float, slope: float, punch: float) -> np.ndarray:
+        """The firmware's compliance curve for these registers: drive voltage per integer tick
+        error (-MAX_TICK..MAX_TICK), the Torque Limit register the robot's."""
+        s = self.robot.servo
         e = np.arange(-MAX_TICK, MAX_TICK + 1, dtype=float)
         tl = s.torque_limit / MAX_TICK
-        punch = min(s.punch, s.torque_limit) / MAX_TICK
-        excess = np.abs(e) - s.compliance_margin
-        ramp = punch + (tl - punch) * np.clip(excess / float(quantize_slope(s.compliance_slope)), 0.0, 1.0)
-        self._lut = np.where(excess > 0, ramp, 0.0) * np.sign(e) * s.supply_voltage
-        self._stall = s.stall_torque * s.supply_voltage / 12.0
+        punch = min(punch, s.torque_limit) / MAX_TICK
+        excess = np.abs(e) - margin
+        ramp = punch + (tl - punch) * np.clip(excess / float(quantize_slope(slope)), 0.0, 1.0)
+        return np.where(excess > 0, ramp, 0.0) * np.sign(e) * s.supply_voltage
+
+    def compliance_lut(self, margin: float, slope: float, punch: float) -> int:
+        """The index of the compliance curve for these registers (integers: margin 0-254,
+        slope 1-254, punch 0-1023, as the firmware takes them), built once."""
+        if not all(math.isfinite(x) for x in (margin, slope, punch)):
+            raise ValueError(f"compliance registers must be finite, got {margin}, {slope}, {punch}")
+        regs = tuple(int(round(x)) for x in (margin, slope, punch))
+        if not (0 <= regs[0] <= 254 and 1 <= regs[1] <= 254 and 0 <= regs[2] <= 1023):
+            raise ValueError(f"compliance registers out of range: margin {regs[0]}, slope {regs[1]}, punch {regs[2]}")
+        if regs not in self._luts:
+            self._luts[regs] = len(self.compliance_tables)
+            self.compliance_tables.append(self._curve(*regs))
+        return self._luts[regs]
+
+    def compliance_flat(self) -> np.ndarray:
+        """Every compliance curve built so far, end to end (curve i at i * (2 MAX_TICK + 1))."""
+        if len(self._flat) != len(self.compliance_tables) * len(self._lut):
+            self._flat = np.concatenate(self.compliance_tables)
+        return self._flat
+
+    def structure_rungs(self):
+        """The reference's ladder of structures for this plant (lab/gap/ladder.py `leg_rungs`);
+        none when `learn_structure` is off (the four M1 numbers calibrated, as before)."""
+        if not self.learn_structure:
+            return ()
+        from lab.gap.ladder import leg_rungs
+
+        return leg_rungs(self)
+
+    learn_structure = True  # the reference's ladder; False: M1 only (torque scale, damping, friction, delay)
+    ladder_segments = (32, 64)  # the ladder's fit and held-out segments at most (a leg replay costs ~50x a bench's)
+    ladder_m1_nfev = 30  # the base fit converged first (12 evaluations left the torque scale 9 % short on a foreign leg)
+    m1_title = "the plant's calibration (torque scale, gear damping and Coulomb friction, transport delay)"
 
     def describe(self) -> str:
         return (f"SCARAB leg {self.leg_name} on its block: analytic 3-link dynamics + AX-12 firmware model, "
@@ -181,10 +241,20 @@ class LegPlant:
     # --- folding ------------------------------------------------------------------------------
     def _fold(self, calibration: Mapping[str, float], effects: Effects) -> _Folded:
         cal = {p.name: p.start for p in self.calibration_params()}
-        unknown = set(calibration) - set(cal)
+        unknown = set(calibration) - set(cal) - set(STRUCTURE_DEFAULTS)
         if unknown:
             raise ValueError(f"unknown calibration parameter(s) {', '.join(sorted(unknown))}")
+        cal.update(STRUCTURE_DEFAULTS)
         cal.update({k: float(v) for k, v in calibration.items()})
+        for k in ("stribeck", "load_mu", "backlash"):
+            if not cal[k] >= 0:
+                raise ValueError(f"structure parameter {k} must be >= 0, got {cal[k]:g}")
+        if not cal["stribeck_v"] > 0 or not math.isfinite(cal["load_mu_ext"]):
+            raise ValueError(f"structure parameters: stribeck_v must be > 0 and load_mu_ext finite "
+                             f"(got {cal['stribeck_v']:g}, {cal['load_mu_ext']:g})")
+        regs = [self.compliance[i] if math.isnan(cal[k]) else cal[k]
+                for i, k in enumerate(("compliance_margin", "compliance_slope", "punch"))]
+        lut_id = 0 if tuple(regs) == self.compliance else self.compliance_lut(*regs)
         mass = list(self._base_leg.mass)
         com = list(self._base_leg.com)
         inertia = list(self._rods)
@@ -192,7 +262,7 @@ class LegPlant:
         cap = np.full(3, np.inf)
         extra_damping, extra_friction = np.zeros(3), np.zeros(3)
         spring_k, spring_moment = np.zeros(3), np.zeros(3)
-        play, offset, reading_offset = np.zeros(3), np.zeros(3), np.zeros(3)
+        play, offset, reading_offset = np.full(3, cal["backlash"]), np.zeros(3), np.zeros(3)
         delay = cal["delay"]
         for site, values in effects:
             v = [float(x) for x in values]
@@ -239,7 +309,8 @@ class LegPlant:
         drive = self._motor.drive_gain * cal["torque_scale"] * gain
         return _Folded(leg, tuple(inertia), drive, drive * self._motor.back_emf, cap, cal["damping"],
                        cal["friction"], extra_damping, extra_friction, spring_k, spring_moment, play, offset,
-                       reading_offset, int(round(min(max(delay, 0.0), 2 * MAX_DELAY) / (self.period / self.substeps))))
+                       reading_offset, int(round(min(max(delay, 0.0), 2 * MAX_DELAY) / (self.period / self.substeps))),
+                       cal["stribeck"], cal["stribeck_v"], cal["load_mu"], cal["load_mu_ext"], lut_id)
 
     # --- simulation ---------------------------------------------------------------------------
     def simulate(self, segments: Sequence[Segment], calibration: Mapping[str, float],
@@ -391,6 +462,8 @@ def _stack(folds: list[_Folded], S: int) -> _Folded:
         col(lambda f: f.spring_k), col(lambda f: f.spring_moment),
         col(lambda f: f.play), col(lambda f: f.offset), col(lambda f: f.reading_offset),
         col(lambda f: f.delay_steps)[:, 0].astype(np.int64),
+        col(lambda f: f.stribeck), col(lambda f: f.stribeck_v), col(lambda f: f.load_mu),
+        col(lambda f: f.load_mu_ext), col(lambda f: f.lut_id)[:, 0].astype(np.int64),
     )
 
 
@@ -403,7 +476,8 @@ def _repeat(p: _Folded, k: int) -> _Folded:
                       tuple(t(m) for m in p.leg.mass), False, p.leg.g)
     return _Folded(leg, tuple(t(i) for i in p.inertia), t(p.drive), t(p.brake), t(p.cap), t(p.damping),
                    t(p.friction), t(p.extra_damping), t(p.extra_friction), t(p.spring_k), t(p.spring_moment),
-                   t(p.play), t(p.offset), t(p.reading_offset), t(p.delay_steps))
+                   t(p.play), t(p.offset), t(p.reading_offset), t(p.delay_steps), t(p.stribeck), t(p.stribeck_v),
+                   t(p.load_mu), t(p.load_mu_ext), t(p.lut_id))
 
 
 def _initial_velocity(meas: np.ndarray, period: float, window: int = 4) -> np.ndarray:

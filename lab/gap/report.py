@@ -108,6 +108,8 @@ def _markdown(r: dict, joints) -> str:
     L.append(f"Plant: {r['plant_description']}. Calibration: "
              + (f"on the reference {r['calibration']['reference']}" if r["calibration"]["reference"] else "nominal (no --reference)")
              + ", " + ", ".join(f"{k} = {x:.4g}" for k, x in r["calibration"]["params"].items()) + ".")
+    if r["calibration"].get("ladder"):  # which structure the reference's ladder kept, and the floor it leaves
+        L.append(f"Nominal structure: {r['calibration']['ladder']['line']}.")
     sg = r["segments"]
     L.append(f"Replay: {sg['total']} free-run segments of {sg['length_rows']} rows, each started from the measured "
              f"state; {sg['fit']} fit ({sg['fit_used']} used), {sg['held_out']} held out ({sg['held_out_used']} used). "
