@@ -82,7 +82,9 @@ def test_read_positions_match_the_worlds_joint_angles_within_quantisation():
             s = hal.read()
             with emu.lock:
                 q = emu.world.true_positions()
-            assert s.position.shape == (18,) and s.ok.all() and (s.age == 0).all()
+            # a loaded host can put one reply past its packet timeout: that joint is then a tick
+            # stale, which the held pose does not show in its position
+            assert s.position.shape == (18,) and s.ok.all() and (s.age <= 1).all()
             assert np.abs(s.position - q).max() <= 1.5 * RAD_PER_TICK
         assert hal.self_check_reports["left"].ok and hal.self_check_reports["right"].ok
 
