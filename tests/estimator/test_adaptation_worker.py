@@ -13,8 +13,10 @@ SWING = 100  # ticks: 80 ascending, 20 checked (descent)
 
 
 def drive(est: FreeRunEstimator, swings: int, after_submit=None, leg: int = 0) -> None:
-    """Swings on a moving goal with the leg 3 mrad off the model (a changed leg, as
-    oe.time_update): every finished swing is a free segment for the adaptation."""
+    """Swings on a moving goal with the leg 3 mrad off the model (a changed leg), the way no
+    touchdown turns it: every finished swing is a free segment for the adaptation, and no
+    descent is detected (a detection hands the segment to the worker at once, so the worker's
+    answer could be installed a swing before the in-tick one's, as the host's timing has it)."""
     q = np.array([0.0, 0.3, -0.3])
     goals = [q + np.array([0.1 * np.sin(0.05 * i), 0.2 * np.sin(0.03 * i), 0.2 * np.sin(0.04 * i)])
              for i in range(SWING)]
@@ -25,7 +27,7 @@ def drive(est: FreeRunEstimator, swings: int, after_submit=None, leg: int = 0) -
             after_submit()
         for k in range(SWING):
             e = est.update(leg, goals[k], meas, k >= 80)
-            meas = np.add(e.expected, 0.003)
+            meas = np.add(e.expected, -0.003)
 
 
 @pytest.fixture
