@@ -64,15 +64,17 @@ def run_swing(est, leg, sw):
     return False
 
 
-def calibrated_model(noise=NOISE):
+def calibrated_model(noise=NOISE, swing_of=None):
     """The trained model with its decision calibrated on free swings of the unchanged leg
-    (measurement noise `noise`, rad)."""
+    (measurement noise `noise`, rad; `swing_of(plant, seed)` -> (q0, goals, meas) makes them
+    instead, if given)."""
+    swing_of = swing_of or (lambda plant, seed: swing(plant, seed, noise=noise))
     probe = FreeRunEstimator(replace_calibration(FreeRunModel(TRAINED, GRAV, None, psi_rms=PSI_RMS), NEVER),
                              adapt=False)
     lever = default_lever()
     res, dirs = [], []
     for seed in range(30):
-        q0, goals, meas = swing(TRAINED, 1000 + seed, noise=noise)
+        q0, goals, meas = swing_of(TRAINED, 1000 + seed)
         probe.start_swing(0, q0, goals[0])
         r, v = [], []
         for k in range(len(goals)):

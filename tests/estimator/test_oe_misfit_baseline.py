@@ -10,11 +10,11 @@ the AX-12's 10-bit resolution (1 tick = 5.1 mrad), and the decision levels calib
 swings read the same way, as the trained levels are on real readings."""
 import numpy as np
 import pytest
-from test_oe_adaptation import ASCENT, GRAV, PSI_RMS, TRAINED, swing
+from test_oe_adaptation import ASCENT, TRAINED, calibrated_model, swing
 
 import estimator.oe as oe
-from estimator.oe import NEVER, FreeRunEstimator, FreeRunModel, replace_calibration
-from estimator.oe_decision import calibrate, default_lever, lever_signed
+from estimator.oe import FreeRunEstimator
+from estimator.oe_decision import lever_signed
 from hal.ax12 import RAD_PER_TICK
 
 LATENCY_BUDGET = 2  # ticks: the median latency the contact benchmark allows
@@ -43,26 +43,7 @@ def band(bias, k=0.0, rest=0.0):
 BANDS = {"pull": band(-0.006), "spring": band(-0.006, 0.0005, -1.0), "weak": band(-0.004)}
 
 
-def _model():
-    lever = default_lever()
-    probe = FreeRunEstimator(replace_calibration(FreeRunModel(TRAINED, GRAV, None, psi_rms=PSI_RMS), NEVER),
-                             adapt=False)
-    res, dirs = [], []
-    for seed in range(30):
-        q0, goals, meas = read_swing(TRAINED, 1000 + seed)
-        probe.start_swing(0, q0, goals[0])
-        r, v = [], []
-        for k in range(len(goals)):
-            e = probe.update(0, goals[k], meas[k], k >= ASCENT)
-            if k >= ASCENT:
-                r.append(np.array(e.error))
-                v.append(lever.directions(e.expected))
-        res.append(np.array(r))
-        dirs.append(np.array(v))
-    return FreeRunModel(TRAINED, GRAV, calibrate(res, dirs), psi_rms=PSI_RMS)
-
-
-MODEL = _model()
+MODEL = calibrated_model(swing_of=read_swing)  # levels calibrated on free swings read in whole ticks
 
 
 def detection(q0, goals, meas):
@@ -98,7 +79,6 @@ def latencies(plant):
 def test_the_band_holds_the_femur_far_off_its_model_the_way_no_contact_turns_it():
     """The case the decision must handle: the free descent's femur channel 30-90 mrad on the
     non-contact side (the contact benchmark's rubber(f) after a change: 40-70)."""
-    lever = default_lever()
     est = FreeRunEstimator(MODEL, adapt=False)
     for plant in BANDS.values():
         q0, goals, meas = read_swing(plant, 40)
