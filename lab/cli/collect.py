@@ -93,15 +93,10 @@ def cmd_collect(args) -> int:
     check_output(args.output, "-o")
     check_output(args.json, "--json")
     robot = load_robot()
-    if args.reality:
+    reality = _reality(args)
+    if reality is not None:
         import dataclasses
 
-        from lab.realities.families import parse_realities
-
-        try:
-            (reality,) = parse_realities([args.reality])
-        except ValueError as exc:
-            raise UserError(f"--reality: {exc}") from None
         robot, spec = reality.robot, dataclasses.replace(spec, variant=reality.variant)
     progress = Progress(f"collect {spec.name}")
     wall0 = time.perf_counter()
@@ -121,6 +116,19 @@ def cmd_collect(args) -> int:
             "sim_seconds": len(log) * log.period, "wall_seconds": wall,
         })
     return 0
+
+
+def _reality(args):
+    """The test reality `--reality` names, or None (our world); a bad name is a UserError."""
+    if not args.reality:
+        return None
+    from lab.realities.families import parse_realities
+
+    try:
+        (reality,) = parse_realities([args.reality])
+    except ValueError as exc:
+        raise UserError(f"--reality: {exc}") from None
+    return reality
 
 
 def _collect_walk(args) -> int:
@@ -150,15 +158,8 @@ def _collect_walk(args) -> int:
         effects = parse_effects(args.effect, robot)
     except ValueError as exc:
         raise UserError(f"--effect: {exc}") from None
-    world_robot = variant = None
-    if args.reality:
-        from lab.realities.families import parse_realities
-
-        try:
-            (reality,) = parse_realities([args.reality])
-        except ValueError as exc:
-            raise UserError(f"--reality: {exc}") from None
-        world_robot, variant = reality.robot, reality.variant
+    reality = _reality(args)
+    world_robot, variant = (None, None) if reality is None else (reality.robot, reality.variant)
     progress = Progress(f"walk {args.walk:g} m ({terrain})")
     wall0 = time.perf_counter()
     try:
