@@ -50,9 +50,12 @@ def test_default_packet_timeout_is_sized_for_a_10ms_tick():
         assert bus.packet_timeout_ms == 3.0
         bus._port.setPacketTimeout(6)  # what the SDK asks for before a status of 6 bytes
         assert bus._port.packet_timeout == pytest.approx(3.06)  # the SDK's own: 34.06 ms
-        t0 = time.perf_counter()
-        assert bus.ping(2).comm is Comm.TIMEOUT
-        assert time.perf_counter() - t0 < 0.030
+        waits = []
+        for _ in range(3):  # the median: one host stall must not read as the SDK's 34 ms
+            t0 = time.perf_counter()
+            assert bus.ping(2).comm is Comm.TIMEOUT
+            waits.append(time.perf_counter() - t0)
+        assert statistics.median(waits) < 0.030
     with PtyBus(AX12Chain([1])) as server, DynamixelBus(server.path, [1], latency_timer_ms=16) as bus:
         assert bus.packet_timeout_ms == 33.0
 

@@ -390,17 +390,43 @@ def test_a_bus_slower_than_planned_puts_stance_reads_off_instead_of_overrunning(
 def test_no_read_outlasts_the_ticks_limit_a_silent_servo_is_still_found_lost():
     """A servo that stops answering, with a packet timeout (50 ms) far longer than the tick: its
     read waits only until the tick's limit (8.5 ms of 10), so the read phase never turns one
-    silence into five missed deadlines; the silences still add up to "lost"."""
+    silence into five missed deadlines; the silences still add up to "lost". What is checked is
+    the wait each silent read was given and the one the driver armed, not the wall time, which a
+    loaded host stretches at will."""
     with robot_on_ptys(timing=FTDI, tick_s=0.01, packet_timeout_ms=50.0, lost_after=3) as (emu, hal):
+        worker = hal._workers["left"]
+        port, read, arm = worker.bus._port, worker.bus.read, worker.bus._port.setPacketTimeout
+        armed = []  # per read of the silent servo: (the cap the HAL gave, the timeouts armed)
+
+        def arming(length):
+            arm(length)
+            if armed and isinstance(armed[-1][1], list):
+                armed[-1][1].append(port.packet_timeout)
+
+        def watched(servo_id, *a, **k):
+            if servo_id != 10:
+                return read(servo_id, *a, **k)
+            armed.append((k.get("timeout_ms"), []))
+            try:
+                return read(servo_id, *a, **k)
+            finally:
+                armed[-1] = (armed[-1][0], tuple(armed[-1][1]))  # closed: later reads are others'
+
+        port.setPacketTimeout = arming
+        worker.bus.read = watched
         hal.set_swinging({2})  # LR swings: its femur (ID 10) is read first on the left bus
         ticks(hal, 5)
+        armed.clear()
         with emu.lock:
             emu.chains["left"].servo(10).missing = True
         ticks(hal, 8)  # 3 counted silences; a loaded host's tick may cut one short
         stats = hal.bus_stats()["left"]
+        limit_ms = 1e3 * worker.schedule.limit_s
     assert stats.lost == (10,)
-    # 50 ms without the cap; the bound leaves a loaded host ~10 ms of slack
-    assert stats.max_cycle_s < 0.02
+    assert len(armed) >= 3
+    for cap_ms, timeouts_ms in armed:
+        assert cap_ms is not None and 0 < cap_ms <= limit_ms
+        assert timeouts_ms and max(timeouts_ms) <= cap_ms  # the driver waits no longer than given
     assert stats.shortened >= 3
 
 

@@ -2,6 +2,7 @@
 the unmodified dynamixel-sdk talking to it."""
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -534,9 +535,12 @@ def test_sdk_error_bits_and_missing_servo(pty_chain):
     value, result, error = answered(lambda: ph.read2ByteTxRx(port, 2, 36))
     assert result == COMM_SUCCESS and error == E.OVERHEAT | E.OVERLOAD
     assert ph.getRxPacketError(error) == "[RxPacketError] Overheat error!"  # SDK names one bit only
-    t0 = time.perf_counter()
-    assert ph.read2ByteTxRx(port, 9, 36)[1] == COMM_RX_TIMEOUT
-    assert 0.030 < time.perf_counter() - t0 < 0.1  # the SDK's hard-wired ~34 ms
+    waits = []
+    for _ in range(3):  # the median: one host stall must not stretch the SDK's wait past 0.1 s
+        t0 = time.perf_counter()
+        assert ph.read2ByteTxRx(port, 9, 36)[1] == COMM_RX_TIMEOUT
+        waits.append(time.perf_counter() - t0)
+    assert 0.030 < statistics.median(waits) < 0.1  # the SDK's hard-wired ~34 ms
 
 
 def test_sdk_sees_corrupt_truncated_and_echoed_replies():
