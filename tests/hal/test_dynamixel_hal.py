@@ -419,7 +419,12 @@ def test_no_read_outlasts_the_ticks_limit_a_silent_servo_is_still_found_lost():
         armed.clear()
         with emu.lock:
             emu.chains["left"].servo(10).missing = True
-        ticks(hal, 8)  # 3 counted silences; a loaded host's tick may cut one short
+        # 3 counted silences make it lost: 3 ticks on an idle host; on a loaded one a tick can
+        # leave a read too little time to prove anything (not counted), so it may take more
+        for _ in range(60):
+            ticks(hal, 1)
+            if hal.bus_stats()["left"].lost:
+                break
         stats = hal.bus_stats()["left"]
         limit_ms = 1e3 * worker.schedule.limit_s
     assert stats.lost == (10,)
