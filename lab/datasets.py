@@ -36,7 +36,9 @@ from hal.emulator.world_variant import WorldVariant
 from hal.emulator.terrain import MjcfFragment
 from hal.emulator.world import BLOCK_HEIGHT, LINK_RADIUS, World, standing_pose
 
-GENERATOR_VERSION = 1  # bump when collection or the world changes what a spec produces
+# bump when collection or the world changes what a spec produces; 2 (2026-12-21): a band about
+# -1 rad on a joint with gear play pulls towards -1 rad, not 0 (hal/emulator/world.py)
+GENERATOR_VERSION = 2
 PERIOD = 0.01
 
 # Contact trials (seed 5.9): 10 cm circle in 1 s, centre in the LF leg frame.

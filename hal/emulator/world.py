@@ -197,7 +197,13 @@ def _output_side(mods: Modifications, k: int, on_tendon: bool) -> str:
     attrs = ""
     if mods.spring_k[k] > 0:
         ref = "springlength" if on_tendon else "springref"
-        attrs += f' stiffness="{mods.spring_k[k]:.9g}" {ref}="{mods.spring_ref[k]:.9g}"'
+        rest = f"{mods.spring_ref[k]:.9g}"
+        if on_tendon and float(rest) == -1.0:
+            # MuJoCo reads a tendon springlength of exactly -1 as "the length at qpos0" (0 here),
+            # so a band about -1 rad (Table 3's rubber bands) on a joint with play would pull
+            # towards 0 instead: the nearest double to -1 is not that sentinel
+            rest = repr(float(np.nextafter(-1.0, 0.0)))
+        attrs += f' stiffness="{mods.spring_k[k]:.9g}" {ref}="{rest}"'
     if on_tendon and mods.friction[k] > 0:
         attrs += f' frictionloss="{mods.friction[k]:.9g}"'
     if on_tendon and mods.damping[k] > 0:

@@ -206,3 +206,20 @@ def test_backlash_adds_free_play_between_motor_and_link():
         assert world.true_positions()[0] == pytest.approx(link)
     # The link reaches both ends of the play as the motion reverses.
     assert min(spread) < -0.025 and max(spread) > 0.025
+
+
+@pytest.mark.parametrize("rest", [-1.0, -0.5, 0.3])
+def test_a_band_on_a_joint_with_play_pulls_towards_its_rest_angle(rest):
+    # With play the band acts on the link (a tendon over motor + play); a tendon rest length of
+    # exactly -1 is MuJoCo's "take it from qpos0", and Table 3's bands rest at -1 rad.
+    band = parse_effect(f"spring:LF.tibia:0.2,{rest}")
+    for effects in ([band], [band, parse_effect("backlash:LF.tibia:0.01")]):
+        world = World(ROBOT, block=True, effects=effects)
+        m, d = world.model, world.data
+        tibia = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "LF_tibia")]
+        for q in (rest - 0.2, rest + 0.2):
+            d.qpos[:] = m.qpos0
+            d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "LF_tibia")]] = q
+            mujoco.mj_forward(m, d)
+            # the band's torque on the link: k (rest - q), the same with and without play
+            assert d.qfrc_spring[tibia] == pytest.approx(0.2 * (rest - q), abs=1e-9), (len(effects), q)
