@@ -33,6 +33,7 @@ from estimator.oe_decision import (  # noqa: F401 (Calibration, FootLever: part 
 )
 from gait.contact import Estimate
 from gait.robot import JOINT_NAMES
+from hal.ax12 import RAD_PER_TICK
 
 KIND = "oe"
 _ESTIMATOR_IDS = itertools.count()  # keys of a worker's legs: ids of live objects get reused
@@ -55,6 +56,12 @@ RELEASE_TICKS = 2
 # its lever (5-20 mrad a tick); at 0.25 free descents of a synthetic band raised alarms, at 0.5
 # none (docs/design/oe-estimator.md, "A femur band after a sudden change"). None: no baseline.
 MISFIT_RATE = 0.5
+# ... and at most half a reading tick a tick: how fast a misfit moves is the leg's, not the
+# sensor's; a noisy reading widens the drift (worn-sensor#0: femur 8.0 mrad against 4.8 in our
+# world) but not the band's return, and the baseline's median of three already passes over
+# one-tick noise. Uncapped, the baseline ate 4 of a touchdown's 7 mrad a tick there
+# (docs/design/oe-estimator.md, "The worn sensor's bands").
+MISFIT_RATE_MAX = 0.5 * RAD_PER_TICK
 
 
 class _LegState:
@@ -520,7 +527,11 @@ class FreeRunEstimator:
             persist = leg in self._spiky
             d = lever_signed_reach(r, v, th, self._lf, self._a_f, self._a_t)
             for j in self._checked:
-                x = d[j] if MISFIT_RATE is None else misfit_step(st, j, d[j], MISFIT_RATE * drift[j])
+                if MISFIT_RATE is None:
+                    x = d[j]
+                else:
+                    rate = MISFIT_RATE * drift[j]
+                    x = misfit_step(st, j, d[j], rate if rate < MISFIT_RATE_MAX else MISFIT_RATE_MAX)
                 if confirm_step(st, j, x, d[j + 3], drift[j], h[j], r_max[j], persist):
                     contact = True
             if push is not None and not st.push_off:

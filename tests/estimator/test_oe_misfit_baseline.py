@@ -132,3 +132,61 @@ def test_a_one_tick_dip_does_not_move_the_baseline():
     out = [misfit_step(st, 1, x, rate) for x in (-0.05, -0.05, -0.05, -0.25, -0.05, -0.05)]
     assert out[3] < -0.1  # the dip itself reads far the non-contact way
     assert abs(out[4]) < 1e-12 and abs(out[5]) < 1e-12  # back on the band's misfit: 0
+
+
+# --- a noisy potentiometer (the worn-sensor reality): the drift widens, the band's return does not
+
+NOISE_TICKS = 0.4  # reading noise before the 10-bit ADC, in AX-12 ticks (worn-sensor#0: 0.37)
+
+
+def read_noisy(plant, seed):
+    q0, goals, meas = swing(plant, seed, noise=NOISE_TICKS * RAD_PER_TICK)
+    return q0, goals, read(meas)
+
+
+NOISY = calibrated_model(swing_of=read_noisy)
+
+
+def soft_press(plant, seed, at, keep=0.5):
+    """A swing of `plant` whose foot meets soft ground at descent tick `at`: from there femur and
+    tibia keep `keep` of their free motion per tick, read with noise in whole ticks."""
+    q0, goals, truth = swing(plant, seed, noise=0.0)
+    k0 = ASCENT + at
+    for k in range(len(truth) - 1, k0, -1):  # per-tick motion from k0 on, scaled
+        truth[k, 1:] -= truth[k - 1, 1:]
+    truth[k0 + 1:, 1:] *= keep
+    truth[k0:, 1:] = np.cumsum(truth[k0:, 1:], axis=0)
+    noise = np.random.default_rng(seed + 777).normal(0.0, NOISE_TICKS * RAD_PER_TICK, truth.shape)
+    return q0, goals, read(truth + noise)
+
+
+def noisy_detection(sw):
+    est = FreeRunEstimator(NOISY, adapt=False)
+    q0, goals, meas = sw
+    est.start_swing(0, q0, goals[0])
+    for k in range(len(goals)):
+        if est.update(0, goals[k], meas[k], k >= ASCENT).contact:
+            return k - ASCENT
+    return None
+
+
+def test_a_noisy_reading_widens_the_drift_beyond_half_a_tick_a_tick():
+    """The case: levels set on noisy readings, so MISFIT_RATE x drift exceeds the cap."""
+    assert (oe.MISFIT_RATE * NOISY.calibration.drift[1:] > oe.MISFIT_RATE_MAX).all()
+
+
+def test_a_soft_touchdown_of_a_banded_leg_read_by_a_noisy_sensor_is_found_within_three_ticks():
+    """The baseline comes back at most half a reading tick a tick: a noisy sensor's wider drift
+    does not let it eat the slow push of a soft touchdown (uncapped: 4 ticks on 2 of 18 here)."""
+    lat = []
+    for seed in SEEDS:
+        for at in BLOCK_AT:
+            d = noisy_detection(soft_press(BANDS["pull"], seed, at))
+            lat.append(None if d is None else d - at)
+    assert all(v is not None and 0 <= v <= 3 for v in lat), lat
+
+
+@pytest.mark.parametrize("name", sorted(BANDS))
+def test_the_free_descents_of_a_banded_leg_read_by_a_noisy_sensor_raise_no_alarm(name):
+    hits = [seed for seed in SEEDS if noisy_detection(read_noisy(BANDS[name], seed)) is not None]
+    assert not hits
