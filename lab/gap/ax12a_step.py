@@ -389,11 +389,17 @@ def fit_constants(seed: Servo, runs: Sequence[RealRun], free: Sequence[str] = FI
                rms, stderr, corr, count[0])
 
 
+LOAD_SCAN = tuple(float(k) for k in np.geomspace(0.25, 4.0, 9))  # multiples of the start the bar fit scans
+
+
 def fit_load_inertia(servo: Servo, runs: Sequence[RealRun], start: float,
                      supply_voltage: float = RECORDING_SUPPLY, max_nfev: int = 20, whole_window: bool = False) -> Fit:
     """The inertia (kg m^2) added to the horn that best explains the runs, the servo fixed;
     fitted on each run's rise and first peak (`bar_window`; the whole WINDOW with
-    `whole_window`), as fit_constants otherwise."""
+    `whole_window`), as fit_constants otherwise. The least squares starts from the best of a
+    scan of `start` x LOAD_SCAN: the cost is rough on the scale of its finite-difference step
+    (a 10-bit reading, each run's shift solved inside), and from `start` itself the fit can stop
+    on a bump far from the minimum."""
     bench = at_supply(servo, supply_voltage)
     count = [0]
     end = (lambda r: None) if whole_window else bar_window
@@ -402,7 +408,9 @@ def fit_load_inertia(servo: Servo, runs: Sequence[RealRun], start: float,
         count[0] += 1
         return np.concatenate([align(simulate_run(bench, r, x[0] * start), r, end(r)).weighted for r in runs])
 
-    res, stderr, corr = _least_squares(residuals, np.ones(1), np.zeros(1), np.full(1, 20.0), ("load_inertia",), max_nfev)
+    x0 = min(LOAD_SCAN, key=lambda k: float(np.sum(residuals(np.array([k])) ** 2)))
+    res, stderr, corr = _least_squares(residuals, np.array([x0]), np.zeros(1), np.full(1, 20.0), ("load_inertia",),
+                                       max_nfev)
     j = float(res.x[0] * start)
     rms = float(np.sqrt(np.mean(np.concatenate([align(simulate_run(bench, r, j), r, end(r)).residual
                                                  for r in runs]) ** 2)))
@@ -660,6 +668,12 @@ def write_figure(study: Study, path: str | Path) -> None:
     plt.close(fig)
 
 
+def _ms_span(seconds) -> str:
+    """"7-8" for a range of times in ms, "7" when its ends round alike."""
+    lo, hi = _ms(min(seconds)), _ms(max(seconds))
+    return lo if lo == hi else f"{lo}-{hi}"
+
+
 def _ms(x: float) -> str:
     return f"{1000 * x:.0f}"
 
@@ -728,12 +742,10 @@ def section_markdown(result: dict, figure: str) -> str:
         f"Held out, the calibrated model is within {worst_os:.2f} % of overshoot and {_ms(worst_pk)} ms of peak "
         f"time of every run ({'within' if ok else 'NOT within'} the {tol['overshoot_pct']:g} % / "
         f"{_ms(tol['peak_time_s'])} ms asked). Its rise is "
-        f"{_ms(min(abs(c['d_rise']) for c in cal['recording_supply'].values()))}-"
-        f"{_ms(max(abs(c['d_rise']) for c in cal['recording_supply'].values()))} ms "
+        f"{_ms_span([abs(c['d_rise']) for c in cal['recording_supply'].values()])} ms "
         f"{'short' if cal['recording_supply'][NOLOAD[0]]['d_rise'] < 0 else 'long'} and its ring slower "
         f"(trough {_ms(cal['recording_supply'][NOLOAD[0]]['model']['trough_time'])} ms against "
-        f"{_ms(min(c['real']['trough_time'] for c in cal['recording_supply'].values()))}-"
-        f"{_ms(max(c['real']['trough_time'] for c in cal['recording_supply'].values()))} ms).",
+        f"{_ms_span([c['real']['trough_time'] for c in cal['recording_supply'].values()])} ms).",
     ]
     g0, g1 = r["gap_tool"]["as_is"], r["gap_tool"]["calibrated"]
 

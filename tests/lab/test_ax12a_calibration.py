@@ -218,5 +218,7 @@ def test_scarab_gap_ax12a_step_writes_every_output(runs, tmp_path, scarab):
     text = doc.read_text()
     assert text.startswith("# gap\n\nText before.\n") and A.SECTION_TITLE in text and "](fig.png)" in text
     assert text.count(A.SECTION_TITLE) == 1 and "0.146 kg x 0.613 m** bar" in text
-    assert load_robot(tmp_path / "robot.toml").servo == load_robot(CALIBRATED).servo  # the file is this fit's
+    written, calibrated = load_robot(tmp_path / "robot.toml").servo, load_robot(CALIBRATED).servo
+    for key in A.servo_table(calibrated):  # the file is this fit's, to its rounding and the host's
+        assert getattr(written, key) == pytest.approx(getattr(calibrated, key), rel=0.01), key
     assert (tmp_path / "fig.png").stat().st_size > 10_000
