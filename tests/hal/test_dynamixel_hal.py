@@ -257,7 +257,11 @@ def test_swinging_legs_are_read_every_tick_on_a_slow_bus():
         lost = sum(st.timeouts + st.corrupt for st in hal.bus_stats().values())
         limit_cut = sum(st.limit_cut for st in hal.bus_stats().values())
         assert (ages[:, swing] > 0).sum() <= lost + limit_cut
-        assert sum(int((~s.ok).sum()) for s in samples[1:]) <= lost
+        # a lost reply leaves its joint not-ok until its next read: one tick for a swinging joint,
+        # until its turn comes round again for a stance one
+        not_ok = np.array([~s.ok for s in samples[1:]])
+        assert not_ok[:, swing].sum() <= lost
+        assert not_ok.sum() <= lost * (1 + int(ages.max()))
         assert ages[:, [3, 4, 5]].max() >= 1  # LM (stance) waits its turn on the busy left bus
         # a stance joint waits at most 4 ticks for its turn; a lost reply or a read the tick's
         # limit cut (a loaded host) makes a joint's wait one tick longer each
