@@ -280,8 +280,13 @@ def test_live_swap_while_walking(start_daemon, subscribe, walk_refresher, linear
     print(f"\nskipped deadlines {skipped} over ticks {window.start}-{window.stop - 1}, "
           f"overruns at ticks {sorted(overrun_ticks)}, swap ticks {swap_ticks}")
     # A loaded shared machine can make a stray tick overrun (it shows as an overrun event with its
-    # tick); the swap ticks themselves never may. On a quiet machine nothing is skipped at all.
-    assert not overrun_ticks & set(swap_ticks.values())
+    # tick). A swap done on the control thread would overrun its tick every time; a stray overrun
+    # lands on one of the five swap ticks by chance (7 in 500 ticks: ~7 % of runs), so one such
+    # coincidence is allowed where stray overruns are seen elsewhere too. On a quiet machine
+    # nothing is skipped at all.
+    on_swaps = overrun_ticks & set(swap_ticks.values())
+    stray = overrun_ticks - on_swaps
+    assert len(on_swaps) <= (1 if len(stray) >= 3 else 0), (on_swaps, stray)
     if not overrun_ticks:
         assert skipped == 0
 
