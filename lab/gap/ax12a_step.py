@@ -33,6 +33,9 @@ from gait.robot import Servo
 from hal.ax12 import CENTER_TICK, RAD_PER_TICK
 
 SCHEMA = "scarab-ax12a-step/1"
+# The study starts from the seed thesis's constants (Table 2), the world's servo before it was
+# calibrated; the default description (scarab.toml) carries the calibrated ones.
+SEED_SERVO_ROBOT = "scarab-seed-servo.toml"
 DATA_SET = "ax12a-step"
 HORN_INERTIA = 2e-7  # kg m^2: a ~3 g plastic horn of ~12 mm radius (1/30000 of the rotor's)
 TIMESTEP = 0.001  # s, the world's physics step and servo tick
@@ -476,6 +479,13 @@ class Study:
     load_inertia: float
 
 
+def seed_servo_path():
+    """The description with the seed's servo constants (gait/robots/), the study's start."""
+    from importlib import resources
+
+    return resources.files("gait").joinpath("robots", SEED_SERVO_ROBOT)
+
+
 def run_study(realdata: str | Path | None = None, seed: Servo | None = None, progress=None) -> Study:
     """The whole comparison (module docstring); about a minute and a half."""
     import time
@@ -484,7 +494,7 @@ def run_study(realdata: str | Path | None = None, seed: Servo | None = None, pro
 
     t_start = time.monotonic()
     tick = progress or (lambda f: None)
-    seed = seed or load_robot().servo
+    seed = seed or load_robot(seed_servo_path()).servo
     runs = load_runs(realdata)
     noload, load1 = [runs[n] for n in NOLOAD], [runs[n] for n in LOAD1]
     v_rec, v_robot = RECORDING_SUPPLY, seed.supply_voltage
@@ -591,7 +601,7 @@ def calibrated_description(default_text: str, study: Study) -> str:
         "# damping (-> no_load_speed, viscous_friction keeps the seed's gear share), the Coulomb",
         "# friction and the rotor inertia; stall_torque stays the datasheet's (not separable from the",
         f"# damping in a step). Held-out trace RMS {min(f['held']['rms_ticks'] for f in r['folds']):.1f}-"
-        f"{max(f['held']['rms_ticks'] for f in r['folds']):.1f} ticks. Seed Table 2 values in scarab.toml.",
+        f"{max(f['held']['rms_ticks'] for f in r['folds']):.1f} ticks. Seed Table 2 values in scarab-seed-servo.toml.",
     ]
     body = lines[start + 1:end]
     for key in _SERVO_KEYS:
@@ -640,7 +650,7 @@ def write_figure(study: Study, path: str | Path) -> None:
     colours = ("C0", "C1", "C2")
     fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
     panels = (
-        (NOLOAD, ((study.seed, 0.0, ":", f"world as is ({study.seed.supply_voltage:g} V)"),
+        (NOLOAD, ((study.seed, 0.0, ":", f"seed servo ({study.seed.supply_voltage:g} V)"),
                   (bench, 0.0, "-", f"calibrated ({v_rec:g} V)"))),
         (LOAD1, ((bench, 0.0, ":", "calibrated, no bar"),
                  (bench, study.load_inertia, "-", f"calibrated + {1e3 * study.load_inertia:.2f}e-3 kg m² bar"))),
@@ -701,11 +711,11 @@ def section_markdown(result: dict, figure: str) -> str:
         "",
         "```text",
         "scarab gap ax12a-step --realdata DIR --json ax12a.json --doc docs/gap.md \\",
-        "    --figure docs/figures/ax12a-step.png --robot-out gait/robots/scarab-ax12a-calibrated.toml",
+        "    --figure docs/figures/ax12a-step.png --robot-out gait/robots/scarab.toml",
         "scarab log import wizard DIR/AX12A_NOLOAD_*.csv -o noload.csv   # one recording set as scarab-log v1",
         "```",
         "",
-        f"The world as it was, measured as first reported (peak of the shaft angle, timed from the first "
+        f"The seed servo (the world's until 2026-12-21), measured as first reported (peak of the shaft angle, timed from the first "
         f"change of the reading): {rep['overshoot_pct']:.1f} % overshoot, peak at {_ms(rep['peak_time'])} ms. "
         "Below, times are after the motion start as `measure_step` fits it (a first-order speed-up from rest; "
         "a 60 Hz recording's first moving sample only brackets it to 16-32 ms), peaks timed at the middle of "
@@ -767,7 +777,7 @@ def section_markdown(result: dict, figure: str) -> str:
         f"(at {g0['reference_supply_v']:g} V; it then replays them to {g0['reference_gap_mrad']:.1f} mrad above the "
         "10-bit floor) and asked about the "
         f"real ones (`scarab log import wizard --period {period:g} --before {before:g} --after {after:g}`: each run two "
-        f"replay segments, the second run's step held out): with the world's servo as it was, held-out gap "
+        f"replay segments, the second run's step held out): with the seed servo, held-out gap "
         f"{g0['gap_before_mrad']:.1f} mrad; {named(g0)}. The next candidates: {others}. A payload at the top of "
         "its bounds is the tool asking for more inertia than its vocabulary can add to a horn (its bounds are a "
         "pendulum's); a gain does nothing where the curve saturates at full duty, and friction effects only add. "
@@ -779,7 +789,7 @@ def section_markdown(result: dict, figure: str) -> str:
         f"(at {v_rec:g} V it is not separable from the damping: fitted free too, the two correlate at "
         f"{r['identifiability']['all_four_free']['correlation'][0][1]:.2f}), supply {v_rec:g} V assumed.",
         "",
-        "| constant | seed (scarab.toml) | calibrated | held-out folds | ± (Jacobian) |",
+        "| constant | seed (scarab-seed-servo.toml) | calibrated (scarab.toml) | held-out folds | ± (Jacobian) |",
         "|---|---|---|---|---|",
     ]
     seed_o = r["seed"]["output_side_at_recording_supply"]
@@ -798,8 +808,8 @@ def section_markdown(result: dict, figure: str) -> str:
         f"{r['seed']['servo']['rotor_inertia']:.4g}), `static_friction` {cal['servo']['static_friction']:.4g} N m "
         f"({r['seed']['servo']['static_friction']:.4g}), `no_load_speed` {cal['servo']['no_load_speed']:.4g} rad/s "
         f"({r['seed']['servo']['no_load_speed']:.4g}), `viscous_friction` {cal['servo']['viscous_friction']:.4g} N m s "
-        f"({r['seed']['servo']['viscous_friction']:.4g}); `gait/robots/scarab-ax12a-calibrated.toml` carries them "
-        "(the default description is unchanged). At the robot's "
+        f"({r['seed']['servo']['viscous_friction']:.4g}); `gait/robots/scarab.toml` carries them "
+        "(the world's servo since 2026-12-21; the seed's in `gait/robots/scarab-seed-servo.toml`). At the robot's "
         f"{v_robot:g} V the calibrated servo would step a bare horn with "
         f"{cal['robot_supply'][NOLOAD[0]]['model']['overshoot_pct']:.1f} % overshoot, peak at "
         f"{_ms(cal['robot_supply'][NOLOAD[0]]['model']['peak_time'])} ms.",
@@ -913,7 +923,7 @@ def run_command(realdata: str | None, json_path: str | None, doc: str | None, fi
     held = r["folds"]
     cal = r["calibrated"]
     lines = [
-        f"world as is ({study.seed.supply_voltage:g} V): {r['reproduction']['issue_style']['overshoot_pct']:.1f} % "
+        f"seed servo ({study.seed.supply_voltage:g} V): {r['reproduction']['issue_style']['overshoot_pct']:.1f} % "
         f"overshoot, peak {_ms(r['reproduction']['issue_style']['peak_time'])} ms (as first measured)",
         f"calibrated at {RECORDING_SUPPLY:g} V: " + ", ".join(
             f"{k} {v:.4g} {CONSTANTS[k]}" for k, v in cal["values"].items()),

@@ -5,7 +5,7 @@ the datasets, the oe's air swings, the block trials and every walk are made in i
 estimators are trained on its vanilla leg only, the Table 3 modifications are applied there,
 and the controller is told our robot description. Our own world runs in the same invocation.
 
-    scarab realities contact --realities ax12a-real pd-firmware stribeck --json out.json
+    scarab realities contact --realities seed-servo pd-firmware stribeck --json out.json
 """
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ from hal.ax12 import RAD_PER_TICK
 from hal.emulator.servo_model import V_REF, MotorConstants, PositionLoop
 from hal.emulator.world_variant import FrictionLaw, PotSensor, WorldVariant
 
-AX12A_CALIBRATED = "scarab-ax12a-calibrated.toml"  # gait/robots/: fitted to a real AX-12A
+SEED_SERVO = "scarab-seed-servo.toml"  # gait/robots/: the seed thesis's servo constants (Table 2)
 
 
 @dataclass(frozen=True)
@@ -79,9 +79,10 @@ def _servo_drawn(rng: np.random.Generator, robot: Robot, wide: bool) -> Robot:
     return dataclasses.replace(robot, servo=dataclasses.replace(drawn, no_load_speed=w0))
 
 
-def _ax12a_real(rng, base):
-    """Centred on the constants fitted to a real AX-12A (faster, more overshoot than ours)."""
-    return _servo_drawn(rng, load_robot(_calibrated_path()), wide=False), WorldVariant()
+def _seed_servo(rng, base):
+    """Centred on the seed thesis's constants (Table 2; the world's servo before it was fitted to
+    a real AX-12A): a lighter, more damped, slower servo than ours."""
+    return _servo_drawn(rng, load_robot(_seed_servo_path()), wide=False), WorldVariant()
 
 
 def _servo_spread(rng, base):
@@ -123,7 +124,7 @@ def _worn_sensor(rng, base):
 
 
 FAMILIES: dict[str, Callable] = {
-    "ax12a-real": _ax12a_real,
+    "seed-servo": _seed_servo,
     "servo-spread": _servo_spread,
     "pd-firmware": _pd_firmware,
     "stribeck": _stribeck,
@@ -132,10 +133,10 @@ FAMILIES: dict[str, Callable] = {
 }
 
 
-def _calibrated_path():
+def _seed_servo_path():
     from importlib import resources
 
-    return resources.files("gait").joinpath("robots", AX12A_CALIBRATED)
+    return resources.files("gait").joinpath("robots", SEED_SERVO)
 
 
 def draw(family: str, index: int, base: Robot | None = None) -> Reality:

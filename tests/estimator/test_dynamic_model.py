@@ -118,7 +118,7 @@ def test_without_the_leg_it_is_the_known_linear_servo_system():
     u = np.array([0.02, -0.03, 0.01])
     q, qd = np.zeros(3), np.zeros(3)
     exact = np.vstack([np.zeros(3), np.zeros(3), u])
-    for _ in range(40):
+    for _ in range(50):  # 0.5 s: the calibrated rotor rings a little longer than 0.4 s
         q, qd = model.step(q, qd, u)
         exact = step @ exact
         assert np.allclose(q, exact[0], atol=5e-4) and np.allclose(qd, exact[1], atol=0.02)

@@ -10,6 +10,12 @@ def _default_text():
     return resources.files("gait").joinpath("robots", "scarab.toml").read_text()
 
 
+def _robots():
+    from importlib import resources
+
+    return resources.files("gait").joinpath("robots")
+
+
 def test_default_robot_matches_seed_table_1():
     r = load_robot()
     assert [leg.name for leg in r.legs] == list(LEG_NAMES)
@@ -17,8 +23,10 @@ def test_default_robot_matches_seed_table_1():
     assert (r.coxa.mass, r.femur.mass, r.tibia.mass) == (0.020, 0.115, 0.062)
     ids = sorted(j.servo_id for leg in r.legs for j in leg.joints)
     assert ids == list(range(1, 19))
-    # reflected rotor inertia J N^2 (seed Table 2)
-    assert r.servo.reflected_inertia == pytest.approx(1.032e-7 * 254**2)
+    # reflected rotor inertia J N^2: fitted to a real AX-12A, a third more than seed Table 2's
+    assert r.servo.reflected_inertia == pytest.approx(1.368e-7 * 254**2)
+    seed = load_robot(_robots() / "scarab-seed-servo.toml")
+    assert seed.servo.reflected_inertia == pytest.approx(1.032e-7 * 254**2)
 
 
 @pytest.mark.parametrize(

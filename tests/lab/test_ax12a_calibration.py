@@ -17,17 +17,18 @@ from gait.robot import load_robot
 from lab.gap import ax12a_step as A
 
 REPO = Path(__file__).resolve().parents[2]
-CALIBRATED = REPO / "gait" / "robots" / "scarab-ax12a-calibrated.toml"
+DEFAULT = REPO / "gait" / "robots" / "scarab.toml"  # the world's servo: the calibrated one
+SEED = REPO / "gait" / "robots" / "scarab-seed-servo.toml"  # the seed's, the study's start
 
 
 @pytest.fixture(scope="module")
 def seed():
-    return load_robot().servo
+    return load_robot(SEED).servo
 
 
 @pytest.fixture(scope="module")
 def calibrated():
-    return load_robot(CALIBRATED).servo
+    return load_robot().servo
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +60,7 @@ def test_the_bench_joint_is_made_as_the_world_makes_a_leg_joint(seed):
 
     robot = load_robot()
     world = build_mjcf(robot, Flat(), True, Modifications.collect(robot, ()), PHYSICS_TIMESTEP)
-    bench = A.bench_mjcf(seed)
+    bench = A.bench_mjcf(robot.servo)
     joint = re.compile(r'armature="([^"]+)" damping="([^"]+)" frictionloss="([^"]+)"')
     assert joint.search(world).groups() == joint.search(bench).groups()
     option = re.compile(r'integrator="(\w+)" cone="(\w+)"\s+solver="(\w+)" iterations="(\d+)" '
@@ -81,15 +82,19 @@ def test_servo_with_writes_the_output_side_constants_back_exactly(seed):
     assert servo.reflected_damping / 0.19 == pytest.approx(seed.reflected_damping / A.output_side(seed)["damping"])
 
 
-def test_the_calibrated_description_differs_from_the_default_only_in_its_servo_constants():
-    default = tomllib.loads(resources.files("gait").joinpath("robots", "scarab.toml").read_text())
-    calibrated = tomllib.loads(CALIBRATED.read_text())
-    assert {k: v for k, v in calibrated.items() if k != "servo"} == {k: v for k, v in default.items() if k != "servo"}
-    changed = {k for k in default["servo"] if default["servo"][k] != calibrated["servo"][k]}
+def test_the_seed_servo_description_differs_from_the_default_only_in_its_servo_constants():
+    """The default description carries the calibrated servo; the seed's file is the same robot
+    with Table 2's constants, so nothing but the servo can drift between them."""
+    assert A.seed_servo_path().read_text() == SEED.read_text()
+    calibrated = tomllib.loads(resources.files("gait").joinpath("robots", "scarab.toml").read_text())
+    seed = tomllib.loads(SEED.read_text())
+    assert {k: v for k, v in calibrated.items() if k != "servo"} == {k: v for k, v in seed.items() if k != "servo"}
+    changed = {k for k in seed["servo"] if seed["servo"][k] != calibrated["servo"][k]}
     assert changed == {"rotor_inertia", "viscous_friction", "static_friction", "no_load_speed"}
-    assert calibrated["servo"]["stall_torque"] == default["servo"]["stall_torque"]
-    assert calibrated["servo"]["supply_voltage"] == default["servo"]["supply_voltage"]
-    assert "meiosis_dev" in CALIBRATED.read_text()  # it says where its numbers come from
+    assert calibrated["servo"]["stall_torque"] == seed["servo"]["stall_torque"]
+    assert calibrated["servo"]["supply_voltage"] == seed["servo"]["supply_voltage"]
+    assert "meiosis_dev" in DEFAULT.read_text()  # it says where its numbers come from
+    assert seed["servo"]["rotor_inertia"] == 1.032e-7 and seed["servo"]["no_load_speed"] == 6.18  # Table 2
 
 
 def test_the_bench_plant_runs_the_ax12_compliance_firmware_as_the_world_does(seed):
@@ -218,7 +223,7 @@ def test_scarab_gap_ax12a_step_writes_every_output(runs, tmp_path, scarab):
     text = doc.read_text()
     assert text.startswith("# gap\n\nText before.\n") and A.SECTION_TITLE in text and "](fig.png)" in text
     assert text.count(A.SECTION_TITLE) == 1 and "0.146 kg x 0.613 m** bar" in text
-    written, calibrated = load_robot(tmp_path / "robot.toml").servo, load_robot(CALIBRATED).servo
-    for key in A.servo_table(calibrated):  # the file is this fit's, to its rounding and the host's
-        assert getattr(written, key) == pytest.approx(getattr(calibrated, key), rel=0.01), key
+    written, default = load_robot(tmp_path / "robot.toml").servo, load_robot().servo
+    for key in A.servo_table(default):  # the default description is this fit's, to its rounding and the host's
+        assert getattr(written, key) == pytest.approx(getattr(default, key), rel=0.01), key
     assert (tmp_path / "fig.png").stat().st_size > 10_000

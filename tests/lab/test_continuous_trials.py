@@ -16,20 +16,20 @@ SMALL_TRIALS = tuple(t for t in ct.TRIALS if t.name in ("T1", "T3"))
 
 
 def test_one_reality_end_to_end(tmp_path):
-    doc = ct.run([draw("ax12a-real", 0)], tmp_path, include_ours=False, trials=SMALL_TRIALS, free=SMALL_FREE)
+    doc = ct.run([draw("seed-servo", 0)], tmp_path, include_ours=False, trials=SMALL_TRIALS, free=SMALL_FREE)
     assert doc["schema"] == ct.SCHEMA and doc["complete"]
     (fam,) = doc["realities"]
-    assert fam["reality"]["name"] == "ax12a-real#0"
+    assert fam["reality"]["name"] == "seed-servo#0"
     rows = {r["trial"]: r for r in fam["trials"]}
     assert rows["T1"]["episodes"] == 0 and rows["T1"]["free_flagged"] == 0
     t3 = rows["T3"]
     assert t3["episodes"] == ct.CIRCLES and t3["found"] == ct.CIRCLES
     assert t3["latency_max"] is not None and t3["release_median"] is not None
     # what the rows are made of: scarab detect's own result, kept per trial
-    detect = json.loads((tmp_path / "ax12a-real_0" / "T3.detect.json").read_text())
+    detect = json.loads((tmp_path / "seed-servo_0" / "T3.detect.json").read_text())
     assert detect["mode"] == "continuous" and len(detect["legs"][0]["contact"]) == t3["rows"]
     table = ct.markdown_table(doc)
-    assert table.count("\n") == 2 + len(SMALL_TRIALS) and "ax12a-real#0" in table
+    assert table.count("\n") == 2 + len(SMALL_TRIALS) and "seed-servo#0" in table
 
 
 def test_trials_repeat_the_loop_through_the_same_obstacle():

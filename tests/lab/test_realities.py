@@ -43,7 +43,7 @@ def test_each_family_changes_the_structure_it_names():
     assert v["load-friction"].friction.kind == "load"
     assert v["worn-sensor"].sensor.distorts and v["worn-sensor"].gear_play > 0
     assert v["worn-sensor"].supply_resistance > 0
-    assert v["servo-spread"].is_default and v["ax12a-real"].is_default  # their difference is the servo
+    assert v["servo-spread"].is_default and v["seed-servo"].is_default  # their difference is the servo
 
 
 @pytest.mark.parametrize("family", sorted(FAMILIES))

@@ -19,11 +19,11 @@ SMALL_TRIANGLE = DatasetSpec("triangle-small", behaviour="triangle", cycles=3)
 
 @pytest.mark.slow  # triangle, training, the walk, detect: ~25 s
 def test_walk_in_one_reality_finds_every_legs_stances(tmp_path):
-    doc = ct.run([draw("ax12a-real", 0)], tmp_path, include_ours=False, trials=(), walk=WALK_M,
+    doc = ct.run([draw("seed-servo", 0)], tmp_path, include_ours=False, trials=(), walk=WALK_M,
                  terrains=("flat",), walk_train=SMALL_TRIANGLE)
     assert doc["schema"] == ct.SCHEMA and doc["complete"] and doc["walk_m"] == WALK_M
     (fam,) = doc["realities"]
-    assert fam["reality"]["name"] == "ax12a-real#0" and fam["trials"] == []
+    assert fam["reality"]["name"] == "seed-servo#0" and fam["trials"] == []
     walk = fam["walk"]
     assert walk["training"]["dataset"] == "triangle-small" and walk["training"]["rows"] > 0
     (row,) = walk["walks"]
@@ -42,8 +42,8 @@ def test_walk_in_one_reality_finds_every_legs_stances(tmp_path):
     assert len(row["late"]) == len(LEG_NAMES)
     assert sum(map(len, row["late"].values())) == a["stances"] - a["found_within"]
     # what the summary is made of: scarab detect's own result on the walk, kept
-    detect = json.loads((tmp_path / "ax12a-real_0" / f"walk-flat-{WALK_M:g}m.detect.json").read_text())
+    detect = json.loads((tmp_path / "seed-servo_0" / f"walk-flat-{WALK_M:g}m.detect.json").read_text())
     assert detect["mode"] == "continuous" and [leg["leg"] for leg in detect["legs"]] == list(LEG_NAMES)
     table = ct.walk_table(doc)
-    assert table.count("\n") == 2 + len(LEG_NAMES) + 1 and "ax12a-real#0 | flat 0.3 m" in table
+    assert table.count("\n") == 2 + len(LEG_NAMES) + 1 and "seed-servo#0 | flat 0.3 m" in table
     assert table in ct.markdown_table(doc)

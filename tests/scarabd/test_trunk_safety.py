@@ -16,6 +16,7 @@ import pytest
 from conftest import DAEMON_HAL, is_safety, messages_until
 from gait.controller import CommandRejected, Controller, RobotState
 from gait.robot import load_robot
+from scarabd.safety import SafetyConfig
 
 ROBOT = load_robot()
 needs_world = pytest.mark.skipif(DAEMON_HAL != "emulator", reason="needs the MuJoCo emulator world")
@@ -179,7 +180,7 @@ def test_lockstep_a_robot_set_down_on_its_back_from_the_hand_never_stands_up_by_
 # that femur bends as if the ground pressed its knee, and the lifted robot's support read at or
 # below flipped_support for 0.3 s: `flipped`, and `calibrate` refused (docs/design/trunk-safety.md)
 FEMUR_BAND = "spring:LF.femur:0.2,-1.0"
-STRONG_FEMUR_BAND = "spring:LF.femur:0.5,-1.0"  # support -0.75 while it hangs
+STRONG_FEMUR_BAND = "spring:LF.femur:0.5,-1.0"  # support -0.78 to -0.58 while it hangs
 
 
 @needs_world
@@ -209,7 +210,9 @@ def test_lockstep_a_strong_band_pulling_one_femur_past_the_flipped_threshold_sti
     r.sup.trunk_sensor.read = lambda *a: readings.append(read(*a)) or readings[-1]
     r.inject("lift", value=0.1)
     r.ticks(400)
-    assert max(x.support for x in readings[-300:]) < -0.6  # past flipped_support, every reading
+    # past flipped_support (-0.5) on every reading, by a margin; -0.58 at most with the calibrated
+    # servo's heavier rotor (-0.6 with the seed's)
+    assert max(x.support for x in readings[-300:]) < SafetyConfig().flipped_support - 0.05
     assert r.actions() == ["lifted"] and r.sup.safety_state()["trunk"] == "lifted"
 
 

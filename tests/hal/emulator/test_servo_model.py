@@ -171,7 +171,7 @@ def test_free_running_speed_follows_the_no_load_speed_and_scales_with_voltage(vo
     model.voltage[:] = volts
     model.goal[:] = 1023
     plant = Plant(q0=-1.0)
-    simulate(model, plant, 0.12)
+    simulate(model, plant, 0.2)  # ~5 time constants of the loaded rotor (J / B: 42 ms)
     w = float(plant.qd[0])
     m = MotorConstants.from_servo(SERVO)
     expected = (m.drive_gain * volts - SERVO.reflected_friction) / (m.brake_damping + SERVO.reflected_damping)
