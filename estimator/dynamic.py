@@ -77,25 +77,37 @@ class LegDynamics:
         return cls(robot.coxa.length, robot.femur.length, robot.tibia.length,
                    tuple(l.com for l in links), tuple(l.mass for l in links), rods, g)
 
-    def terms(self, q, qd, m=_SCALAR, inertia=None):
+    def constants(self, inertia=None) -> tuple:
+        """What `terms` computes from the leg and `inertia` alone, for states that share them
+        (`terms(..., constants=)`): (mc acc^2, -acf, g mt, the links' own inertia or None,
+        2 i_f, 2 i_t)."""
+        (mc, mf, mt), (acc, acf, act) = self.mass, self.com
+        if inertia is None and self.rods:
+            inertia = (mc * self.a_c**2 / 12, mf * self.a_f * self.a_f / 12, mt * self.a_t**2 / 12)
+        twice = (None, None) if inertia is None else (2 * inertia[1], 2 * inertia[2])
+        return (mc * acc * acc, -acf, self.g * mt, inertia) + twice
+
+    def terms(self, q, qd, m=_SCALAR, inertia=None, constants=None):
         """(Dcc, Dff, Dft, Dtt, hc, hf, ht, Gf, Gt): the non-zero entries of D(q), of the
         centrifugal/Coriolis torques h = C(q, qd) qd and of G(q). Scalars or arrays.
 
         `inertia` (i_c, i_f, i_t) adds each link's own inertia about its centre (a rod whose
         mass a payload changed, say); without it the links are thin rods of their mass and
-        length when `rods` is set, else point masses. Each subexpression is computed once,
-        and sin/cos of the femur and tibia angles serve both the points and the rods."""
+        length when `rods` is set, else point masses. `constants`: `self.constants(inertia)`,
+        made once for many calls (then `inertia` is not read). Each subexpression is computed
+        once, and sin/cos of the femur and tibia angles serve both the points and the rods."""
         c, f, t = q
         vc, vf, vt = qd
-        (mc, mf, mt), (acc, acf, act) = self.mass, self.com
+        (_, mf, mt), (_, acf, act) = self.mass, self.com
         a_c, af, g = self.a_c, self.a_f, self.g
+        dcc0, neg_acf, g_mt, inertia, two_if, two_it = self.constants(inertia) if constants is None else constants
         sf, cf = m.sin(f), m.cos(f)
         s_ = f + t
         ss, cs = m.sin(s_), m.cos(s_)
         vc2 = vc * vc
         # femur centre: rho = a_c + acf cf, z = acf sf; by f: (r2f, z2f), twice: (-z2f, r2f)
         z2f = acf * cf
-        r2f = -acf * sf
+        r2f = neg_acf * sf
         rho2 = a_c + z2f
         # tibia centre: rho = a_c + af cf + act ss, z = af sf - act cs; by t: (r3t, z3t),
         # twice by t or by f and t: (-z3t, r3t); by f: (r3f, z3f), twice: (r3ff, r3f)
@@ -103,17 +115,17 @@ class LegDynamics:
         r3t, z3t = act * cs, act * ss
         rho3 = a_c + afc + z3t
         r3f, z3f = -af * sf + r3t, afc + z3t
-        r3ff, r3tt = -afc - z3t, -z3t
+        r3ff = -afc - z3t
 
         mf_rho2, mt_rho3 = mf * rho2, mt * rho3
-        dcc = mc * acc * acc + mf_rho2 * rho2 + mt_rho3 * rho3
+        dcc = dcc0 + mf_rho2 * rho2 + mt_rho3 * rho3
         dff = mf * (r2f * r2f + z2f * z2f) + mt * (r3f * r3f + z3f * z3f)
         dft = mt * (r3f * r3t + z3f * z3t)
         dtt = mt * (r3t * r3t + z3t * z3t)
         # velocity-product accelerations of the centres (second derivatives times qd qd)
         r2f_vf, r3f_vf, r3t_vt = r2f * vf, r3f * vf, r3t * vt
         r2v, z2v = -z2f * vf * vf, r2f_vf * vf
-        r3v = r3ff * vf * vf + 2 * r3tt * vf * vt + r3tt * vt * vt
+        r3v = r3ff * vf * vf - 2 * z3t * vf * vt - z3t * vt * vt  # the second derivatives by t: -z3t
         z3v = r3f_vf * vf + 2 * r3t * vf * vt + r3t_vt * vt
         hc = 2 * vc * (mf_rho2 * r2f_vf + mt_rho3 * (r3f_vf + r3t_vt))
         a2 = r2v - rho2 * vc2  # radial acceleration of the femur centre (velocity part)
@@ -121,9 +133,7 @@ class LegDynamics:
         hf = mf * (a2 * r2f + z2v * z2f) + mt * (a3 * r3f + z3v * z3f)
         ht = mt * (a3 * r3t + z3v * z3t)
         gf = g * (mf * z2f + mt * z3f)
-        gt = g * mt * z3t
-        if inertia is None and self.rods:
-            inertia = (mc * a_c**2 / 12, mf * af * af / 12, mt * self.a_t**2 / 12)
+        gt = g_mt * z3t
         if inertia is not None:
             # rods about their centres: KE = 1/2 I0 (phi_dot^2 + vc^2 cos^2 phi), phi the
             # link's elevation (femur: f; tibia: f + t - pi/2, so cos phi = ss, sin phi = -cs)
@@ -133,7 +143,7 @@ class LegDynamics:
             dft = dft + i_t
             dtt = dtt + i_t
             tibia_c = i_t * vc2 * cs * ss
-            hc = hc - 2 * i_f * sf * cf * vf * vc + 2 * i_t * cs * ss * (vf + vt) * vc
+            hc = hc - two_if * sf * cf * vf * vc + two_it * cs * ss * (vf + vt) * vc
             hf = hf + i_f * vc2 * sf * cf - tibia_c
             ht = ht - tibia_c
         return dcc, dff, dft, dtt, hc, hf, ht, gf, gt
@@ -193,9 +203,9 @@ def _advance(leg: LegDynamics, p: ServoParams, q, qd, u, substeps: int, dt: floa
     uc, uf, ut = u
     kv, kp, vs, jr, b = p.volt_to_torque, p.kp, p.supply_voltage, p.inertia, p.damping
     kvke, fdt = kv * p.back_emf, p.friction * dt
-    clip, stick, terms = m.clip, m.stick, leg.terms
+    clip, stick, terms, constants = m.clip, m.stick, leg.terms, leg.constants()
     for _ in range(substeps):
-        dcc, dff, dft, dtt, hc, hf, ht, gf, gt = terms((c, f, t), (vc, vf, vt), m)
+        dcc, dff, dft, dtt, hc, hf, ht, gf, gt = terms((c, f, t), (vc, vf, vt), m, constants=constants)
         rc = kv * clip(kp * (uc - c), -vs, vs) - (b + kvke) * vc - hc
         rf = kv * clip(kp * (uf - f), -vs, vs) - (b + kvke) * vf - hf - gf
         rt = kv * clip(kp * (ut - t), -vs, vs) - (b + kvke) * vt - ht - gt

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import threading
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
 
@@ -52,6 +53,7 @@ from scipy.optimize import least_squares
 
 from hal.ax12 import quantize_slope
 from lab.gap.fit import FD_STEP, residuals, valid_mask
+from lab.gap.lockstep import side_by_side
 from lab.gap.plant import ParamSpec, Plant, Segment
 from lab.gap.replay_memo import ReplayMemo
 from lab.gap.segments import split, subsample
@@ -63,6 +65,8 @@ MAX_HELD_SEGMENTS = 120
 GRID_1D = 9  # starting points of a one-parameter rung (plus its neutral point)
 GRID_ND = 4  # per parameter for several
 STARTS = 2  # least squares runs from this many of the best starting points
+GRID_STARTS = 64  # starting points replayed in one pass, at least
+GRID_ROWS = 8192  # or as many as make this many rows (points x fit segments): fewer, larger passes
 MIN_HELD_SEGMENTS = 4  # fewer held-out segments cannot choose a structure: the base is kept
 DISCRETE_ROUNDS = 3  # register grid and continuous refit alternate at most this often
 STILL_ROWS = 20  # a still stretch: the set-point constant this many rows (encoder noise)
@@ -223,6 +227,7 @@ class _Scorer:
         self.fit_valid = valid_mask(self.fit)
         self.n_eff = len(self.held) * len(tuple(plant.joints))
         self.replays = 0
+        self._counting = threading.Lock()  # fits side by side count into the same scorer
 
     def residuals(self, segments, calibrations: Sequence[Mapping[str, float]]) -> list[np.ndarray]:
         self.count(len(calibrations))
@@ -246,11 +251,20 @@ class _Scorer:
         sub.__dict__.update(self.__dict__)
         sub.fit = subsample(self.fit, n)
         sub.fit_valid = valid_mask(sub.fit)
-        sub.parent = self
+        sub.parent, sub._counting = self, threading.Lock()
         return sub
 
+    def through(self, plant) -> "_Scorer":
+        """The same scorer replaying through `plant` (a fit's view in `side_by_side`),
+        counting its replays here too."""
+        own = _Scorer.__new__(_Scorer)
+        own.__dict__.update(self.__dict__)
+        own.plant, own.parent, own.replays, own._counting = plant, self, 0, threading.Lock()
+        return own
+
     def count(self, k: int) -> None:
-        self.replays += k
+        with self._counting:
+            self.replays += k
         if getattr(self, "parent", None) is not None:
             self.parent.count(k)
 
@@ -335,20 +349,21 @@ def _starts(rung: Rung, new: list[ParamSpec], values: dict[str, float], companio
 
 def _climb(sc: _Scorer, below: _Model, rung: Rung, nfev: int) -> _Model:
     """`below` with `rung` added: the best start by fit SSE, then every continuous parameter
-    refitted jointly (discrete registers kept at the start's)."""
+    refitted jointly (discrete registers kept at the start's). The refits from the chosen
+    starts run side by side (`side_by_side`: each fit's own results, their replays in one pass)."""
     have = {p.name for p in below.specs}
     new = [p for p in rung.needs if p.name not in have] + [p for p in rung.params if p.name not in have]
     starts = _starts(rung, new, below.values)
     part = sc.on(rung.fit_segments)  # grid and least squares; the model is scored on all of sc
     sse = []
-    for i in range(0, len(starts), 64):
-        for r in part.residuals(part.fit, starts[i:i + 64]):
+    chunk = max(GRID_STARTS, GRID_ROWS // max(len(part.fit), 1))
+    for i in range(0, len(starts), chunk):
+        for r in part.residuals(part.fit, starts[i:i + chunk]):
             s = float(np.sum(r * r))
             sse.append(s if np.isfinite(s) else math.inf)
     specs = below.specs + new
     discrete = below.discrete + tuple(k for k, _ in rung.discrete)
     nfev = rung.nfev or nfev
-    best = None
     order = np.argsort(sse, kind="stable")
     if rung.profile:  # the best start of each value of the profiled register
         seen: dict = {}
@@ -357,10 +372,15 @@ def _climb(sc: _Scorer, below: _Model, rung: Rung, nfev: int) -> _Model:
         chosen = sorted(seen.values(), key=lambda i: sse[i])
     else:
         chosen = order[:rung.starts or STARTS]
-    for i in chosen:
-        if not np.isfinite(sse[i]):
-            continue
-        model = sc.score(_Model(below.rungs + (rung.name,), specs, _least_squares(part, specs, starts[i], nfev), discrete))
+
+    def refit(start: dict[str, float]) -> Callable:
+        def fit(plant) -> _Model:
+            values = _least_squares(part.through(plant), specs, start, nfev)
+            return sc.through(plant).score(_Model(below.rungs + (rung.name,), specs, values, discrete))
+        return fit
+
+    best = None
+    for model in side_by_side(sc.plant, [refit(starts[i]) for i in chosen if np.isfinite(sse[i])]):
         if best is None or model.fit_sse < best.fit_sse:
             best = model
     if best is None:

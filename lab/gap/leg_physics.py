@@ -117,6 +117,7 @@ class LegSteps:
         self.delay = np.rint(p.delay_steps * (substeps / plant.substeps)).astype(np.int64)  # (R,) physics steps
         self.same_delay = bool((self.delay == self.delay[0]).all())
         self.rows = rows
+        self.leg_constants = p.leg.constants(p.inertia)
         self.rigid0 = ~has_play
         self.im = 1.0 / jr
         if self.any_play:
@@ -187,7 +188,7 @@ class LegSteps:
     def terms(self, q, v):
         """The links' mass matrix, velocity and gravity torques (LegDynamics.terms, with each
         link's rod inertia about its centre)."""
-        return self.p.leg.terms((q[0], q[1], q[2]), (v[0], v[1], v[2]), _ARRAY, inertia=self.p.inertia)
+        return self.p.leg.terms((q[0], q[1], q[2]), (v[0], v[1], v[2]), _ARRAY, constants=self.leg_constants)
 
     def gear_structure(self, tau, dm, speed):
         """The learned gear structure this step: (the friction limit's rise, the Stribeck push
@@ -229,13 +230,17 @@ class LegSteps:
         rc = link_tau[0] - hc
         rf = link_tau[1] - hf - gf
         rt = link_tau[2] - ht - gt
-        mcc, mff, mtt = dcc + arm[0], dff + arm[1], dtt + arm[2]
+        m = np.empty_like(v0)  # each link's inertia with the rotor it carries
+        np.add(dcc, arm[0], out=m[0])
+        np.add(dff, arm[1], out=m[1])
+        np.add(dtt, arm[2], out=m[2])
+        mcc, mff, mtt = m
         det = mff * mtt - dft * dft
-        vn = np.empty_like(v0)
-        vn[0] = fr(v0[0], v0[0] + dt * rc / mcc, dt_fric[0] / mcc)
-        vn[1] = fr(v0[1], v0[1] + dt * (mtt * rf - dft * rt) / det, dt_fric[1] / mff)
-        vn[2] = fr(v0[2], v0[2] + dt * (mff * rt - dft * rf) / det, dt_fric[2] / mtt)
-        return vn
+        free = np.empty_like(v0)  # the velocities without friction
+        np.add(v0[0], dt * rc / mcc, out=free[0])
+        np.add(v0[1], dt * (mtt * rf - dft * rt) / det, out=free[1])
+        np.add(v0[2], dt * (mff * rt - dft * rf) / det, out=free[2])
+        return fr(v0, free, dt_fric / m)
 
     def velocity_step(self, rigid, tau, v0, dm, q):
         """Link velocities after dt; `rigid` joints carry their rotor (no play open)."""

@@ -224,3 +224,21 @@ def test_no_contact_on_long_free_motion_of_the_same_model():
         u = _goals(np.random.default_rng(5), 8)
         assert _swing(est, u, _free_motion(truth, u), start=0) == []
     assert np.all(MODEL.margins == DEFAULT_MARGIN)
+
+
+def test_terms_from_constants_made_once_are_the_terms():
+    from estimator.dynamic import _ARRAY
+    rng = np.random.default_rng(3)
+    rows = 500
+    for rods in (False, True):
+        mass = tuple(m * rng.uniform(0.5, 1.5, rows) for m in MODEL.leg_dynamics.mass)
+        leg = replace(MODEL.leg_dynamics, rods=rods, mass=mass)
+        q = tuple(rng.uniform(-2, 2, (3, rows)))
+        qd = tuple(rng.uniform(-9, 9, (3, rows)) * (rng.random((3, rows)) > 0.2))  # some exactly at rest
+        for inertia in (None, tuple(rng.uniform(0, 1e-4, (3, rows)))):
+            plain = leg.terms(q, qd, _ARRAY, inertia=inertia)
+            once = leg.terms(q, qd, _ARRAY, constants=leg.constants(inertia))
+            for a, b in zip(plain, once):
+                np.testing.assert_array_equal(a, b)
+    leg, q, qd = MODEL.leg_dynamics, (0.1, 0.4, -0.9), (1.0, -2.0, 3.0)
+    assert leg.terms(q, qd) == leg.terms(q, qd, constants=leg.constants())

@@ -2,7 +2,7 @@
 constraint solve equals a dense projected Gauss-Seidel on each row's own constraints; a set's
 replay does not depend on the sets that share its pass, history guesses stopped early included
 (the remembered replays and the lockstep fits rely on that); lockstep fits equal fits run one
-after the other. Why these paths exist and what they gain: docs/design/gap-speed.md."""
+after the other, and so does the ladder with its refits side by side. Why these paths exist and what they gain: docs/design/gap-speed.md."""
 from __future__ import annotations
 
 import numpy as np
@@ -172,3 +172,18 @@ def test_lockstep_fits_equal_fits_one_after_the_other():
 
     with pytest.raises(ValueError, match="this fit fails"):
         side_by_side(ReplayMemo(plant), [fits[0], broken, fits[1]])
+
+
+def test_the_ladder_with_its_refits_side_by_side_equals_it_with_them_one_after_the_other(monkeypatch):
+    from lab.gap import ladder
+    from lab.gap.segments import make_segments
+    from tests.lab.gap_synth import bench_log, bench_plant
+
+    plant = bench_plant()
+    log = bench_log(plant, n=2400, calibration={"kt": 0.35, "R": 3.0, "armature": 0.002, "coulomb": 0.03,
+                                                "viscous": 0.01, "load_mu": 0.1}, seed=5)
+    rungs = ladder.rungs_for(plant)[:3]  # stribeck, load, directional: two refits each
+    together = ladder.ladder_calibration(plant, make_segments(log), rungs=rungs)[2]
+    monkeypatch.setattr(ladder, "side_by_side", lambda pl, fits: [f(pl) for f in fits])
+    alone = ladder.ladder_calibration(plant, make_segments(log), rungs=rungs)[2]
+    assert together == alone
