@@ -354,13 +354,14 @@ def test_a_recorder_killed_mid_run_leaves_a_file_that_reads_to_its_last_chunk(da
     proc = _recorder(daemon, mcap, "--flush-interval", "0.25")
     _wait_recording(proc)
     time.sleep(1.6)
-    tick_at_kill = daemon.status()["loop"]["ticks"]
     proc.send_signal(signal.SIGKILL)
     proc.wait(10)
+    # read once the recorder is dead: the daemon ticks on between a status reply and the signal
+    tick_after_kill = daemon.status()["loop"]["ticks"]
     rec = read_recording(mcap)
     assert not rec.complete and rec.problem == "truncated" and rec.chunks >= 3
     ticks = [m.tick for m in rec.ticks]
-    assert len(ticks) > 100 and ticks[-1] < tick_at_kill
+    assert len(ticks) > 100 and ticks[-1] < tick_after_kill
     # every tick up to the last complete chunk, none missing (how far the recorder trailed the
     # daemon when killed depends on the machine's load, so it is not asserted)
     assert ticks == list(range(ticks[0], ticks[-1] + 1))
