@@ -299,7 +299,11 @@ def test_stand_walk_forward_turn_stop_sit(daemon, subscribe, walk_refresher):
     assert turned > 0.1  # 4 s at ~0.07 rad/s, counter-clockwise
     walking = [m for m in msgs if t_walk < m["t"] < t_turn]
     assert walking and all(m["lifecycle"] == "active" for m in walking)
-    assert {m["robot"]["state"] for m in walking} == {"walking"}
+    # standing until the first walk command lands (t_walk is read just before it is sent), then
+    # walking throughout: never back to standing while the commands keep coming
+    states = [m["robot"]["state"] for m in walking]
+    first = states.index("walking")
+    assert set(states[:first]) <= {"standing"} and set(states[first:]) == {"walking"}, states
     leg = walking[-1]["legs"]["LF"]
     assert {"state", "contact", "measured", "goal", "expected", "error"} <= set(leg)
     assert walking[-1]["command"]["velocity"][0] > 0
