@@ -581,9 +581,8 @@ def test_the_lift_drill_then_calibrate_all_legs_then_the_model_walks_rough_groun
     walk = run_walk(WalkConfig(terrain="rough", distance=2.0, seed=1), ROBOT, make_estimator(spec, ROBOT))
     td = walk["touchdowns"]
     assert walk["reached"] and not walk["fell"], walk["fall"]
-    # every touchdown within 3 ticks; early stops within the contact benchmark's bar (<= 1 per 100
-    # swings: 1 in 204 with the calibrated servo, LF's femur channel rising 5-7 mrad a tick 17
-    # ticks into a descent into a hole, its foot down 45 ticks later; 0 with the seed's)
+    # every touchdown within 3 ticks; early stops within the contact benchmark's bar, <= 1 per 100
+    # swings (docs/design/ax12-calibration.md, "The switch", says what the one in 204 is)
     assert td["touchdowns"] >= 80 and td["recall"] == 1.0 and td["premature_per_100_swings"] <= 1.0, td
 
 

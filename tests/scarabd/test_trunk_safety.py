@@ -210,8 +210,7 @@ def test_lockstep_a_strong_band_pulling_one_femur_past_the_flipped_threshold_sti
     r.sup.trunk_sensor.read = lambda *a: readings.append(read(*a)) or readings[-1]
     r.inject("lift", value=0.1)
     r.ticks(400)
-    # past flipped_support (-0.5) on every reading, by a margin; -0.58 at most with the calibrated
-    # servo's heavier rotor (-0.6 with the seed's)
+    # past flipped_support (-0.5) on every reading, by a margin (-0.58 at most)
     assert max(x.support for x in readings[-300:]) < SafetyConfig().flipped_support - 0.05
     assert r.actions() == ["lifted"] and r.sup.safety_state()["trunk"] == "lifted"
 

@@ -216,10 +216,11 @@ def test_a_band_on_a_joint_with_play_pulls_towards_its_rest_angle(rest):
     for effects in ([band], [band, parse_effect("backlash:LF.tibia:0.01")]):
         world = World(ROBOT, block=True, effects=effects)
         m, d = world.model, world.data
-        tibia = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "LF_tibia")]
+        joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "LF_tibia")
+        tibia = m.jnt_dofadr[joint]
         for q in (rest - 0.2, rest + 0.2):
             d.qpos[:] = m.qpos0
-            d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "LF_tibia")]] = q
+            d.qpos[m.jnt_qposadr[joint]] = q
             mujoco.mj_forward(m, d)
             # the band's torque on the link: k (rest - q), the same with and without play
             assert d.qfrc_spring[tibia] == pytest.approx(0.2 * (rest - q), abs=1e-9), (len(effects), q)
