@@ -71,7 +71,7 @@ class _LegState:
 
     __slots__ = ("th", "w", "last_measured", "r1", "r2", "r3", "cusum", "cusum0", "over1", "over2",
                  "x1", "x2", "x3", "s1", "s2", "s3", "pend", "ref", "reach1", "free", "free_cusum", "off_ticks", "base", "levels",
-                 "widening", "push_off", "contact", "spike_seen", "ticks", "checking", "goals", "meas",
+                 "widening", "push_off", "contact", "spike_seen", "ticks", "dticks", "checking", "goals", "meas",
                  "anchor", "descent", "descent_th", "detected", "handed_over", "held", "calm", "catchup", "episodes",
                  "mb", "mx1", "mx2")
 
@@ -109,6 +109,7 @@ class _LegState:
         self.contact = False
         self.spike_seen = False  # a one-tick reading spike was seen in this swing
         self.ticks = 0
+        self.dticks = 0  # descent ticks decided so far: the row of the levels by descent tick
         self.checking = False
         # the swing's record for adaptation (from the lift-off re-anchor on)
         self.goals: array | None = None
@@ -290,9 +291,17 @@ class FreeRunModel:
         if tuple(s.joints) != JOINT_NAMES:
             raise model_store.ModelFormatError(f"{where}: joints {s.joints}, expected {JOINT_NAMES}")
         g = s.array("gravity", (2,), where)
+        by_tick = [None, None]
+        if "cusum_h_by_tick" in s.arrays or "r_max_by_tick" in s.arrays:  # files from before have neither
+            by_tick = [s.array(name, (None, 3), where) for name in ("cusum_h_by_tick", "r_max_by_tick")]
+            if by_tick[0].shape != by_tick[1].shape or not len(by_tick[0]):
+                raise model_store.ModelFormatError(f"{where}: the levels by descent tick must have one row "
+                                                   "or more, as many for h as for r_max")
+            if not all(np.isfinite(a).all() and (a > 0).all() for a in by_tick):
+                raise model_store.ModelFormatError(f"{where}: the levels by descent tick must be finite and positive")
         cal = Calibration(
             s.array("drift", (3,), where), s.array("cusum_h", (3,), where),
-            s.array("r_max", (3,), where), s.array("checked", (3,), where).astype(bool),
+            s.array("r_max", (3,), where), s.array("checked", (3,), where).astype(bool), *by_tick,
         )
         if (cal.drift < 0).any() or (cal.cusum_h <= 0).any() or (cal.r_max <= 0).any():
             raise model_store.ModelFormatError(f"{where}: decision statistics must be positive")
@@ -335,6 +344,11 @@ class FreeRunEstimator:
         self._lever = lever
         cal = model.calibration
         self._trained_levels = (cal.drift.tolist(), cal.cusum_h.tolist(), cal.r_max.tolist())
+        # the trained h and r_max by descent tick, per joint (None: the same on every tick)
+        self._h_by_tick = self._r_max_by_tick = None
+        if cal.h_by_tick is not None:
+            self._h_by_tick = cal.h_by_tick.T.tolist()
+            self._r_max_by_tick = cal.r_max_by_tick.T.tolist()
         # continuous mode: femur and tibia also tested the other way (False: the gait's rule alone)
         self.both_ways = True
         self._last: dict[int, float] = {}  # per leg: its last detected swing's free-descent mismatch
@@ -526,13 +540,32 @@ class FreeRunEstimator:
                 self._spiky.add(leg)
             persist = leg in self._spiky
             d = lever_signed_reach(r, v, th, self._lf, self._a_f, self._a_t)
+            # Along the descent h and r_max are at most the trained ones of this descent tick,
+            # widened as the swing's are: what free descents did from this tick on
+            # (`oe_decision.level_profiles`). The swing's own levels stay an upper bound.
+            h_by_tick = self._h_by_tick
+            if h_by_tick is not None:
+                row = st.dticks
+                last = len(h_by_tick[0]) - 1
+                if row > last:
+                    row = last
+                wide = st.widening
+            st.dticks += 1
             for j in self._checked:
                 if MISFIT_RATE is None:
                     x = d[j]
                 else:
                     rate = MISFIT_RATE * drift[j]
                     x = misfit_step(st, j, d[j], rate if rate < MISFIT_RATE_MAX else MISFIT_RATE_MAX)
-                if confirm_step(st, j, x, d[j + 3], drift[j], h[j], r_max[j], persist):
+                hj, rj = h[j], r_max[j]
+                if h_by_tick is not None:
+                    a = wide * h_by_tick[j][row]
+                    if a < hj:
+                        hj = a
+                    a = wide * self._r_max_by_tick[j][row]
+                    if a < rj:
+                        rj = a
+                if confirm_step(st, j, x, d[j + 3], drift[j], hj, rj, persist):
                     contact = True
             if push is not None and not st.push_off:
                 p, reach = upward_push_reach(r, v, th, self._a_f, self._a_t)
@@ -756,7 +789,7 @@ def calibrate_on_swings(base: FreeRunModel, swings, lever: FootLever | None = No
     adapted = FreeRunModel(np.array(ad.accepted.rows), base.grav, None, psi_rms=base.psi_rms, leg=base.leg)
     res, dirs = descent_residuals(adapted, [swings[i] for i in held], lever)
     checked = base.calibration.checked if base.calibration is not None else (False, True, True)
-    adapted.calibration = calibrate(res, dirs, checked)
+    adapted.calibration = calibrate(res, dirs, checked, by_tick=True)
     base_res, _ = descent_residuals(base, [swings[i] for i in held], lever)
     rms = lambda rs: np.sqrt(np.mean(np.concatenate(rs) ** 2, axis=0)).tolist()  # noqa: E731
     stats = {**ad.stats, "segments": len(segments), "passes": passes,

@@ -31,15 +31,24 @@ COS_TIBIA_MIN = 0.2  # |cos theta_t| below this: femur and tibia nearly in line,
 
 @dataclass(frozen=True)
 class Calibration:
-    """Decision statistics per joint, from free-run residuals on held-out free motion."""
+    """Decision statistics per joint, from free-run residuals on held-out free motion.
+    h_by_tick, r_max_by_tick ((K, 3) or None): h and r_max at descent tick k (0: the descent's
+    first tick), from what the free descents did from tick k on (`level_profiles`); row K - 1
+    holds from there on. Row 0 equals cusum_h and r_max. None: the same levels on every tick."""
 
     drift: np.ndarray  # (3,) rad
     cusum_h: np.ndarray  # (3,) rad
     r_max: np.ndarray  # (3,) rad
     checked: np.ndarray  # (3,) bool
+    h_by_tick: np.ndarray | None = None
+    r_max_by_tick: np.ndarray | None = None
 
     def as_arrays(self) -> dict[str, np.ndarray]:
-        return {"drift": self.drift, "cusum_h": self.cusum_h, "r_max": self.r_max, "checked": self.checked}
+        out = {"drift": self.drift, "cusum_h": self.cusum_h, "r_max": self.r_max, "checked": self.checked}
+        if self.h_by_tick is not None:
+            out["cusum_h_by_tick"] = self.h_by_tick
+            out["r_max_by_tick"] = self.r_max_by_tick
+        return out
 
 
 @dataclass(frozen=True)
@@ -119,11 +128,43 @@ def cusum_peaks(d_segments: list[np.ndarray], drift: np.ndarray) -> np.ndarray:
     return peak
 
 
+def level_profiles(d_segments: list[np.ndarray], residuals: list[np.ndarray], drift: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(K, J) h and r_max by descent tick, each segment starting at its descent's first tick:
+    row k is H_SAFETY x the largest CUSUM and R_MAX_SAFETY x the largest |r| any free descent
+    reached from its tick k on (at least H_MIN), so the levels never rise along a descent and
+    every free descent stays within them at every tick, by the same margins as the single levels.
+    K: the median descent's length; the last row, what the free descents did from there on,
+    holds for later ticks (a descent into a hole goes on longer than most).
+    Why: the free residual is not the same along a descent: the re-anchor at its first tick
+    leaves a transient of about ten ticks (the servo's response to the goal turning down) that
+    sets the single levels, while touchdowns come 40-70 ticks in, where the free CUSUM stays near
+    0 (docs/design/oe-estimator.md, "Levels along the descent")."""
+    n = max(1, int(np.median([len(x) for x in d_segments])))
+    j = len(drift)
+    peak = np.zeros((n, j))
+    size = np.zeros((n, j))
+    for d, r in zip(d_segments, residuals):
+        s = np.zeros(j)
+        cusum = np.empty_like(d)
+        for k, row in enumerate(d):
+            s = np.maximum(0.0, s + row - drift)
+            cusum[k] = s
+        later_cusum = np.maximum.accumulate(cusum[::-1], axis=0)[::-1]  # row k: the largest from k on
+        later_size = np.maximum.accumulate(np.abs(r)[::-1], axis=0)[::-1]
+        m = min(len(d), n)
+        peak[:m] = np.maximum(peak[:m], later_cusum[:m])
+        size[:m] = np.maximum(size[:m], later_size[:m])
+    return np.maximum(H_SAFETY * peak, H_MIN), np.maximum(R_MAX_SAFETY * size, H_MIN)
+
+
 def calibrate(residuals: list[np.ndarray], directions: list[np.ndarray],
-              checked=(False, True, True)) -> Calibration:
+              checked=(False, True, True), by_tick: bool = False) -> Calibration:
     """Decision statistics from free-motion segments: residuals (expected - measured) and the
     touchdown directions (`FootLever.directions` of the model's positions), each a list of
-    (T_i, 3) arrays over the checked part of a swing."""
+    (T_i, 3) arrays over the checked part of a swing. by_tick: the segments are descents, each
+    from its first tick, as the gait checks them: the levels also by descent tick
+    (`level_profiles`)."""
     if any(not (np.abs(s) <= 1.0).all() for s in directions):
         # e.g. model velocities, what this took before the foot-lever rule
         raise ValueError("calibrate: directions must lie in [-1, 1], as FootLever.directions gives")
@@ -135,7 +176,10 @@ def calibrate(residuals: list[np.ndarray], directions: list[np.ndarray],
     drift = np.quantile(size, DRIFT_QUANTILE, axis=0)
     h = np.maximum(H_SAFETY * cusum_peaks(d, drift), H_MIN)
     r_max = np.maximum(R_MAX_SAFETY * size.max(axis=0), H_MIN)
-    return Calibration(drift, h, r_max, np.asarray(checked, dtype=bool))
+    h_by_tick = r_max_by_tick = None
+    if by_tick:
+        h_by_tick, r_max_by_tick = level_profiles(d, residuals, drift)
+    return Calibration(drift, h, r_max, np.asarray(checked, dtype=bool), h_by_tick, r_max_by_tick)
 
 
 def lever_scale(lever: FootLever) -> float:

@@ -112,7 +112,7 @@ def calibrate_leg(log, descending, robot, leg: str, max_nfev: int, progress=None
     model = FreeRunModel(fit.params, grav, None, psi_rms=sensitivity_rms(fit.params, fit_log, grav), leg=leg)
     lever = FootLever.from_robot(robot)
     res, dirs = descent_residuals(model, [swings[i] for i in held_idx], lever)
-    model.calibration = calibrate(res, dirs)
+    model.calibration = calibrate(res, dirs, by_tick=True)
     rms = np.sqrt(np.mean(np.concatenate(res) ** 2, axis=0))
     model.meta = {"calibration": "air-swing descents of the log, held out", "fit": "lab.training.freerun_fit (scipy)",
                   "fit_seconds": round(fit.seconds, 3), "windows": fit.windows, "window_ticks": length,

@@ -89,4 +89,5 @@ def descent_residuals(model: FreeRunModel, log: JointLog, robot: Robot, leg: str
 
 def calibrate_on_air_swings(model: FreeRunModel, log: JointLog, robot: Robot, leg: str) -> Calibration:
     res, dirs = descent_residuals(model, log, robot, leg)
-    return calibrate(res, dirs, model.calibration.checked if model.calibration is not None else (False, True, True))
+    return calibrate(res, dirs, model.calibration.checked if model.calibration is not None else (False, True, True),
+                     by_tick=True)

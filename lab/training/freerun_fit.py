@@ -158,7 +158,7 @@ def train_free_run(log: JointLog, robot, *, air_swings: JointLog | None = None,
         res = list(np.transpose(pred - win.meas, (1, 0, 2)))
         sig = list(np.transpose(FootLever.from_robot(robot).directions(pred), (1, 0, 2)))
         source = "held-out random-target windows"
-    model.calibration = calibrate(res, sig)
+    model.calibration = calibrate(res, sig, by_tick=air_swings is not None)  # descents: levels by tick too
     model.meta = {
         "fit_seconds": round(fit.seconds, 3),
         "windows": fit.windows,
