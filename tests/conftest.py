@@ -25,12 +25,44 @@ def _world_available() -> bool:
 DAEMON_HAL = "emulator" if _world_available() else "mock"
 
 
-def pytest_collection_modifyitems(items):
-    """Files with slow tests run first: under pytest-xdist (`--dist loadfile`, one file per
-    worker at a time) the long simulations start at once and the many short files fill the
-    other worker, instead of one long file starting last and running alone."""
+# The longest files, longest first: seconds of one file on one worker (sum of its setup, call
+# and teardown, `--durations=0`, measured on a loaded 2-core machine). Only their order is used;
+# a file missing here runs after them, so a stale entry costs balance, never a test.
+LONGEST_FILES = (
+    "tests/lab/test_gap_withheld.py",  # 205 s (its own 2-process pool)
+    "tests/lab/test_walking.py",  # 130
+    "tests/scarabd/test_calibration.py",  # 102
+    "tests/lab/test_gap_offsets.py",  # 102
+    "tests/lab/test_ax12a_calibration.py",  # 79
+    "tests/test_docs_commands.py",  # 75
+    "tests/lab/test_contact_benchmark.py",  # 62
+    "tests/lab/test_experiments.py",  # 57
+    "tests/test_robot_install.py",  # 56
+    "tests/scarabd/test_safety.py",  # 54
+    "tests/scarabd/test_trunk_safety.py",  # 52
+    "tests/scarabd/test_dynamixel_e2e.py",  # 48
+    "tests/scarabd/test_daemon.py",  # 48
+    "tests/lab/test_oe_walk.py",  # 45
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The longest files first (LONGEST_FILES, in its order), then the other files with slow
+    tests, then the rest. Under pytest-xdist (`--dist loadfile`, one file per worker at a time,
+    handed out in this order: pyproject's `--no-loadscope-reorder` keeps xdist from re-sorting
+    the files by how many tests they have) the long files start at once and the many short
+    files fill in behind them, instead of one long file starting last and running alone."""
+    root = config.rootpath
+    rank = {name: i for i, name in enumerate(LONGEST_FILES)}
     slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: item.path not in slow_files)  # stable: file order kept within each
+
+    def key(item) -> tuple[int, int]:
+        name = item.path.relative_to(root).as_posix() if item.path.is_relative_to(root) else ""
+        if name in rank:
+            return (0, rank[name])
+        return (1, 0) if item.path in slow_files else (2, 0)
+
+    items.sort(key=key)  # stable: file order kept within each group, test order within each file
 
 
 class DaemonProcess:
@@ -254,6 +286,35 @@ def standing_controller():
 def error_line(capsys):
     """error_line() -> the one stderr line a user mistake got since the last call (no traceback)."""
     return lambda: _one_error_line(capsys)
+
+
+@pytest.fixture(scope="session")
+def withheld_reference(tmp_path_factory):
+    """(reference.csv, its calibration) of the withheld gap suite (lab.gap.withheld.
+    ensure_reference, calibration_for), made once per test run: both are fixed by the code alone
+    (a seeded world log, a deterministic fit), so the pytest-xdist workers share them through
+    the run's common temporary folder, the first one making them under a file lock and the
+    others reading them. The calibration is the dict calibration_for returned, pickled."""
+    import fcntl
+    import os
+    import pickle
+
+    from lab.gap import withheld
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # xdist: <run>/popen-gwN
+    folder = shared / "gap-withheld-reference"
+    done = folder / "calibration.pickle"
+    with open(shared / "gap-withheld-reference.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.is_file():
+            folder.mkdir(exist_ok=True)
+            withheld.ensure_reference(folder)
+            part = folder / "calibration.pickle.part"
+            part.write_bytes(pickle.dumps(withheld.calibration_for(folder)))
+            part.replace(done)
+        calibration = pickle.loads(done.read_bytes())
+    return folder / "reference.csv", calibration
 
 
 @pytest.fixture(scope="module")

@@ -23,10 +23,14 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def robot_venv(tmp_path_factory) -> Path:
     venv = tmp_path_factory.mktemp("robot") / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    # A bare venv (no site packages of ours), without a pip of its own: the test venv's pip
+    # installs into it (`pip --python`), which saves seeding a pip (ensurepip) per run.
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     # The pinned set, as `make` installs it; a non-editable install from a copy of the source,
-    # so nothing of the checkout's lab extra can leak in.
-    r = subprocess.run([str(venv / "bin" / "pip"), "install", "--quiet", str(REPO), "-c", str(REPO / "constraints.txt")],
+    # so nothing of the checkout's lab extra can leak in. --no-compile: only the modules the
+    # tests import are compiled (when imported), not every installed file (most of numpy).
+    r = subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "--quiet",
+                        "--no-compile", str(REPO), "-c", str(REPO / "constraints.txt")],
                        capture_output=True, text=True, timeout=600, cwd=venv.parent)
     assert r.returncode == 0, r.stderr[-3000:]
     return venv

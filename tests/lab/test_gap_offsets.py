@@ -12,6 +12,7 @@ the same effect in both gives matching traces. The diagnosis tests make world lo
 withheld suite's size and are slow."""
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -132,10 +133,10 @@ def test_the_world_and_the_plant_mean_the_same_by_each_offset(plant, short_logs,
 # --- the diagnosis (slow: the withheld suite's logs and reference) ------------------------------
 
 @pytest.fixture(scope="module")
-def suite(tmp_path_factory):
+def suite(tmp_path_factory, withheld_reference):
     root = tmp_path_factory.mktemp("gap-offsets-suite")
-    withheld.ensure_reference(root)
-    return root, withheld.calibration_for(root)
+    shutil.copyfile(withheld_reference[0], root / "reference.csv")  # what ensure_reference writes
+    return root, withheld_reference[1]  # withheld.calibration_for on it (tests/conftest.py)
 
 
 def _diagnose(suite, name, spec, seed):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import shutil
 import subprocess
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -28,15 +29,15 @@ def withheld_min_gap() -> float:
 
 
 @pytest.fixture(scope="session")
-def suite_dir(tmp_path_factory):
+def suite_dir(tmp_path_factory, withheld_reference):
     root = tmp_path_factory.mktemp("gap-withheld")
-    withheld.ensure_reference(root)
+    shutil.copyfile(withheld_reference[0], root / "reference.csv")  # what ensure_reference writes
     return root
 
 
 @pytest.fixture(scope="session")
-def calibration(suite_dir):
-    return withheld.calibration_for(suite_dir)
+def calibration(withheld_reference):
+    return withheld_reference[1]  # withheld.calibration_for on that reference (tests/conftest.py)
 
 
 @pytest.fixture(scope="session")
