@@ -96,7 +96,16 @@ def test_goals_written_move_the_worlds_joints():
         goals = start.copy()
         goals[0::3] += 0.3  # every coxa
         goals[1::3] -= 0.2  # every femur
-        until(hal, lambda s: np.abs(s.position - goals).max() < 0.03, goals=goals)
+        # Reached and settled: 10 reads in a row within 0.03 rad. The first read within it may
+        # come while a joint still swings through the goal (the AX-12's 4 % overshoot), and
+        # the world's joint has moved on by the time it is looked at.
+        near = [0]
+
+        def settled(s) -> bool:
+            near[0] = near[0] + 1 if np.abs(s.position - goals).max() < 0.03 else 0
+            return near[0] >= 10
+
+        until(hal, settled, goals=goals)
         with emu.lock:
             q = emu.world.true_positions()
         assert np.abs(q - goals).max() < 0.04
