@@ -346,9 +346,11 @@ class FreeRunEstimator:
         self._trained_levels = (cal.drift.tolist(), cal.cusum_h.tolist(), cal.r_max.tolist())
         # the trained h and r_max by descent tick, per joint (None: the same on every tick)
         self._h_by_tick = self._r_max_by_tick = None
+        self._last_row = 0  # the row that holds from there on
         if cal.h_by_tick is not None:
             self._h_by_tick = cal.h_by_tick.T.tolist()
             self._r_max_by_tick = cal.r_max_by_tick.T.tolist()
+            self._last_row = len(cal.h_by_tick) - 1
         # continuous mode: femur and tibia also tested the other way (False: the gait's rule alone)
         self.both_ways = True
         self._last: dict[int, float] = {}  # per leg: its last detected swing's free-descent mismatch
@@ -546,9 +548,8 @@ class FreeRunEstimator:
             h_by_tick = self._h_by_tick
             if h_by_tick is not None:
                 row = st.dticks
-                last = len(h_by_tick[0]) - 1
-                if row > last:
-                    row = last
+                if row > self._last_row:
+                    row = self._last_row
                 wide = st.widening
             st.dticks += 1
             for j in self._checked:

@@ -117,14 +117,23 @@ def default_lever() -> FootLever:
     return _DEFAULT_LEVER
 
 
+def cusum_run(d: np.ndarray, drift: np.ndarray) -> np.ndarray:
+    """(T, J) the one-sided CUSUM of each joint, tick by tick, over one segment of directional
+    residuals (T, J), from 0."""
+    out = np.empty_like(d, dtype=float)
+    s = np.zeros(len(drift))
+    for k, row in enumerate(d):
+        s = np.maximum(0.0, s + row - drift)
+        out[k] = s
+    return out
+
+
 def cusum_peaks(d_segments: list[np.ndarray], drift: np.ndarray) -> np.ndarray:
     """Largest one-sided CUSUM of each joint over segments of directional residuals (T_i, J)."""
     peak = np.zeros(len(drift))
     for d in d_segments:
-        s = np.zeros(len(drift))
-        for row in d:
-            s = np.maximum(0.0, s + row - drift)
-            peak = np.maximum(peak, s)
+        if len(d):
+            peak = np.maximum(peak, cusum_run(d, drift).max(axis=0))
     return peak
 
 
@@ -145,12 +154,7 @@ def level_profiles(d_segments: list[np.ndarray], residuals: list[np.ndarray], dr
     peak = np.zeros((n, j))
     size = np.zeros((n, j))
     for d, r in zip(d_segments, residuals):
-        s = np.zeros(j)
-        cusum = np.empty_like(d)
-        for k, row in enumerate(d):
-            s = np.maximum(0.0, s + row - drift)
-            cusum[k] = s
-        later_cusum = np.maximum.accumulate(cusum[::-1], axis=0)[::-1]  # row k: the largest from k on
+        later_cusum = np.maximum.accumulate(cusum_run(d, drift)[::-1], axis=0)[::-1]  # row k: the largest from k on
         later_size = np.maximum.accumulate(np.abs(r)[::-1], axis=0)[::-1]
         m = min(len(d), n)
         peak[:m] = np.maximum(peak[:m], later_cusum[:m])

@@ -4,19 +4,11 @@ against what free descents did there; model files keep them and refuse bad ones.
 import numpy as np
 import pytest
 
-from estimator.freerun import GravityShape, step
+from estimator.freerun import step
 from estimator.model_store import ModelFormatError
 from estimator.oe import FreeRunEstimator, FreeRunModel
 from estimator.oe_decision import H_MIN, H_SAFETY, Calibration, calibrate, directional, level_profiles
-from gait.robot import load_robot
-
-ROBOT = load_robot()
-GRAV = GravityShape.from_robot(ROBOT)
-PARAMS = np.array([
-    [0.75, -0.02, 0.08, 0.0, -0.0004, 0.0, 0.0],
-    [0.74, -0.03, 0.10, 0.007, -0.0009, 0.0001, -0.0003],
-    [0.74, -0.03, 0.10, 0.013, -0.0009, -0.0001, 0.0],
-])
+from test_oe_fast_path import GRAV, PARAMS  # a known leg: the plant is the model
 TRANSIENT = np.array([0.0, 3.0, 7.5, 12.0, 15.0, 13.5, 10.5, 6.0, 3.0, 0.75]) * 1e-3  # rad, femur lags
 
 
