@@ -42,13 +42,43 @@ def model() -> FreeRunModel:
     return FreeRunModel.load(DEFAULT_OE_MODEL)
 
 
-def test_offloaded_adaptation_accepts_the_models_in_tick_adaptation_accepts(model, worker):
+class AnsweredBetweenSwings(AdaptationWorker):
+    """A worker whose child gets each segment only at `answer()`, which then waits for its answer:
+    a swing start hands the previous swing over and installs the answer to the one before, as
+    in-tick adaptation installs what it finished. (Sent at once, the answer could also come in
+    before that start's own pick-up, as the host's timing has it: then a leg runs a swing on a
+    newer model, and its next segments differ.)"""
+
+    def __init__(self):
+        super().__init__()
+        self.held = []
+
+    def submit(self, key, setup, seg) -> None:
+        self.held.append((key, setup, seg))
+
+    def answer(self) -> None:
+        for msg in self.held:
+            super().submit(*msg)
+        self.held.clear()
+        self.wait_idle()
+        assert self.failed is None and not self._queue and self._outstanding == 0, \
+            self.failed or "no answer within wait_idle's 30 s"
+
+
+@pytest.fixture
+def held_worker():
+    w = AnsweredBetweenSwings()
+    yield w
+    w.close()
+
+
+def test_offloaded_adaptation_accepts_the_models_in_tick_adaptation_accepts(model, held_worker):
     """Both finish each swing's job before the next swing starts (in-tick adaptation spreads a
     job over the ticks of a swing and may take longer): then they accept the same models."""
     inline = FreeRunEstimator(model)
-    offloaded = FreeRunEstimator(model, worker=worker)
+    offloaded = FreeRunEstimator(model, worker=held_worker)
     drive(inline, 8, after_submit=lambda: inline.adaptation(0).finish())
-    drive(offloaded, 8, after_submit=worker.wait_idle)  # the answer is in before the swing ends
+    drive(offloaded, 8, after_submit=held_worker.answer)  # the answer is in before the swing ends
     assert inline.adaptation_updates(0) > 0, "the changed leg is adapted at all"
     assert offloaded.adaptation_updates(0) == inline.adaptation_updates(0)
     np.testing.assert_array_equal(offloaded.params(0), inline.params(0))

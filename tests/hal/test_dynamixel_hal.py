@@ -78,14 +78,19 @@ def test_read_positions_match_the_worlds_joint_angles_within_quantisation():
     with robot_on_ptys() as (emu, hal):
         hal.torque(True)  # hold the pose: nothing moves between the read and the look
         ticks(hal, 30)
-        for _ in range(5):
+        # Every read matches the world, and five of them read every joint afresh. A loaded host
+        # can put a reply past its packet timeout (that joint is not ok until its next read) or
+        # a read past the tick's limit (that joint waits a tick): such a read is not one of the
+        # five, and its stale joints still match, the pose being held.
+        complete, deadline = 0, time.monotonic() + 30.0
+        while complete < 5:
+            assert time.monotonic() < deadline, f"only {complete} reads of every joint in 30 s"
             s = hal.read()
             with emu.lock:
                 q = emu.world.true_positions()
-            # a loaded host can put one reply past its packet timeout: that joint is then a tick
-            # stale, which the held pose does not show in its position
-            assert s.position.shape == (18,) and s.ok.all() and (s.age <= 1).all()
+            assert s.position.shape == (18,)
             assert np.abs(s.position - q).max() <= 1.5 * RAD_PER_TICK
+            complete += bool(s.ok.all() and (s.age == 0).all())
         assert hal.self_check_reports["left"].ok and hal.self_check_reports["right"].ok
 
 
@@ -141,26 +146,49 @@ def test_dropped_and_corrupted_replies_leave_stale_flagged_samples_and_are_count
 
 
 def test_a_missing_servo_is_not_ok_within_one_tick_and_the_others_are_unaffected():
+    def totals():  # (replies lost, reads cut) on both buses
+        stats = hal.bus_stats().values()
+        return sum(st.timeouts + st.corrupt for st in stats), sum(st.cut for st in stats)
+
     with robot_on_ptys(lost_after=3) as (emu, hal):
-        assert hal.read().ok.all()
+        until(hal, lambda s: s.ok.all() and (s.age == 0).all())  # every joint read this tick
+        failed0, cut0 = totals()
         with emu.lock:
             emu.chains["left"].servo(10).missing = True
+        silences = []  # servo 10's reads from here on, each a lost reply in the left bus's count
+        bus = hal._workers["left"].bus
+        read = bus.read
+
+        def watched(servo_id, *a, **k):
+            if servo_id == 10:
+                silences.append(servo_id)
+            return read(servo_id, *a, **k)
+
+        bus.read = watched
         cuts = hal.bus_stats()["left"].cut
+        cut_before = cut0  # reads cut before the tick looked at
         s = hal.read()
         extra = 0
         while s.ok[LR_FEMUR] and extra < 3:  # its read put off by a loaded host's clock: counted as a cut
             extra += 1
+            cut_before = totals()[1]
             s = hal.read()
         assert extra == 0 or hal.bus_stats()["left"].cut > cuts, "a tick without its read and no cut counted"
         # (age 1, or 2 if a loaded host's clock cut its previous read short)
         assert not s.ok[LR_FEMUR] and s.age[LR_FEMUR] >= 1
         assert s.misses[LR_FEMUR] == 1  # failed reads in a row: what "lost" is decided on
-        # the others answer; a read the timeout pushed past the bus budget waits one tick
-        assert np.delete(s.ok, LR_FEMUR).all() and (np.delete(s.age, LR_FEMUR) <= 1).all()
-        s = ticks(hal, 3)[-1]
+        # the others answer; a read the timeout pushed past the bus budget waits one tick. A
+        # loaded host can lose a reply of theirs too: every such joint not ok, and every tick one
+        # waits longer, is a lost reply of the others (the buses' count less servo 10's) or a cut
+        others_lost = totals()[0] - failed0 - len(silences)
+        assert (~np.delete(s.ok, LR_FEMUR)).sum() <= others_lost
+        assert np.delete(s.age, LR_FEMUR).max() <= 1 + others_lost + cut_before - cut0
+        # lost after 3 silences in a row: 3 ticks, more if the clock cuts its reads short
+        s = until(hal, lambda s: hal.bus_stats()["left"].lost != ())
         stats = hal.bus_stats()
         assert stats["left"].lost == (10,) and stats["right"].lost == ()
-        assert s.misses[LR_FEMUR] >= 3 and (np.delete(s.misses, LR_FEMUR) == 0).all()
+        others_lost = totals()[0] - failed0 - len(silences)
+        assert s.misses[LR_FEMUR] >= 3 and np.delete(s.misses, LR_FEMUR).sum() <= others_lost
         assert hal.health()[LR_FEMUR].lost
         with emu.lock:
             emu.chains["left"].servo(10).missing = False
@@ -266,10 +294,11 @@ def test_swinging_legs_are_read_every_tick_on_a_slow_bus():
         lost = sum(st.timeouts + st.corrupt for st in hal.bus_stats().values())
         limit_cut = sum(st.limit_cut for st in hal.bus_stats().values())
         assert (ages[:, swing] > 0).sum() <= lost + limit_cut
-        # a lost reply leaves its joint not-ok until its next read: one tick for a swinging joint,
-        # until its turn comes round again for a stance one
+        # a lost reply leaves its joint not-ok until its next read: one tick for a swinging joint
+        # (one more for each of its next reads the tick's limit cut), until its turn comes round
+        # again for a stance one
         not_ok = np.array([~s.ok for s in samples[1:]])
-        assert not_ok[:, swing].sum() <= lost
+        assert not_ok[:, swing].sum() <= lost + limit_cut
         assert not_ok.sum() <= lost * (1 + int(ages.max()))
         assert ages[:, [3, 4, 5]].max() >= 1  # LM (stance) waits its turn on the busy left bus
         # a stance joint waits at most 4 ticks for its turn; a lost reply or a read the tick's

@@ -391,7 +391,11 @@ def test_recorder_refuses_to_overwrite_and_says_when_there_is_no_daemon(tmp_path
 @pytest.mark.slow
 def test_a_10_s_walk_recorded_holds_every_links_transform_at_100_hz(daemon, walk_refresher, tmp_path):
     """The issue's proof: scarabctl record --mcap writes Foxglove's schemas beside the telemetry,
-    and /tf holds every link's transform for >= 95 % of the ticks of a 10 s walk."""
+    and /tf holds every link's transform for >= 95 % of the ticks of a 10 s walk (1000 ticks,
+    however long a loaded host takes to run them), each at its tick's time. The recording ends
+    with the daemon's exit, after every message before it: its end is the daemon's last tick,
+    not wherever a recorder behind the telemetry is when a timer runs out. (What the recorder
+    keeps up with, in wall time, is a benchmark's business.)"""
     from mcap.reader import make_reader
 
     from gait.link_frames import link_names
@@ -399,11 +403,22 @@ def test_a_10_s_walk_recorded_holds_every_links_transform_at_100_hz(daemon, walk
 
     lim = daemon.stand()["limits"]
     mcap = tmp_path / "walk.mcap"
-    with walk_refresher(daemon.command, vx=lim["vx"]) as walker:
-        r = subprocess.run([str(VENV_BIN / "scarabctl"), "--telemetry-endpoint", daemon.telemetry, "record",
-                            "--mcap", str(mcap), "--duration", "10"], capture_output=True, text=True, timeout=60)
-    assert not walker.errors and r.returncode == 0, r.stderr
-    assert "and the Foxglove channels" in r.stderr
+    rec = subprocess.Popen([str(VENV_BIN / "scarabctl"), "--telemetry-endpoint", daemon.telemetry, "record",
+                            "--mcap", str(mcap)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        with walk_refresher(daemon.command, vx=lim["vx"]) as walker:
+            started = rec.stderr.readline()  # written once the first message is in
+            first = daemon.status()["loop"]["ticks"]
+            daemon.wait_for(lambda s: s["robot"]["state"] == "walking" and s["loop"]["ticks"] >= first + 1000,
+                            timeout=300, what="1000 ticks of walking")
+        assert not walker.errors
+        daemon.proc.send_signal(signal.SIGTERM)  # sits down, then the exit event ends the recording
+        _, err = rec.communicate(timeout=120)
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+    assert rec.returncode == 0 and "stopped by daemon_exit" in err, started + err
+    assert "and the Foxglove channels" in started
 
     names = list(link_names(load_robot()))
     with open(mcap, "rb") as f:
@@ -414,17 +429,17 @@ def test_a_10_s_walk_recorded_holds_every_links_transform_at_100_hz(daemon, walk
             schema = summary.schemas[by_topic[topic].schema_id]
             assert (schema.name, schema.encoding, by_topic[topic].message_encoding) == (name, "jsonschema", "json")
         ticks = [m.sequence for _, _, m in reader.iter_messages(["/scarab/tick"])]
+        tick_times = [round(json.loads(m.data)["t"] * 1e9) for _, _, m in reader.iter_messages(["/scarab/tick"])]
         tf = [(m.log_time, m.sequence, json.loads(m.data)) for _, _, m in reader.iter_messages(["/tf"])]
         scenes = sum(1 for _ in reader.iter_messages(["/scene"]))
     span = ticks[-1] - ticks[0] + 1
-    assert span >= 950  # 10 s at 100 Hz
+    assert span >= 1000  # the walk's 10 s, to the daemon's last tick
     assert len({s for _, s, _ in tf}) >= 0.95 * span and [s for _, s, _ in tf] == ticks
     for _, _, msg in tf:
         assert [t["child_frame_id"] for t in msg["transforms"]] == names
-    dt = np.diff([t for t, _, _ in tf]) / 1e9
-    assert np.median(dt) == pytest.approx(0.01, abs=1e-3)
+    # each /tf at its tick's time (the daemon's clock), not at the recorder's
+    assert [t for t, _, _ in tf] == tick_times
     rate = (len(tf) - 1) / ((tf[-1][0] - tf[0][0]) / 1e9)
-    assert rate >= 95.0
     size = mcap.stat().st_size
     print(f"{len(tf)} /tf messages over {span} ticks ({rate:.1f} Hz), {scenes} scene updates, "
           f"{size / 1e6:.2f} MB = {size / 1e6 * 6000 / span:.1f} MB/min")

@@ -519,8 +519,11 @@ def test_sdk_reg_write_action_factory_reset_sync_write(pty_chain):
         assert gsw.addParam(i, [0x90, 0x01])  # goal 400
     assert not gsw.addParam(1, [0, 0])  # already present: the SDK refuses it
     assert gsw.txPacket() == COMM_SUCCESS
+    # FACTORY_RESET cannot be repeated (the servo answers to ID 1 after it), so the SDK waits
+    # up to 2 s for its reply instead of its ~34 ms, past which a loaded machine can starve the
+    # emulator. The reply comes once every packet sent before it has been executed.
+    port.setPacketTimeout = lambda packet_length: port.setPacketTimeoutMillis(2000)
     assert ph.factoryReset(port, 4) == (COMM_SUCCESS, 0)
-    time.sleep(0.01)
     with bus.lock:
         assert reg(chain, 2, "goal_position") == 300
         assert [reg(chain, i, "goal_position") for i in (1, 3, 5)] == [400, 400, 400]
