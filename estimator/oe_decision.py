@@ -387,7 +387,8 @@ def own_levels_job(descents: list, trained: Calibration, lever: FootLever):
     """Generator (work units of `freerun_adapt`): the decision levels `calibrate` gives on an
     adapted leg's own free descents [(residual, expected) per tick], each no higher than the
     trained model's, and the same three levels of the `upward_push` test (which has no trained
-    levels). Returns (drift, h, r_max, (push drift, push h, push r_max)).
+    levels). Returns (drift, h, r_max, (push drift, push h, push r_max)). The joints' CUSUM runs
+    on the drift the decision uses, the capped one.
     Why: the adapted model's free residual on the leg it learned is smaller than the trained
     model's, whose levels a contact would first have to climb; the trained levels stay an upper
     bound, so a leg never becomes less sensitive than trained (docs/design/oe-estimator.md,
@@ -412,18 +413,21 @@ def own_levels_job(descents: list, trained: Calibration, lever: FootLever):
         drift.append(_quantile(sizes[j], DRIFT_QUANTILE))
         r_max.append(max(R_MAX_SAFETY * max(sizes[j]), H_MIN))
         yield EVAL_COST * len(sizes[j]) / 100  # heapq.nlargest: ~30 us for 500 values
+    # h is measured on the drift the decision uses: a leg noisier than trained has its drift
+    # capped at the trained one, and its CUSUM then drains slower than on its own drift.
+    used = [min(drift[j], float(trained.drift[j])) for j in range(3)] + [drift[3]]
     peak = [0.0, 0.0, 0.0, 0.0]
     for ds in d_segments:  # cusum_peaks
         c = [0.0, 0.0, 0.0, 0.0]
         for row in ds:
             for j in range(4):
-                v = c[j] + row[j] - drift[j]
+                v = c[j] + row[j] - used[j]
                 c[j] = v if v > 0.0 else 0.0
                 if c[j] > peak[j]:
                     peak[j] = c[j]
         yield EVAL_COST * len(ds) / 4
     h = [max(H_SAFETY * peak[j], H_MIN) for j in range(4)]
-    trained_levels = (trained.drift, trained.cusum_h, trained.r_max)
-    joints = [[min(lv[j], float(t[j])) for j in range(3)] for lv, t in zip((drift, h, r_max), trained_levels)]
-    return joints[0], joints[1], joints[2], (drift[3], h[3], r_max[3])
+    h_joints = [min(h[j], float(trained.cusum_h[j])) for j in range(3)]
+    r_joints = [min(r_max[j], float(trained.r_max[j])) for j in range(3)]
+    return used[:3], h_joints, r_joints, (drift[3], h[3], r_max[3])
 
