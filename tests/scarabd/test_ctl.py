@@ -89,7 +89,9 @@ def test_scarabctl_drives_the_daemon(daemon):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     tel = daemon.ctl("telemetry", "--topic", "state", "--count", "5", "--json")
     out, err = walk.communicate(timeout=30)
-    assert walk.returncode == 0 and "walking: vx +0.0" in out and "stopped" in out, err
+    # (a refusal here has been a safety stop of a starved host: the daemon's log says which)
+    assert walk.returncode == 0 and "walking: vx +0.0" in out and "stopped" in out, \
+        err + "\n" + "\n".join(line for line in daemon.log().splitlines() if '"safety"' in line or "stop" in line)[-3000:]
     lines = [json.loads(line) for line in tel.stdout.splitlines()]
     assert tel.returncode == 0 and len(lines) == 5
     assert all(m["topic"] == "state" and m["schema"] == "scarab-telemetry/1" for m in lines)
