@@ -28,7 +28,7 @@ from estimator.freerun import E_FULL, N_FEATURES, GravityShape, LegModel
 from estimator.freerun_adapt import MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
 from estimator.oe_decision import (  # noqa: F401 (Calibration, FootLever: part of this module's API)
     DRIFT_QUANTILE, H_SAFETY, R_MAX_SAFETY, Calibration, FootLever, calibrate, confirm_step, default_lever,
-    lever_scale, lever_signed, lever_signed_reach, misfit_step, own_levels_job, spike_in, upward_push,
+    catchup_rate, lever_scale, lever_signed, lever_signed_reach, misfit_step, own_levels_job, spike_in, upward_push,
     upward_push_reach, widening,
 )
 from gait.contact import Estimate
@@ -73,7 +73,7 @@ class _LegState:
                  "x1", "x2", "x3", "s1", "s2", "s3", "pend", "ref", "reach1", "free", "free_cusum", "off_ticks", "base", "levels",
                  "widening", "push_off", "contact", "spike_seen", "ticks", "dticks", "checking", "goals", "meas",
                  "anchor", "descent", "descent_th", "detected", "handed_over", "held", "calm", "catchup", "episodes",
-                 "mb", "mx1", "mx2")
+                 "mb", "mx1", "mx2", "u_prev")
 
     def __init__(self, measured: list[float]):
         self.th = list(measured)
@@ -119,6 +119,7 @@ class _LegState:
         self.descent_th: tuple | None = None  # the position the descent was re-anchored on
         self.detected: int | None = None
         self.handed_over = False  # its free segment went to the adaptation worker
+        self.u_prev = None  # the last tick's goal: the misfit baseline's catch-up (`oe_decision.catchup_rate`)
         self.mb = [0.0] * CHANNELS  # the misfit baseline per channel (`oe_decision.misfit_step`)
         self.mx1 = [0.0] * CHANNELS  # and the last two samples before it
         self.mx2 = [0.0] * CHANNELS
@@ -520,6 +521,8 @@ class FreeRunEstimator:
                 st.descent = st.recorded
                 st.descent_th = tuple(st.th)
         st.checking = checking
+        u_prev = st.u_prev if st.u_prev is not None else u
+        st.u_prev = u
         if st.goals is not None and st.detected is None and len(st.goals) <= 3 * (MAX_SAMPLES + MARGIN):
             st.goals.extend(u)
             st.meas.extend(y)
@@ -557,7 +560,8 @@ class FreeRunEstimator:
                     x = d[j]
                 else:
                     rate = MISFIT_RATE * drift[j]
-                    x = misfit_step(st, j, d[j], rate if rate < MISFIT_RATE_MAX else MISFIT_RATE_MAX)
+                    rate = catchup_rate(rate if rate < MISFIT_RATE_MAX else MISFIT_RATE_MAX, v[j], u[j] - u_prev[j])
+                    x = misfit_step(st, j, d[j], rate)
                 hj, rj = h[j], r_max[j]
                 if h_by_tick is not None:
                     a = wide * h_by_tick[j][row]

@@ -317,6 +317,22 @@ def misfit_step(st, c: int, x: float, rate: float) -> float:
     return x - b
 
 
+def catchup_rate(rate: float, w: float, du: float) -> float:
+    """The misfit baseline's rate on a tick (`misfit_step`): `rate`, plus how much faster than its
+    goal the model moves the same way (|w| - |du|, when w and du agree in sign), in the joint's
+    own units. Why: a model whose state was put off its goal's path (a band holds the femur
+    below its goal through a hold, the model creeps up; the goal turns down and the femur
+    follows it at once) catches up by outrunning the goal, and the residual comes back at that
+    speed, 3.7-5.8 mrad a tick on the femur band against a rate of 2.56; a touchdown comes while
+    the model tracks its goal, where this adds nothing (docs/design/oe-estimator.md, "Why a
+    femur band still stops early after a change")."""
+    if w * du > 0.0:
+        extra = (w if w > 0.0 else -w) - (du if du > 0.0 else -du)
+        if extra > 0.0:
+            return rate + extra
+    return rate
+
+
 def spike_in(r1, r2, r, w) -> bool:
     """Whether the previous tick's residual r1 was a one-tick reading spike: it left r2 by more
     than the joint moved in a tick plus twice the reading's resolution (|w| + 2 ticks: a reading
