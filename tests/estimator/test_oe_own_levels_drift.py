@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from estimator.oe_decision import H_SAFETY, calibrate, cusum_run, default_lever, lever_scale, lever_signed, own_levels_job
+from test_oe_levels_by_tick import TRANSIENT  # the re-anchor's femur transient of a free descent
 
 LEVER = default_lever()
 TH = (0.0, 0.3, -0.4)  # a descent's pose: femur and tibia both lean the contact's way
@@ -29,7 +30,7 @@ def quiet_trained():
     low drift and a high h."""
     rng = np.random.default_rng(9)
     res = [rng.uniform(-1.0, 1.0, (50, 3)) * 1e-3 for _ in range(20)]
-    res[0][:10, 1] -= np.array([0.0, 3.0, 7.5, 12.0, 15.0, 13.5, 10.5, 6.0, 3.0, 0.75]) * 1e-3
+    res[0][:10, 1] -= TRANSIENT
     return calibrate(res, [LEVER.directions(np.tile(TH, (50, 1))) for _ in res])
 
 
