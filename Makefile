@@ -9,10 +9,22 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo walk test fast-test clean
 
+# uv (Astral's installer, a pip package itself, bootstrapped into the venv with the venv's own
+# pip) installs the same pinned set in parallel and caches its wheels: a fresh clone's set-up in
+# 59 s instead of 132 s (2-core machine, loaded; 9-11 s against 36 s quiet, without compiling).
+# --compile-bytecode: the .pyc files pip writes too. The venv keeps an up-to-date pip (the
+# robot-install test runs `python -m pip`). INSTALLER=pip: pip alone, as before.
+INSTALLER ?= uv
+
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
+ifeq ($(INSTALLER),uv)
+	$(PY) -m pip install --quiet uv
+	$(VENV)/bin/uv pip install --quiet --compile-bytecode --python $(PY) --upgrade pip -e '.[sim,view,dev]' -c constraints.txt
+else
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[sim,view,dev]' -c constraints.txt
+endif
 	touch $(STAMP)
 
 demo: $(STAMP)

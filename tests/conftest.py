@@ -3,6 +3,7 @@ dir, driven only through ZeroMQ (scarabd.ctl.Client) or the scarabctl executable
 killed at teardown."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -12,6 +13,16 @@ from pathlib import Path
 import pytest
 
 VENV_BIN = Path(sys.executable).parent
+
+# Bytecode caching on for the run, whatever the shell says: with PYTHONDONTWRITEBYTECODE set,
+# every process the suite starts (each pytest-xdist worker, every daemon and command line)
+# compiles the project's modules (and pytest re-writes the asserts of every test module) from
+# source again; with it, the first process to import a module writes its .pyc (__pycache__/,
+# ignored by git) and the others read it. Changes nothing a test sees but its start-up time
+# (measured: the README's docs test 36.6 -> 31.5 s, a worker's collection 8.6 -> 3.5 s). Set
+# here, before the test modules are imported and before pytest-xdist starts its workers.
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+sys.dont_write_bytecode = False
 
 
 def _world_available() -> bool:
@@ -26,23 +37,30 @@ DAEMON_HAL = "emulator" if _world_available() else "mock"
 
 
 # The longest files, longest first: seconds of one file on one worker (sum of its setup, call
-# and teardown, `--durations=0`, measured on a loaded 2-core machine). Only their order is used;
-# a file missing here runs after them, so a stale entry costs balance, never a test.
+# and teardown, `--durations=0`, measured on the 2-core machine under `make test`, 2026-12-21).
+# Only their order is used; a file missing here runs after them, so a stale entry costs
+# balance, never a test.
 LONGEST_FILES = (
-    "tests/lab/test_gap_withheld.py",  # 205 s (its own 2-process pool)
-    "tests/lab/test_walking.py",  # 130
-    "tests/scarabd/test_calibration.py",  # 102
-    "tests/lab/test_gap_offsets.py",  # 102
-    "tests/lab/test_ax12a_calibration.py",  # 79
-    "tests/test_docs_commands.py",  # 75
-    "tests/lab/test_contact_benchmark.py",  # 62
-    "tests/lab/test_experiments.py",  # 57
-    "tests/test_robot_install.py",  # 56
-    "tests/scarabd/test_safety.py",  # 54
-    "tests/scarabd/test_trunk_safety.py",  # 52
+    "tests/lab/test_gap_withheld.py",  # 98 s (its own 2-process pool)
+    "tests/lab/test_walking.py",  # 58
+    "tests/scarabd/test_calibration.py",  # 56
+    "tests/scarabd/test_daemon.py",  # 53
     "tests/scarabd/test_dynamixel_e2e.py",  # 48
-    "tests/scarabd/test_daemon.py",  # 48
-    "tests/lab/test_oe_walk.py",  # 45
+    "tests/scarabd/test_safety.py",  # 44
+    "tests/scarabd/test_recorder.py",  # 37
+    "tests/test_docs_commands.py",  # 35
+    "tests/lab/test_contact_benchmark.py",  # 34
+    "tests/lab/test_ax12a_calibration.py",  # 34
+    "tests/lab/test_soak.py",  # 33
+    "tests/lab/test_experiments.py",  # 29
+    "tests/lab/test_oe_walk.py",  # 29
+    "tests/lab/test_bench_loop.py",  # 28
+    "tests/scarabd/test_trunk_safety.py",  # 25
+    "tests/hal/test_dynamixel_hal.py",  # 23
+    "tests/scarabd/test_ctl.py",  # 20
+    "tests/test_robot_install.py",  # 18
+    "tests/hal/test_protocol_fuzz.py",  # 16
+    "tests/lab/test_gap_offsets.py",  # 13 (the withheld reference: made once, by either file)
 )
 
 
