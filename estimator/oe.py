@@ -28,7 +28,7 @@ from estimator.freerun import E_FULL, N_FEATURES, GravityShape, LegModel
 from estimator.freerun_adapt import MARGIN, MAX_SAMPLES, FreeSegment, SwingReplayAdaptation
 from estimator.oe_decision import (  # noqa: F401 (Calibration, FootLever: part of this module's API)
     DRIFT_QUANTILE, H_SAFETY, R_MAX_SAFETY, Calibration, FootLever, calibrate, confirm_step, default_lever,
-    catchup_rate, lever_scale, lever_signed, lever_signed_reach, misfit_step, own_levels_job, spike_in, upward_push,
+    catchup_rate, lever_scale, lever_signed, lever_signed_reach, misfit_step, own_levels_job, spike_joint, upward_push,
     upward_push_reach, widening,
 )
 from gait.contact import Estimate
@@ -523,7 +523,8 @@ class FreeRunEstimator:
         st.checking = checking
         u_prev = st.u_prev if st.u_prev is not None else u
         st.u_prev = u
-        if st.goals is not None and st.detected is None and len(st.goals) <= 3 * (MAX_SAMPLES + MARGIN):
+        rec = st.goals is not None and st.detected is None and len(st.goals) <= 3 * (MAX_SAMPLES + MARGIN)
+        if rec:
             st.goals.extend(u)
             st.meas.extend(y)
         th = st.th
@@ -532,8 +533,16 @@ class FreeRunEstimator:
         r = [th[0] - y[0], th[1] - y[1], th[2] - y[2]]
         st.ticks += 1
         st.last_measured = y
-        if st.ticks > LIFT_OFF_TICKS + 2 and not st.spike_seen and spike_in(st.r1, st.r2, r, v):
-            st.spike_seen = True  # the lift-off transient (before the re-anchor) is no spike
+        if st.ticks > LIFT_OFF_TICKS + 2:  # the lift-off transient (before the re-anchor) is no spike
+            j = spike_joint(st.r1, st.r2, r, v)
+            if j >= 0:
+                st.spike_seen = True
+                n = len(st.meas) if rec else 0
+                if n >= 6:
+                    # The last tick's reading was a spike, not what the leg did: the record the
+                    # adaptation learns from (and sets own levels on) takes it halfway between
+                    # its neighbours' residuals, so no spike is fitted or widens a level.
+                    st.meas[n - 6 + j] += st.r1[j] - 0.5 * (st.r2[j] + r[j])
         st.r3, st.r2, st.r1 = st.r2, st.r1, r
         contact = False
         if checking:

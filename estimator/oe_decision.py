@@ -333,12 +333,12 @@ def catchup_rate(rate: float, w: float, du: float) -> float:
     return rate
 
 
-def spike_in(r1, r2, r, w) -> bool:
-    """Whether the previous tick's residual r1 was a one-tick reading spike: it left r2 by more
-    than the joint moved in a tick plus twice the reading's resolution (|w| + 2 ticks: a reading
-    flickers by a tick either way), and r is back, within two such reaches of r2 and nearer it
-    than r1 (a step that stays is no spike: a joint breaking free of its dead band). Joint by
-    joint, in floats."""
+def spike_joint(r1, r2, r, w) -> int:
+    """The joint whose previous tick's residual r1 was a one-tick reading spike, or -1: it left r2
+    by more than the joint moved in a tick plus twice the reading's resolution (|w| + 2 ticks: a
+    reading flickers by a tick either way), and r is back, within two such reaches of r2 and
+    nearer it than r1 (a step that stays is no spike: a joint breaking free of its dead band).
+    In floats."""
     for j in range(3):
         reach = (w[j] if w[j] > 0.0 else -w[j]) + 2.0 * RAD_PER_TICK
         a = r1[j] - r2[j]
@@ -347,8 +347,8 @@ def spike_in(r1, r2, r, w) -> bool:
         c = r[j] - r1[j]
         c = c if c > 0.0 else -c
         if (a > reach or -a > reach) and b <= 2.0 * reach and b < c:
-            return True
-    return False
+            return j
+    return -1
 
 
 def widening(last_free: float | None) -> float:
