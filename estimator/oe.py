@@ -533,7 +533,9 @@ class FreeRunEstimator:
         r = [th[0] - y[0], th[1] - y[1], th[2] - y[2]]
         st.ticks += 1
         st.last_measured = y
-        if st.ticks > LIFT_OFF_TICKS + 2:  # the lift-off transient (before the re-anchor) is no spike
+        # the lift-off transient (before the re-anchor) is no spike; once one is seen, the test
+        # only serves the record, while there is one
+        if st.ticks > LIFT_OFF_TICKS + 2 and (rec or not st.spike_seen):
             j = spike_joint(st.r1, st.r2, r, v)
             if j >= 0:
                 st.spike_seen = True

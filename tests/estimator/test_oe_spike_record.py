@@ -8,7 +8,7 @@ a little noise); a spike is one reading off by whole AX-12 ticks for one tick on
 import numpy as np
 import pytest
 from test_oe_adaptation import ASCENT, MODEL, TRAINED, swing
-from test_oe_own_levels import PLANT, TOUCHDOWN
+from test_oe_own_levels import PLANT, TOUCHDOWN, descent_detection
 from test_oe_robust_decision import spiked
 
 from estimator.oe import LIFT_OFF_TICKS, FreeRunEstimator
@@ -20,10 +20,7 @@ def run(est, q0, goals, meas, block_at=TOUCHDOWN):
     meas = meas.copy()
     k0 = ASCENT + block_at
     meas[k0:, 1:] = meas[k0, 1:]
-    est.start_swing(0, q0, goals[0])
-    for k in range(len(goals)):
-        if est.update(0, goals[k], meas[k], k >= ASCENT).contact:
-            break
+    descent_detection(est, q0, goals, meas)
     return est._legs[0]
 
 
