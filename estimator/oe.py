@@ -71,7 +71,7 @@ class _LegState:
 
     __slots__ = ("th", "w", "last_measured", "r1", "r2", "r3", "cusum", "cusum0", "over1", "over2",
                  "x1", "x2", "x3", "s1", "s2", "s3", "pend", "ref", "reach1", "free", "free_cusum", "off_ticks", "base", "levels",
-                 "widening", "push_off", "contact", "spike_seen", "ticks", "dticks", "checking", "goals", "meas",
+                 "widening", "push_off", "contact", "ticks", "dticks", "checking", "goals", "meas",
                  "anchor", "descent", "descent_th", "detected", "handed_over", "held", "calm", "catchup", "episodes",
                  "mb", "mx1", "mx2", "u_prev")
 
@@ -107,7 +107,6 @@ class _LegState:
         self.widening = 1.0
         self.push_off = False  # the push test off: the descent showed the model does not fit
         self.contact = False
-        self.spike_seen = False  # a one-tick reading spike was seen in this swing
         self.ticks = 0
         self.dticks = 0  # descent ticks decided so far: the row of the levels by descent tick
         self.checking = False
@@ -355,7 +354,7 @@ class FreeRunEstimator:
         # continuous mode: femur and tibia also tested the other way (False: the gait's rule alone)
         self.both_ways = True
         self._last: dict[int, float] = {}  # per leg: its last detected swing's free-descent mismatch
-        self._spiky: set[int] = set()  # legs whose readings have spiked: they decide on two samples
+        self._spiky: set[int] = set()  # legs whose readings spiked beyond their free range: they decide on two samples
         self._levels: dict[int, tuple] = {}  # per leg, once its adaptation has own levels
         self._push: dict[int, tuple] = {}  # per leg, with them: (drift, h, r_max) of the push test
         self._checked = [j for j in range(3) if cal.checked[j]]
@@ -533,12 +532,19 @@ class FreeRunEstimator:
         r = [th[0] - y[0], th[1] - y[1], th[2] - y[2]]
         st.ticks += 1
         st.last_measured = y
-        # the lift-off transient (before the re-anchor) is no spike; once one is seen, the test
-        # only serves the record, while there is one
-        if st.ticks > LIFT_OFF_TICKS + 2 and (rec or not st.spike_seen):
+        # the lift-off transient (before the re-anchor) is no spike; once the leg is known to
+        # spike, the test only serves the record, while there is one
+        if st.ticks > LIFT_OFF_TICKS + 2 and (rec or leg not in self._spiky):
             j = spike_joint(st.r1, st.r2, r, v)
             if j >= 0:
-                st.spike_seen = True
+                # The leg decides on two samples from now on if the spike left the range its
+                # free descents' residual keeps (the levels' r_max over its margin): a worn
+                # potentiometer's 2-tick flicker stays inside it, and the levels, set on that
+                # noise, already pass over it (docs/design/oe-estimator.md, "A worn sensor's
+                # flicker is no spike").
+                r1 = st.r1[j]
+                if (r1 if r1 > 0.0 else -r1) * R_MAX_SAFETY > self._levels.get(leg, self._trained_levels)[2][j]:
+                    self._spiky.add(leg)
                 n = len(st.meas) if rec else 0
                 if n >= 6:
                     # The last tick's reading was a spike, not what the leg did: the record the
@@ -552,8 +558,6 @@ class FreeRunEstimator:
             if lv is None:  # the descent's first tick
                 lv = st.levels = self._descent_levels(leg, st)
             drift, h, r_max, push = lv
-            if st.spike_seen:
-                self._spiky.add(leg)
             persist = leg in self._spiky
             d = lever_signed_reach(r, v, th, self._lf, self._a_f, self._a_t)
             # Along the descent h and r_max are at most the trained ones of this descent tick,

@@ -6,7 +6,7 @@ Same synthetic plant as test_oe_adaptation (a free-run model with known paramete
 a little noise); a spike is one reading off by whole AX-12 ticks for one tick only."""
 import numpy as np
 import pytest
-from test_oe_adaptation import ASCENT, MODEL, TRAINED, swing
+from test_oe_adaptation import ASCENT, MODEL, NOISE, TRAINED, swing
 from test_oe_own_levels import TRAINED_LEVELS, adapted_estimator, blocked_detection, descent_detection
 
 from estimator.freerun_adapt import MAX_GUARDED
@@ -263,3 +263,56 @@ def test_a_free_descent_beyond_the_levels_widens_the_next_swing_until_one_stays_
     assert 30 <= hit <= 30 + LATENCY_BUDGET, hit
     touchdown(54)
     assert est.widening(0) == 1.0  # the last free descent stayed within: its own levels again
+
+
+# --- a worn sensor's flicker is no spike ----------------------------------------------------------
+
+
+def coxa_still_swing(plant, seed, noise=NOISE, worn=False):
+    """`swing` with the coxa's goal held at its start; worn: read as a worn potentiometer does,
+    0.45 tick of noise, then whole ticks."""
+    from test_oe_adaptation import GRAV
+
+    from estimator.freerun import step
+
+    q0, goals, _ = swing(plant, seed, noise=0.0)
+    goals = goals.copy()
+    goals[:, 0] = q0[0]
+    rng = np.random.default_rng(seed)
+    th, w = q0.copy(), np.zeros(3)
+    meas = np.empty_like(goals)
+    for k in range(len(goals)):
+        th, w, _ = step(th, w, goals[k], plant, GRAV)
+        if worn:
+            meas[k] = np.round((th + rng.normal(0, 0.45 * RAD_PER_TICK, 3)) / RAD_PER_TICK) * RAD_PER_TICK
+        else:
+            meas[k] = th + rng.normal(0, noise, 3)
+    return q0, goals, meas
+
+
+def test_a_worn_sensors_flicker_does_not_put_the_leg_on_two_samples(monkeypatch):
+    """On a leg whose levels were set on a flickering reading, a still joint's reading that flicks
+    a tick up, then a tick and a half down, is a one-tick spike to the spike test (it left the
+    sample before by more than two ticks and the joint's motion, and came back), but its residual
+    stays inside the free range the levels were set on: the leg keeps deciding on one sample. A
+    spike beyond that range puts it on two."""
+    import estimator.oe as oe
+    from test_oe_adaptation import calibrated_model
+
+    worn = calibrated_model(swing_of=lambda plant, seed: coxa_still_swing(plant, seed, worn=True))
+    seen = []
+    real = oe.spike_joint
+    monkeypatch.setattr(oe, "spike_joint", lambda *a: seen.append(real(*a)) or seen[-1])
+    est = FreeRunEstimator(worn, adapt=False)
+    for seed in SEEDS:
+        q0, goals, meas = coxa_still_swing(TRAINED, seed)
+        k = ASCENT + 20
+        meas[k - 1, 0] += RAD_PER_TICK
+        meas[k, 0] -= 1.5 * RAD_PER_TICK
+        assert descent_detection(est, q0, goals, meas) is None, seed
+    assert seen.count(0) == len(SEEDS)  # each flicker seen as a spike of the coxa
+    assert 0 not in est._spiky
+    q0, goals, meas = coxa_still_swing(TRAINED, 7)
+    meas[ASCENT + 20, 0] += 40 * RAD_PER_TICK
+    descent_detection(est, q0, goals, meas)
+    assert 0 in est._spiky
