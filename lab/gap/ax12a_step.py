@@ -279,13 +279,20 @@ class Aligned:
         return float(np.sqrt(np.mean(self.residual ** 2)))
 
 
-def _model_at(sim: SimulatedStep, initial: float, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The model's position (ticks) and the effective standard deviation at model times tau."""
-    t = np.concatenate([[0.0], sim.t])
-    x = np.concatenate([[float(initial)], sim.position])
-    slope = np.gradient(x, t)
-    sigma = np.hypot(SIGMA_TICKS, np.interp(tau, t, slope, left=0.0) * SIGMA_TIME)
-    return np.interp(tau, t, x, left=float(initial)), sigma
+class _ModelTrace:
+    """The model's trace from its rest at t = 0, and its slope: what `at` interpolates, built
+    once per simulation (an alignment reads it at every candidate shift)."""
+
+    def __init__(self, sim: SimulatedStep, initial: float):
+        self.initial = float(initial)
+        self.t = np.concatenate([[0.0], sim.t])
+        self.x = np.concatenate([[self.initial], sim.position])
+        self.slope = np.gradient(self.x, self.t)
+
+    def at(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's position (ticks) and the effective standard deviation at model times tau."""
+        sigma = np.hypot(SIGMA_TICKS, np.interp(tau, self.t, self.slope, left=0.0) * SIGMA_TIME)
+        return np.interp(tau, self.t, self.x, left=self.initial), sigma
 
 
 def align(sim: SimulatedStep, run: RealRun, end: float | None = None) -> Aligned:
@@ -300,9 +307,10 @@ def align(sim: SimulatedStep, run: RealRun, end: float | None = None) -> Aligned
     keep = (t_rel >= WINDOW[0]) & (t_rel <= (WINDOW[1] if end is None else end))
     t_rel, real = t_rel[keep], run.ticks[keep].astype(float)
     shifts = model_start + np.arange(-SHIFT_RANGE, SHIFT_RANGE + 1e-9, TIMESTEP)
+    trace = _ModelTrace(sim, run.initial)
     sse = []
     for s in shifts:
-        x, sigma = _model_at(sim, run.initial, t_rel + s)
+        x, sigma = trace.at(t_rel + s)
         sse.append(np.sum(((x - real) / sigma) ** 2))
     sse = np.array(sse)
     i = int(np.argmin(sse))
@@ -311,7 +319,7 @@ def align(sim: SimulatedStep, run: RealRun, end: float | None = None) -> Aligned
         den = sse[i - 1] - 2 * sse[i] + sse[i + 1]
         if den > 0:
             best += 0.5 * TIMESTEP * (sse[i - 1] - sse[i + 1]) / den
-    x, sigma = _model_at(sim, run.initial, t_rel + best)
+    x, sigma = trace.at(t_rel + best)
     return Aligned(float(best), t_rel, real, x, sigma)
 
 
