@@ -300,9 +300,14 @@ def test_a_worn_sensors_flicker_does_not_put_the_leg_on_two_samples(monkeypatch)
     from test_oe_adaptation import calibrated_model
 
     worn = calibrated_model(swing_of=lambda plant, seed: coxa_still_swing(plant, seed, worn=True))
-    seen = []
+    seen = []  # what the spike test said on every tick of the swings below
     real = oe.spike_joint
-    monkeypatch.setattr(oe, "spike_joint", lambda *a: seen.append(real(*a)) or seen[-1])
+
+    def counted(*args):
+        seen.append(real(*args))
+        return seen[-1]
+
+    monkeypatch.setattr(oe, "spike_joint", counted)
     est = FreeRunEstimator(worn, adapt=False)
     for seed in SEEDS:
         q0, goals, meas = coxa_still_swing(TRAINED, seed)
