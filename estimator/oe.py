@@ -542,8 +542,7 @@ class FreeRunEstimator:
                 # potentiometer's 2-tick flicker stays inside it, and the levels, set on that
                 # noise, already pass over it (docs/design/oe-estimator.md, "A worn sensor's
                 # flicker is no spike").
-                r1 = st.r1[j]
-                if (r1 if r1 > 0.0 else -r1) * R_MAX_SAFETY > self._levels.get(leg, self._trained_levels)[2][j]:
+                if abs(st.r1[j]) * R_MAX_SAFETY > self.levels(leg)[2][j]:
                     self._spiky.add(leg)
                 n = len(st.meas) if rec else 0
                 if n >= 6:
