@@ -46,12 +46,17 @@ def swing(plant, seed, noise=NOISE):
     up = np.linspace(q0, apex, ASCENT)
     down = np.linspace(apex, end, DESCENT + 1)[1:]
     goals = np.concatenate([up, down])
+    return q0, goals, respond(plant, q0, goals, rng, noise)
+
+
+def respond(plant, q0, goals, rng, noise=NOISE):
+    """The plant's free response to `goals` from rest at q0, read with `noise` (rad) from `rng`."""
     th, w = q0.copy(), np.zeros(3)
     meas = np.empty_like(goals)
     for k in range(len(goals)):
         th, w, _ = step(th, w, goals[k], plant, GRAV)
         meas[k] = th + rng.normal(0, noise, 3)
-    return q0, goals, meas
+    return meas
 
 
 def run_swing(est, leg, sw):

@@ -6,7 +6,7 @@ Same synthetic plant as test_oe_adaptation (a free-run model with known paramete
 a little noise); a spike is one reading off by whole AX-12 ticks for one tick only."""
 import numpy as np
 import pytest
-from test_oe_adaptation import ASCENT, MODEL, NOISE, TRAINED, swing
+from test_oe_adaptation import ASCENT, MODEL, TRAINED, swing
 from test_oe_own_levels import TRAINED_LEVELS, adapted_estimator, blocked_detection, descent_detection
 
 from estimator.freerun_adapt import MAX_GUARDED
@@ -268,26 +268,19 @@ def test_a_free_descent_beyond_the_levels_widens_the_next_swing_until_one_stays_
 # --- a worn sensor's flicker is no spike ----------------------------------------------------------
 
 
-def coxa_still_swing(plant, seed, noise=NOISE, worn=False):
+def coxa_still_swing(plant, seed, worn=False):
     """`swing` with the coxa's goal held at its start; worn: read as a worn potentiometer does,
     0.45 tick of noise, then whole ticks."""
-    from test_oe_adaptation import GRAV
-
-    from estimator.freerun import step
+    from test_oe_adaptation import respond
+    from test_oe_misfit_baseline import read
 
     q0, goals, _ = swing(plant, seed, noise=0.0)
     goals = goals.copy()
     goals[:, 0] = q0[0]
     rng = np.random.default_rng(seed)
-    th, w = q0.copy(), np.zeros(3)
-    meas = np.empty_like(goals)
-    for k in range(len(goals)):
-        th, w, _ = step(th, w, goals[k], plant, GRAV)
-        if worn:
-            meas[k] = np.round((th + rng.normal(0, 0.45 * RAD_PER_TICK, 3)) / RAD_PER_TICK) * RAD_PER_TICK
-        else:
-            meas[k] = th + rng.normal(0, noise, 3)
-    return q0, goals, meas
+    if worn:
+        return q0, goals, read(respond(plant, q0, goals, rng, 0.45 * RAD_PER_TICK))
+    return q0, goals, respond(plant, q0, goals, rng)
 
 
 def test_a_worn_sensors_flicker_does_not_put_the_leg_on_two_samples(monkeypatch):
