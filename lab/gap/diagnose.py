@@ -1,8 +1,10 @@
 """The diagnosis: replay, localise, fit every candidate effect, rank on held-out data, name.
 
-Gap: per joint, the held-out replay RMSE with the plant's sensor quantisation noise taken out,
-gap_j = sqrt(max(MSE_j - resolution^2 / 12, 0)) (a perfect simulator still differs from a
-10-bit reading by that much, and no effect can explain it); total = sqrt(mean_j gap_j^2);
+Gap: per joint, the held-out replay RMSE with the plant's sensor quantisation noise and the
+reading's own noise taken out, gap_j = sqrt(max(MSE_j - resolution^2 / 12 - sigma_j^2, 0)) (a
+perfect simulator still differs from a noisy 10-bit reading by that much, and no effect can
+explain it; sigma_j is measured on the reference where the joint rests, lab/gap/reading_noise.py,
+and 0 without a reference); total = sqrt(mean_j gap_j^2);
 shrink = 1 - gap_after.total / gap_before.total. The plain RMSE is reported next to it.
 
 Ranking: candidates by an information criterion on held-out MSE, AIC with an effective sample
@@ -45,6 +47,7 @@ from lab.gap.outliers import summary as outlier_summary
 from lab.gap.outliers import warning as spike_warning
 from lab.gap.residual_structure import describe, features_of, structure
 from lab.gap.plant import Plant, nominal_calibration
+from lab.gap.reading_noise import noise_variance, reading_noise
 from lab.gap.replay_memo import remembering
 from lab.gap.segments import SEGMENT_LENGTH, make_segments, split, subsample
 from lab.logio import JointLog
@@ -77,14 +80,16 @@ class Diagnosis:
     localization_table: dict = field(default_factory=dict)
 
 
-def gap_of(r: np.ndarray, joints, resolution: float, valid: np.ndarray | None = None) -> dict:
+def gap_of(r: np.ndarray, joints, resolution: float, valid: np.ndarray | None = None,
+           noise: dict | None = None) -> dict:
     """Gap per joint and total of residuals r (rows, J); with `valid`, over the valid readings
-    only (r is 0 at the others: lab/gap/fit.py `residuals`)."""
+    only (r is 0 at the others: lab/gap/fit.py `residuals`); `noise`, the reading's noise record
+    (lab/gap/reading_noise.py), taken out with the quantisation."""
     if valid is None:
         mse = np.mean(r * r, axis=0)
     else:
         mse = np.sum(r * r, axis=0) / np.maximum(valid.sum(axis=0), 1)
-    floor = resolution ** 2 / 12.0
+    floor = resolution ** 2 / 12.0 + noise_variance(noise, joints)
     gap = np.sqrt(np.maximum(mse - floor, 0.0))
     return {"per_joint": {j: float(g) for j, g in zip(joints, gap)},
             "total": float(np.sqrt(np.mean(gap ** 2))),
@@ -157,8 +162,10 @@ def _diagnose(plant, target, reference, segment_length, progress, target_name, r
     sites = list(plant.effect_sites())
     sites_by_key = {s.key: s for s in sites}
 
+    noise = cal_info.get("reading_noise")  # the reference's, where the joints rest
+
     def gap(r):
-        return gap_of(r, joints, resolution, held_valid)
+        return gap_of(r, joints, resolution, held_valid, noise)
 
     def held_res(effect_sets):
         return [residuals(s, held) for s in replay_many(plant, held, calibration, effect_sets)]
@@ -523,8 +530,9 @@ def calibrate_on(plant: Plant, reference: JointLog, segment_length: int = SEGMEN
     if not np.isfinite(r_ref).all():
         raise GapInputError(f"{reference_name}: the plant's replay of it is not finite after calibration (the plant's "
                             "numbers or the log's are out of any physical range)")
-    out = {"reference": reference_name, "params": params,
-           "reference_gap": gap_of(r_ref, tuple(plant.joints), resolution, valid_mask(ref_fit))}
+    noise = reading_noise(reference, resolution, spikes)
+    out = {"reference": reference_name, "params": params, "reading_noise": noise,
+           "reference_gap": gap_of(r_ref, tuple(plant.joints), resolution, valid_mask(ref_fit), noise)}
     if ladder is not None:
         out["ladder"] = ladder
     return out

@@ -102,6 +102,17 @@ def write_report(diag: Diagnosis, out_dir: str | Path, joints: tuple[str, ...], 
     return out_dir
 
 
+def _noise_line(rec: dict | None) -> str:
+    """What the gaps take out besides the quantisation: the reference's reading noise at rest."""
+    if rec is None:
+        return "Reading noise: not measured (no reference); the gaps take out the quantisation only."
+    known = {j: s for j, s in rec["per_joint"].items() if s is not None}
+    if not known:
+        return "Reading noise: the reference never rests long enough to measure it; the gaps take out the quantisation only."
+    return ("Reading noise, measured on the reference where the joints rest and taken out of every gap: "
+            + ", ".join(f"{j} {_mrad(s)} mrad" for j, s in known.items()) + ".")
+
+
 def _markdown(r: dict, joints) -> str:
     v = r["verdict"]
     L = [f"# Sim-to-real gap: {r['target']}", ""]
@@ -110,6 +121,7 @@ def _markdown(r: dict, joints) -> str:
              + ", " + ", ".join(f"{k} = {x:.4g}" for k, x in r["calibration"]["params"].items()) + ".")
     if r["calibration"].get("ladder"):  # which structure the reference's ladder kept, and the floor it leaves
         L.append(f"Nominal structure: {r['calibration']['ladder']['line']}.")
+    L.append(_noise_line(r["calibration"].get("reading_noise")))
     sg = r["segments"]
     L.append(f"Replay: {sg['total']} free-run segments of {sg['length_rows']} rows, each started from the measured "
              f"state; {sg['fit']} fit ({sg['fit_used']} used), {sg['held_out']} held out ({sg['held_out_used']} used). "
@@ -138,7 +150,7 @@ def _markdown(r: dict, joints) -> str:
                      + (f"; {_pct(best['explained_share'])} of the gap above the reference floor)."
                         if r["calibration"]["reference"] else ")."))
     L += _structure_lines(r, joints)
-    L += ["", "## How far (held-out, mrad; gap = RMSE with the sensor's quantisation noise taken out)", "",
+    L += ["", "## How far (held-out, mrad; gap = RMSE with the sensor's quantisation and the reading's noise taken out)", "",
           "| joint | RMSE before | gap before | gap after | RMSE after |", "|---|---|---|---|---|"]
     for j in joints:
         L.append(f"| {j} | {_mrad(r['gap_before']['rmse_per_joint'][j])} | {_mrad(r['gap_before']['per_joint'][j])} | "
