@@ -28,7 +28,8 @@ smallest step of its readings), its noise measured on still stretches; neither i
 
 Rungs of the leg plant (`leg_rungs`, per servo type, shared by the three joints), on top of its
 M1 (torque scale, gear damping and friction, transport delay): the compliance curve as fitted
-(first: a wrong curve is otherwise absorbed by the friction rungs), Stribeck friction,
+(first: a wrong curve is otherwise absorbed by the friction rungs), the rotor's inertia as
+fitted (a factor on the robot description's), Stribeck friction,
 load-dependent friction, its direction asymmetry, gear play on every joint (refused below one
 tick of the reading). A rung may ask for its own search (`Rung.grid`, `nfev`, `starts`,
 `profile`, `companion`, `fit_segments`): a leg replay costs ~50x a bench one, and the leg's
@@ -138,7 +139,9 @@ def leg_rungs(plant) -> tuple[Rung, ...]:
     """The leg plant's ladder (lab/gap/leg_plant.py STRUCTURE_DEFAULTS are the keys), every
     number per servo type, shared by the three joints: the firmware's compliance curve as
     fitted (margin, slope, punch: integer registers on a grid; first, as a wrong curve is
-    otherwise absorbed by the friction rungs), Stribeck gear friction (the world's Stribeck
+    otherwise absorbed by the friction rungs), the rotor's inertia (a factor on the robot
+    description's reflected inertia: a unit's own, which a loose joint's limit cycle depends
+    on), Stribeck gear friction (the world's Stribeck
     law), load-dependent gear friction (the world's load law: per N*m of motor torque), its
     direction asymmetry (the links' load on the joint weighted apart, BAM M5's directional
     term), gear play on every joint (last: with play every replay runs at 1 kHz with the
@@ -162,6 +165,18 @@ def leg_rungs(plant) -> tuple[Rung, ...]:
         kept = float(np.clip(values["torque_scale"] * ratio, scale.lo, scale.hi))
         return [dict(point, **nominal)] + [dict(point, torque_scale=kept, delay=d) for d in dict.fromkeys((point["delay"], 0.0))]
 
+    def inertia_starts(point: dict, values: dict) -> list[dict]:
+        """A rotor's inertia trades off against the drive and the gear (the rotor dominates the
+        leg's inertia, so torque, damping and friction all over the inertia is nearly the same
+        leg): the grid point also with the model's torque scale, damping and friction scaled as
+        the inertia is, so the fit starts in that valley."""
+        ratio = point["armature"] / values.get("armature", 1.0)
+        moved = {}
+        for p in plant.calibration_params():
+            if p.name in ("torque_scale", "damping", "friction"):
+                moved[p.name] = float(np.clip(values[p.name] * ratio, p.lo, p.hi))
+        return [dict(point, **moved)]
+
     return (
         # first: the firmware's curve is the leg's largest structural unknown, and the friction
         # rungs absorb a wrong one (docs/design/gap-ladder.md, "The leg plant's ladder")
@@ -170,6 +185,8 @@ def leg_rungs(plant) -> tuple[Rung, ...]:
             ("compliance_slope", _first(slope, (8, 16, 32, 64, 128))),
             ("punch", _first(punch, (0, 16, 32, 48, 64, 96, 128)))),
              companion=register_starts, profile="compliance_slope", nfev=10),
+        Rung("armature", "the servo's rotor inertia as fitted (times the robot description's)",
+             (P("armature", 0.5, 2.0, 1.0, ""),), companion=inertia_starts),
         Rung("stribeck", "Stribeck gear friction (BAM M2)",
              (P("stribeck", 0.0, 0.3, 0.0, "N*m"), P("stribeck_v", 0.02, 1.0, 0.1, "rad/s"))),
         Rung("load", "load-dependent gear friction (BAM M3: per N*m of motor torque)", (load,)),

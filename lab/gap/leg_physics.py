@@ -75,7 +75,7 @@ class LegSteps:
         self.substeps = substeps
         self.dt = dt = plant.period / substeps
         self.fr = friction_law(plant.soft_friction, dt)
-        self.jr = jr = plant._armature
+        self.jr = jr = _rows(p.armature, rows)  # (3, R) reflected rotor inertia
         sign = plant._sign
         self.lut = plant._lut
         lut_id = np.asarray(p.lut_id)
@@ -209,10 +209,10 @@ class LegSteps:
         if not self.any_play:
             if self.structured:
                 extra, push = self.gear_structure(tau, dm, v)
-                v[:] = self._link_velocity(tau if push is None else tau + push, v, dm, q, (self.jr,) * 3,
+                v[:] = self._link_velocity(tau if push is None else tau + push, v, dm, q, self.jr,
                                            (self.fric_rigid + extra) * self.dt, self.damp_rigid)
             else:
-                v[:] = self._link_velocity(tau, v, dm, q, (self.jr,) * 3, self.rigid_dt_fric, self.damp_rigid)
+                v[:] = self._link_velocity(tau, v, dm, q, self.jr, self.rigid_dt_fric, self.damp_rigid)
             q += self.dt * v
         elif self.plant.coupled:
             self.coupled_step(tau, dm, q, v, qm, vm)

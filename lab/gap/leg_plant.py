@@ -11,9 +11,9 @@ only the gravity load moves), and `reading_offset`, only the reported angle is s
 holds the true angle: a constant set-minus-measured bias at rest). With a backlash it fits the
 hidden motor state at a segment's start on the log's rows before it (`_start_state`).
 `--reference` calibrates a torque scale, gear damping and friction, and a transport delay (M1),
-then climbs the reference's ladder of structures (lab/gap/ladder.py `leg_rungs`): Stribeck and
-load-dependent gear friction, its direction asymmetry, gear play, and the firmware's compliance
-curve as fitted; the winner's structure keys (STRUCTURE_DEFAULTS) are the nominal leg every
+then climbs the reference's ladder of structures (lab/gap/ladder.py `leg_rungs`): the
+firmware's compliance curve and the rotor's inertia as fitted, Stribeck and load-dependent gear
+friction, its direction asymmetry, and gear play; the winner's structure keys (STRUCTURE_DEFAULTS) are the nominal leg every
 effect acts on. Why a numpy plant, and what each modelling choice was measured against: docs/design/gap-leg-plant.md.
 """
 from __future__ import annotations
@@ -44,9 +44,11 @@ GUESS_TIE = (1e-6, 1e-12)  # guesses within this (relative, absolute) of the bes
 # value when absent: Stribeck friction (N*m above the Coulomb level at rest, falling over
 # `stribeck_v` rad/s), load-dependent gear friction (N*m per N*m of motor torque; `load_mu_ext`
 # per N*m of the links' load on the joint: the direction asymmetry), gear play on every joint
-# (rad), and the firmware's compliance registers (NaN: the robot description's).
+# (rad), the firmware's compliance registers (NaN: the robot description's), and the rotors'
+# reflected inertia as a factor on the robot description's (`armature`).
 STRUCTURE_DEFAULTS = {"stribeck": 0.0, "stribeck_v": 0.1, "load_mu": 0.0, "load_mu_ext": 0.0, "backlash": 0.0,
-                      "compliance_margin": math.nan, "compliance_slope": math.nan, "punch": math.nan}
+                      "compliance_margin": math.nan, "compliance_slope": math.nan, "punch": math.nan,
+                      "armature": 1.0}
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,7 @@ class _Folded:
     load_mu: np.ndarray | float = 0.0  # gear friction per N*m of motor torque
     load_mu_ext: np.ndarray | float = 0.0  # per N*m of the links' load on the joint (BAM's directional term)
     lut_id: np.ndarray | int = 0  # which compliance curve (LegPlant.compliance_lut; 0: the robot's)
+    armature: np.ndarray | float = 0.0  # (3,) kg m^2 reflected rotor inertia (0: the plant's own)
 
 
 class LegPlant:
@@ -249,6 +252,9 @@ class LegPlant:
         for k in ("stribeck", "load_mu", "backlash"):
             if not cal[k] >= 0:
                 raise ValueError(f"structure parameter {k} must be >= 0, got {cal[k]:g}")
+        if not (cal["armature"] > 0 and math.isfinite(cal["armature"])):
+            raise ValueError(f"structure parameter armature (rotor inertia, times the servo's) must be > 0, "
+                             f"got {cal['armature']:g}")
         if not cal["stribeck_v"] > 0 or not math.isfinite(cal["load_mu_ext"]):
             raise ValueError(f"structure parameters: stribeck_v must be > 0 and load_mu_ext finite "
                              f"(got {cal['stribeck_v']:g}, {cal['load_mu_ext']:g})")
@@ -310,7 +316,8 @@ class LegPlant:
         return _Folded(leg, tuple(inertia), drive, drive * self._motor.back_emf, cap, cal["damping"],
                        cal["friction"], extra_damping, extra_friction, spring_k, spring_moment, play, offset,
                        reading_offset, int(round(min(max(delay, 0.0), 2 * MAX_DELAY) / (self.period / self.substeps))),
-                       cal["stribeck"], cal["stribeck_v"], cal["load_mu"], cal["load_mu_ext"], lut_id)
+                       cal["stribeck"], cal["stribeck_v"], cal["load_mu"], cal["load_mu_ext"], lut_id,
+                       np.full(3, self._armature * cal["armature"]))
 
     # --- simulation ---------------------------------------------------------------------------
     def simulate(self, segments: Sequence[Segment], calibration: Mapping[str, float],
@@ -463,7 +470,7 @@ def _stack(folds: list[_Folded], S: int) -> _Folded:
         col(lambda f: f.play), col(lambda f: f.offset), col(lambda f: f.reading_offset),
         col(lambda f: f.delay_steps)[:, 0].astype(np.int64),
         col(lambda f: f.stribeck), col(lambda f: f.stribeck_v), col(lambda f: f.load_mu),
-        col(lambda f: f.load_mu_ext), col(lambda f: f.lut_id)[:, 0].astype(np.int64),
+        col(lambda f: f.load_mu_ext), col(lambda f: f.lut_id)[:, 0].astype(np.int64), col(lambda f: f.armature),
     )
 
 
@@ -477,7 +484,7 @@ def _repeat(p: _Folded, k: int) -> _Folded:
     return _Folded(leg, tuple(t(i) for i in p.inertia), t(p.drive), t(p.brake), t(p.cap), t(p.damping),
                    t(p.friction), t(p.extra_damping), t(p.extra_friction), t(p.spring_k), t(p.spring_moment),
                    t(p.play), t(p.offset), t(p.reading_offset), t(p.delay_steps), t(p.stribeck), t(p.stribeck_v),
-                   t(p.load_mu), t(p.load_mu_ext), t(p.lut_id))
+                   t(p.load_mu), t(p.load_mu_ext), t(p.lut_id), t(p.armature))
 
 
 def _initial_velocity(meas: np.ndarray, period: float, window: int = 4) -> np.ndarray:

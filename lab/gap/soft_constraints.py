@@ -94,17 +94,18 @@ class CoupledSolve:
     adds nothing there: each row gets the forces a solve of its own constraints gives.
 
     `fric_l`, `fric_m` (3, R): friction limits on links and motors; `loose` (n, R): the joint
-    index of each row's k-th loose joint; `half` (3, R): half the play; `im` the rotor's inverse
-    inertia; `ml0` the links' inverse mass matrix at qpos0 (for the regularisation)."""
+    index of each row's k-th loose joint; `half` (3, R): half the play; `im` (3, R): the rotors'
+    inverse inertia; `ml0` the links' inverse mass matrix at qpos0 (for the regularisation)."""
 
-    def __init__(self, fric_l, fric_m, loose, half, im: float, ml0: dict):
+    def __init__(self, fric_l, fric_m, loose, half, im: np.ndarray, ml0: dict):
         n, rows = loose.shape
-        self.im, self.rows = im, rows
+        self.rows = rows
         # where each row's k-th loose joint is in a (3, R) array: one joint for every row, or
         # the flat index of each row's entry
         self.slots = [int(loose[k, 0]) if (loose[k] == loose[k, 0]).all() else loose[k] * rows + np.arange(rows)
                       for k in range(n)]
         fric_m = [self.gather(fric_m, k) for k in range(n)]
+        self.im = im = [self.gather(im, k) for k in range(n)]  # each row's loose joint's rotor
         cons = [("L", j) for j in range(3) if (fric_l[j] > 0).any()] \
             + [("M", k) for k in range(n) if (fric_m[k] > 0).any()] + [("T", k) for k in range(n)]
         self.cons = cons
@@ -140,10 +141,10 @@ class CoupledSolve:
                 self.a0.append(_SOFT_REG * ml0[j, j])
             elif kind == "M":
                 self.lo.append(-fric_m[j]), self.hi.append(fric_m[j])
-                self.a0.append(im + _SOFT_REG * im)  # the whole diagonal: A = 1/J_r, constant
+                self.a0.append(im[j] + _SOFT_REG * im[j])  # the whole diagonal: A = 1/J_r, constant
             else:
                 self.lo.append(0.0), self.hi.append(None)
-                self.a0.append(self.gather(ml0_diag, j) + im)  # A0 of the tooth; R = (1 - d) / d * A0
+                self.a0.append(self.gather(ml0_diag, j) + im[j])  # A0 of the tooth; R = (1 - d) / d * A0
 
     def gather(self, x, k: int):
         """Each row's entry of a (3, R) array at its k-th loose joint (read only)."""
@@ -197,12 +198,12 @@ class CoupledSolve:
             else:
                 jv, ja = sv[j] * (vk[j] - vmk[j]), sv[j] * (a0lk[j] - a0mk[j])
                 b.append(-TOOTH_B * jv + TOOTH_K * imp[j] * pen[j] - ja)
-                diag.append((entry(self.tooth_diag[j]) + im) + (1.0 - imp[j]) / imp[j] * self.a0[c])
+                diag.append((entry(self.tooth_diag[j]) + im[j]) + (1.0 - imp[j]) / imp[j] * self.a0[c])
                 hi.append(np.where(pen[j] > 0, np.inf, 0.0))
         a = {}
         for key, e in self.entries.items():
             if e[0] == "im":
-                a[key] = -sv[e[1]] * im
+                a[key] = -sv[e[1]] * im[e[1]]
                 continue
             _, where, teeth = e
             s = sv[teeth[0]] * sv[teeth[1]] if len(teeth) == 2 else sv[teeth[0]] if teeth else None

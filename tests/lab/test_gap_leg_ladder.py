@@ -41,7 +41,7 @@ def leg_log(plant, n: int, calibration, seed: int = 0) -> JointLog:
 
 def test_the_leg_rungs_follow_the_issue_and_read_only_plant_keys(plant):
     rungs = L.rungs_for(plant)
-    assert [r.name for r in rungs] == ["compliance", "stribeck", "load", "directional", "backlash"]
+    assert [r.name for r in rungs] == ["compliance", "armature", "stribeck", "load", "directional", "backlash"]
     for rung in rungs:
         assert set(rung.keys) <= set(STRUCTURE_DEFAULTS)
     off = LegPlant()
@@ -73,7 +73,8 @@ def test_each_structure_changes_the_replay_and_stays_finite(plant):
     segs = [Segment(s.set, s.meas, s.t0, {}) for s in lagging_leg_segments(2, 40, seed=3)]  # no history: cheap
     base = plant.simulate(segs, M1_TRUTH, [])
     for extra in ({"stribeck": 0.1, "stribeck_v": 0.1}, {"load_mu": 0.1}, {"load_mu": 0.1, "load_mu_ext": 0.2},
-                  {"compliance_slope": 64.0}, {"backlash": 0.01}, {"backlash": 0.01, "stribeck": 0.1, "load_mu": 0.1}):
+                  {"compliance_slope": 64.0}, {"backlash": 0.01}, {"backlash": 0.01, "stribeck": 0.1, "load_mu": 0.1},
+                  {"armature": 0.7}, {"armature": 1.4, "backlash": 0.01}):
         for eff in ([], [(site_of(plant, "backlash:tibia"), [0.1])]):
             sim = plant.simulate(segs, dict(M1_TRUTH, **extra), eff)
             assert all(np.isfinite(s).all() for s in sim), extra
@@ -82,7 +83,8 @@ def test_each_structure_changes_the_replay_and_stays_finite(plant):
 
 def test_structure_keys_out_of_range_are_refused_not_replayed(plant):
     segs = lagging_leg_segments(1, 20)
-    for bad in ({"stribeck": -0.1}, {"stribeck_v": 0.0}, {"load_mu": -1.0}, {"backlash": -0.01},
+    for bad in ({"stribeck": -0.1}, {"stribeck_v": 0.0}, {"load_mu": -1.0}, {"backlash": -0.01}, {"armature": 0.0},
+                {"armature": float("nan")},
                 {"compliance_slope": 0.0}, {"compliance_margin": float("inf")}, {"punch": 5000.0}, {"bogus": 1.0}):
         with pytest.raises(ValueError):
             plant.simulate(segs, dict(M1_TRUTH, **bad), [])
@@ -115,3 +117,15 @@ def test_stribeck_friction_in_the_reference_is_learned(plant):
     assert rows["stribeck"]["accepted"]
     assert params["stribeck"] == pytest.approx(0.12, rel=0.5)
     assert rec["floor_rad"] < 0.95 * rows["M1"]["held_rmse_rad"]
+
+
+def test_a_lighter_rotor_in_the_reference_is_learned(plant):
+    """A reference whose servos' rotors have 0.7 of the robot description's inertia (a unit
+    unlike the datasheet's; the test realities draw 0.64-1.6): the armature rung wins, near
+    0.7, and lowers the floor M1 leaves."""
+    truth = dict(M1_TRUTH, armature=0.7)
+    params, rec = _ladder(plant, leg_log(plant, 3000, truth, seed=4), {"armature"})
+    rows = {r["rung"]: r for r in rec["structures"]}
+    assert rows["armature"]["accepted"] and "armature" in rec["winner"]["rungs"]
+    assert params["armature"] == pytest.approx(0.7, rel=0.1)
+    assert rec["floor_rad"] < rows["M1"]["held_rmse_rad"]

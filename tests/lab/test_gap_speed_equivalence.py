@@ -40,7 +40,7 @@ def _dense_forces(i, loose, fric_l, fric_m, half, im, ml, ml0, v, vm, a0l, a0m, 
         out = np.zeros((6, 6))
         for (a, b), e in m.items():
             out[a, b] = e[i]
-        out[3:, 3:] = np.eye(3) * im
+        out[3:, 3:] = np.diag(im[:, i])
         return out
 
     s = {j: -1.0 if r[j, i] >= 0 else 1.0 for j in joints}
@@ -94,7 +94,7 @@ def test_the_coupled_solve_gives_each_row_the_dense_solve_of_its_own_constraints
     v, vm = rng.normal(0, 2, (3, rows)), rng.normal(0, 2, (3, rows))
     a0l, a0m = rng.normal(0, 300, (3, rows)), rng.normal(0, 300, (3, rows))
     ml, ml0 = _random_link_inverse(rng, rows), _random_link_inverse(rng, rows)
-    im = 1 / 1.2e-4
+    im = 1 / rng.uniform(0.8e-4, 1.6e-4, (3, rows))  # each row's rotors, each joint its own
     solve = sc.CoupledSolve(fric_l, fric_m, loose, half, im, ml0)
     f, _ = solve.forces(v, vm, a0l, a0m, ml, r)
     touching = 0
