@@ -20,7 +20,8 @@ the verdict says where the residual sits and what it goes with (lab/gap/residual
 Combinations are greedy: with the best effect in, the best candidates by score and, for every
 joint still open, those that shrank that joint most are tried as additions, refitted jointly
 (the best by the whole error and, per open joint, the best for that joint); the best addition
-stays if it shrinks the remaining gap by MIN_SHRINK again; repeat up to MAX_EFFECTS. Spikes
+stays if it shrinks the remaining gap above the reference floor by MIN_SHRINK again; repeat up
+to MAX_EFFECTS. Spikes
 (lab/gap/outliers.py) are masked out of every gap and fit. Whatever fails inside one
 candidate's search (a plant that raises for a parameter set, e.g. an unphysical one, or a
 non-finite replay) refuses that candidate: it leaves the ranking and is listed in `refused`
@@ -277,7 +278,7 @@ def _diagnose(plant, target, reference, segment_length, progress, target_name, r
                                     "reason": refusal(exc)})
                     continue
                 after = gap(r)
-                passes = _significant(chosen_after, after, min_gap)
+                passes = _shrinks_above_floor(chosen_after, after, floor)
                 tried.append({"added_to": sorted(taken), "effect": rest[i].effect, "site": rest[i].site,
                               "params": {p.name: float(v) for p, v in zip(rest[i].params, combo.effects[-1][1])},
                               "gap_after": after, "shrink_of_remaining": _shrink(chosen_after, after),
@@ -544,6 +545,12 @@ def _shrink(before: dict, after: dict) -> float | None:
 
 def _significant(before: dict, after: dict, min_gap: float) -> bool:
     return before["total"] >= min_gap and after["total"] <= (1 - MIN_SHRINK) * before["total"]
+
+
+def _shrinks_above_floor(before: dict, after: dict, floor: float) -> bool:
+    """An addition to a combination stays if it shrinks the remaining gap above the reference
+    floor (the part an effect can explain) by MIN_SHRINK; with no floor, the plain rule."""
+    return _excess(after, floor) <= (1 - MIN_SHRINK) * _excess(before, floor)
 
 
 def _excess(gap: dict, floor: float) -> float:

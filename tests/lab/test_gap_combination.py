@@ -54,3 +54,31 @@ def test_an_addition_for_another_joint_is_tried_even_where_the_rest_of_the_gap_k
 def test_one_effect_alone_gets_no_partner(plant):
     r = D.diagnose(plant, toy_log([(site_of(plant, "gain:a"), [0.5])], noise=(0, 0, 0.003))).result
     assert _keys(r["verdict"]["effects"]) == ["gain:a"]
+
+
+def _distorted(log, amplitude=0.006):
+    """The log read through a sensor whose error on joint c goes with its angle: a structure
+    the toy plant lacks, in the reference and the field log alike (the plant's floor)."""
+    import numpy as np
+
+    from lab.logio import JointLog
+
+    meas = log.meas.copy()
+    meas[:, 2] += amplitude * np.sin(60.0 * meas[:, 2])
+    q = ToyPlant.resolution
+    return JointLog(log.meta, log.t, log.leg, log.joints, log.set, np.round(meas / q) * q)
+
+
+def test_an_addition_is_kept_by_what_it_explains_above_the_references_floor(plant):
+    """A floor the plant leaves on its reference (joint c's sensor) is in the field log too and
+    no effect can take it: the offset at b shrinks the rest of the gap above that floor by far
+    more than 30 %, so it stays, though the rest of the plain gap shrinks by less."""
+    truth = [(site_of(plant, "gain:a"), [0.5]), (site_of(plant, "offset:b"), [0.004])]
+    reference = _distorted(toy_log(seed=5))
+    r = D.diagnose(plant, _distorted(toy_log(truth)), reference).result
+    floor = r["calibration"]["reference_gap"]["total"]
+    tried = {f"{t['effect']}:{t['site']}": t for t in r["combination_tried"]}
+    t = tried["offset:b"]
+    assert t["shrink_of_remaining"] < D.MIN_SHRINK  # the plain rule would leave it out
+    assert floor > 0.5 * t["gap_after"]["total"]
+    assert t["kept"] and _keys(r["verdict"]["effects"]) == ["gain:a", "offset:b"]
