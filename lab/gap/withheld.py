@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lab.datasets import DatasetSpec, collect, write_dataset
+from hal.emulator.effects import format_effect
+from lab.datasets import GENERATOR_VERSION, DatasetSpec, collect, parse_effects, write_dataset
 from lab.logio import read_log
 from gait.robot import JOINT_NAMES, load_robot
 
@@ -61,6 +62,26 @@ OFFSET = (0.05, 0.2)  # rad, either sign: a link offset (the horn slipped on its
 READING_OFFSET = (0.02, 0.1)  # rad, either sign: a reading offset (a zero calibrated 4-20 ticks off)
 
 
+def removable(link, position: float, keep: float = 0.5) -> float:
+    """The largest mass (kg) the world's link (a rod of its mass and length about its centre of
+    mass) can lose at `position` and keep `keep` of its own inertia about its new centre of mass:
+    a larger removal is a link the world refuses (its inertia would not stay positive)."""
+    rod = link.mass * link.length ** 2 / 12.0
+
+    def inertia(dm: float) -> float:  # the world's point-mass rule (hal/emulator/world.py), dm < 0
+        total = link.mass + dm
+        com = (link.mass * link.com + dm * position) / total
+        return rod + link.mass * (link.com - com) ** 2 + dm * (position - com) ** 2
+
+    lo, hi = 0.0, 0.9 * link.mass  # removals known to keep it, and not to
+    if inertia(-hi) >= keep * rod:
+        return hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if inertia(-mid) >= keep * rod else (lo, mid)
+    return lo
+
+
 def draw_effect(kind: str, rng: np.random.Generator) -> tuple[str, str]:
     """(world spec, effect:site) for one effect at a random site and magnitude."""
     robot = load_robot()
@@ -70,6 +91,7 @@ def draw_effect(kind: str, rng: np.random.Generator) -> tuple[str, str]:
         L = robot.links[JOINT_NAMES.index(link)]
         mass = rng.uniform(*PAYLOAD_REMOVED) if rng.random() < PAYLOAD_P_REMOVED else rng.uniform(*PAYLOAD_ADDED)
         pos = rng.uniform(*PAYLOAD_POSITION) * L.length
+        mass = max(mass, -removable(L, pos))  # the same draws; a removal the link cannot lose is capped
         return f"payload:{link}:{mass:.4f},{pos:.4f}", f"payload:{link}"
     if kind in ("offset", "reading_offset"):
         span = OFFSET if kind == "offset" else READING_OFFSET
@@ -130,20 +152,42 @@ def _world(reality) -> tuple:
 
 
 def ensure_log(case: Case, root: Path, targets: int = TARGETS, reality=None) -> Path:
+    """The case's log in `root`: made there unless a log made for this case (its seed, effects,
+    targets and world, as its header records them) is there already."""
     path = root / f"{case.name.replace('#', '_').replace(':', '_')}-{case.seed}.csv"
-    if not path.is_file():
-        robot, variant = _world(reality)
-        write_dataset(path, collect(DatasetSpec(case.name, targets=targets, seed=case.seed, effects=case.effects,
-                                                variant=variant), robot))
+    robot, variant = _world(reality)
+    spec = DatasetSpec(case.name, targets=targets, seed=case.seed, effects=case.effects, variant=variant)
+    if not _made_for(path, spec, robot):
+        write_dataset(path, collect(spec, robot))
     return path
 
 
 def ensure_reference(root: Path, reality=None) -> Path:
     path = root / "reference.csv"
-    if not path.is_file():
-        robot, variant = _world(reality)
-        write_dataset(path, collect(DatasetSpec("reference", targets=REFERENCE_TARGETS, seed=999, variant=variant), robot))
+    robot, variant = _world(reality)
+    spec = DatasetSpec("reference", targets=REFERENCE_TARGETS, seed=999, variant=variant)
+    if not _made_for(path, spec, robot):
+        write_dataset(path, collect(spec, robot))
     return path
+
+
+def _made_for(path: Path, spec: DatasetSpec, robot) -> bool:
+    """Whether the log at `path` was made by `collect(spec, robot)`'s recipe: its header's
+    generator, seed, targets, effects and world variant are this code's and the spec's. A log
+    of another draw under the same name (a case's name and seed do not depend on what was
+    drawn: the link offset is drawn after the pairs) is made again."""
+    if not path.is_file():
+        return False
+    try:
+        meta = read_log(path).meta
+    except ValueError:  # a log cut short or damaged: made again
+        return False
+    effects = ";".join(format_effect(e) for e in parse_effects(spec.effects, robot)) if spec.effects else None
+    variant = (json.dumps(spec.variant.as_dict(), separators=(",", ":"))
+               if spec.variant is not None and not spec.variant.is_default else None)
+    return (meta.get("generator") == str(GENERATOR_VERSION) and meta.get("seed") == str(spec.seed)
+            and meta.get("targets") == str(spec.targets)
+            and meta.get("effects") == effects and meta.get("world_variant") == variant)
 
 
 def run_case(case: Case, root: Path, calibration: dict, reality=None) -> dict:
@@ -187,7 +231,7 @@ def summarize(rows: list[dict], min_gap: float | None = None) -> dict:
     """Accuracy over the single-effect logs (link offsets excluded: unobservable on the block,
     docs/gap.md; reading offsets are in), and
     over the ones whose gap before is at least the diagnosis's own "something to explain"
-    threshold (decided from the log, not from the truth)."""
+    threshold (decided from the log, not from the truth); pairs likewise, all and visible."""
     from lab.gap.diagnose import MIN_GAP_QUANTA
     from hal.ax12 import RAD_PER_TICK
 
@@ -196,12 +240,15 @@ def summarize(rows: list[dict], min_gap: float | None = None) -> dict:
     correct = [r for r in singles if r["top1_correct"]]
     visible = [r for r in singles if r["gap_before"] >= min_gap]
     pairs = [r for r in rows if len(r["truth"]) == 2]
+    seen_pairs = [r for r in pairs if r["gap_before"] >= min_gap]
     return {
         "visible_single_logs": len(visible),
         "visible_top1_accuracy": sum(r["top1_correct"] for r in visible) / len(visible) if visible else None,
         "pairs": len(pairs),
         "pairs_top1_in_truth": sum(r["top1_correct"] for r in pairs),
         "pairs_named_exactly": sum(r["named_correct"] for r in pairs),
+        "visible_pairs": len(seen_pairs),
+        "visible_pairs_named_exactly": sum(r["named_correct"] for r in seen_pairs),
         "single_logs": len(singles),
         "top1_correct": len(correct),
         "top1_accuracy": len(correct) / len(singles) if singles else None,

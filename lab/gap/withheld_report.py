@@ -69,8 +69,10 @@ def summary_lines(doc: dict) -> list[str]:
         f"{len(wrong_first)} name a wrong first effect"
         + (f" ({', '.join(r['case'] for r in wrong_first)})" if wrong_first else "") + ".",
         f"* **Vanilla against vanilla: `{s['vanilla_status']}`.**",
-        f"* **Pairs:** {s['pairs_named_exactly']} of {s['pairs']} named exactly; top-1 one of the pair in "
-        f"{s['pairs_top1_in_truth']} of {s['pairs']}.",
+        f"* **Pairs:** {s['pairs_named_exactly']} of {s['pairs']} named exactly"
+        + (f" ({s['visible_pairs_named_exactly']} of the {s['visible_pairs']} above the threshold)"
+           if s.get("visible_pairs") is not None and s["visible_pairs"] != s["pairs"] else "")
+        + f"; top-1 one of the pair in {s['pairs_top1_in_truth']} of {s['pairs']}.",
     ]
     if offsets:
         out.append("* **Link offsets** (reported apart, unobservable on the block at these sizes): "

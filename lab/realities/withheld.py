@@ -75,9 +75,18 @@ def markdown_table(out: dict) -> str:
         floor = s["reference_floor"]
         lines.append(f"| {fam['reality']['family']}#{fam['reality']['index']} | "
                      f"{'-' if floor is None else f'{1000 * floor:.1f}'} | {s['visible_single_logs']} | "
-                     f"{right} ({'-' if acc is None else f'{100 * acc:.0f} %'}) | {s['pairs_named_exactly']} of {s['pairs']} | "
+                     f"{right} ({'-' if acc is None else f'{100 * acc:.0f} %'}) | {_pairs(s)} | "
                      f"{shrink} | {s['vanilla_status']} | {s['outside_status']} |")
     return "\n".join(lines) + "\n"
+
+
+def _pairs(s: dict) -> str:
+    """"k of n" pairs named exactly, and of the visible ones when some are not."""
+    out = f"{s['pairs_named_exactly']} of {s['pairs']}"
+    seen = s.get("visible_pairs")
+    if seen is not None and seen != s["pairs"]:
+        out += f" ({s['visible_pairs_named_exactly']} of {seen} visible)"
+    return out
 
 
 def run_suite(realities: list[Reality], root, seed: int = SEED, draws: int = 1, pairs: int = 2, jobs: int = 1) -> dict:

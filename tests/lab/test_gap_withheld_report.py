@@ -57,3 +57,20 @@ def test_the_command_rewrites_only_its_block_and_refuses_what_is_not_a_result(tm
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a scarab-gap-withheld/1 result" in err[0]
     assert page.read_text() == text  # nothing written on a refusal
+
+
+def test_a_pair_whose_gap_is_under_the_threshold_is_counted_apart():
+    """A pair the log cannot show (its gap under the "something to explain" threshold) is one
+    no verdict can name: the summary counts the visible pairs apart, and the page says both."""
+    from lab.gap.withheld import summarize
+
+    doc = _doc()
+    doc["rows"].append(_row("pair#1", ["torque_limit:femur:0.37", "payload:femur:-0.015,0.02"],
+                            ["torque_limit:femur", "payload:femur"], "payload:femur", True, [], "none", 0.0004,
+                            0.0, 0.02))
+    doc["rows"].append(_row("pair#2", ["spring:coxa:0.3,0.5", "gain:tibia:0.5"], ["spring:coxa", "gain:tibia"],
+                            "spring:coxa", True, ["spring:coxa", "gain:tibia"], "named", 0.02, 0.9, 0.7))
+    s = summarize(doc["rows"], min_gap=doc["min_gap"])
+    assert (s["pairs"], s["pairs_named_exactly"], s["visible_pairs"], s["visible_pairs_named_exactly"]) == (3, 1, 2, 1)
+    doc["summary"] = s
+    assert "1 of 3 named exactly (1 of the 2 above the threshold)" in render(doc)
