@@ -13,8 +13,8 @@ hidden motor state at a segment's start on the log's rows before it (`_start_sta
 `--reference` calibrates a torque scale, gear damping and friction, and a transport delay (M1),
 then climbs the reference's ladder of structures (lab/gap/ladder.py `leg_rungs`): the
 firmware's compliance curve and the rotor's inertia as fitted, Stribeck and load-dependent gear
-friction, its direction asymmetry, and gear play; the winner's structure keys (STRUCTURE_DEFAULTS) are the nominal leg every
-effect acts on. Why a numpy plant, and what each modelling choice was measured against: docs/design/gap-leg-plant.md.
+friction, its direction asymmetry, and gear play; the winner's structure keys
+(STRUCTURE_DEFAULTS) are the nominal leg every effect acts on. Why a numpy plant, and what each modelling choice was measured against: docs/design/gap-leg-plant.md.
 """
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ class _Folded:
     load_mu: np.ndarray | float = 0.0  # gear friction per N*m of motor torque
     load_mu_ext: np.ndarray | float = 0.0  # per N*m of the links' load on the joint (BAM's directional term)
     lut_id: np.ndarray | int = 0  # which compliance curve (LegPlant.compliance_lut; 0: the robot's)
-    armature: np.ndarray | float = 0.0  # (3,) kg m^2 reflected rotor inertia (0: the plant's own)
+    armature: np.ndarray | float = 0.0  # (3,) kg m^2 reflected rotor inertia (LegPlant._fold always sets it)
 
 
 class LegPlant:

@@ -10,9 +10,10 @@ reading of a still shaft has 0, so
 
 Motion makes consecutive differences alike (a positive product), so what the window test lets
 through of a creep or a ring lowers the estimate, and noise too small to dither reads low too:
-the estimate errs towards discounting less. Readings flagged as spikes (lab/gap/outliers.py) are left out. Fewer than
-MIN_REST_ROWS differences at rest give no estimate (None: nothing is discounted). Why and how
-it was checked: docs/design/gap-verdict.md, "The reading's noise".
+the estimate errs towards discounting less. Readings flagged as spikes (lab/gap/outliers.py)
+are left out. Fewer than MIN_REST_ROWS difference pairs at rest give no estimate (None:
+nothing is discounted). Why and how it was checked: docs/design/gap-verdict.md, "The
+reading's noise".
 """
 from __future__ import annotations
 
