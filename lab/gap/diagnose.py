@@ -66,6 +66,7 @@ RIVALS = 3  # candidates tried in place of a combination's first effect
 GRID_SEGMENTS = 24  # the grids only rank and start; least squares sees all fit segments
 PLAY_SEGMENTS = 24  # a play is searched on at most this many fit segments: where its joint's load reverses most
 GREEDY_POOL = 6  # candidates (by single score) tried as additions to the combination
+GRID_BEST_REFINED = 3  # of them, the best by the grid's whole SSE refined by least squares
 PER_JOINT_POOL = 2  # and per joint still open, the candidates that shrank its gap most
 UNEXPLAINED_GAP = 2.0  # times MIN_GAP_QUANTA above the reference floor: a gap a verdict must account for
 EXPLAINED_SHARE = 0.5  # ... and the best the vocabulary does must explain this share of it, else `unexplained`
@@ -416,16 +417,16 @@ def _pool(candidates, after: dict, floor_pj: dict, min_gap: float, taken: set, s
 
 def _additions_to_try(plant, segments, calibration, grid: list[Fitted], rest, candidates, chosen, after: dict,
                       floor_pj: dict, min_gap: float, joints) -> list[tuple[int, list]]:
-    """(index in `rest`, start effects) of the additions least squares refines: the best grid
-    point by the whole SSE, and for every joint whose gap is still open the addition that
+    """(index in `rest`, start effects) of the additions least squares refines: the
+    GRID_BEST_REFINED best grid points by the whole SSE, and for every joint whose gap is still open the addition that
     lowers that joint's SSE most on the grid (its replays are remembered), or, where no grid
     point lowers it (a small effect falls between the grid's points), the addition whose own
     single fit shrank that joint's gap most, started from that fit's values."""
     live = [i for i, g in enumerate(grid) if not g.refused]
     if not live:
         return []
-    tries = [min(live, key=lambda i: grid[i].fit_sse)]
-    starts = {tries[0]: grid[tries[0]].effects}
+    tries = sorted(live, key=lambda i: grid[i].fit_sse)[:GRID_BEST_REFINED]
+    starts = {i: grid[i].effects for i in tries}
     open_j = [joints.index(j) for j in _open_joints(after, floor_pj, min_gap)]
     if open_j:
         per = residuals_by_owner(plant, segments, calibration, [grid[i].effects for i in live] + [list(chosen)],

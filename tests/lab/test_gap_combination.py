@@ -82,3 +82,14 @@ def test_an_addition_is_kept_by_what_it_explains_above_the_references_floor(plan
     assert t["shrink_of_remaining"] < D.MIN_SHRINK  # the plain rule would leave it out
     assert floor > 0.5 * t["gap_after"]["total"]
     assert t["kept"] and _keys(r["verdict"]["effects"]) == ["gain:a", "offset:b"]
+
+
+def test_the_second_effect_is_chosen_from_more_than_the_grids_single_best(plant):
+    """A delay of all joints and joint a's rate at 0.6: with the delay in, the grid's single best
+    addition by the whole error is a's viscous friction (a slower a looks damped), and refined
+    alone it passes; refining the grid's three best, the gain is among them and leaves less."""
+    truth = [(site_of(plant, "delay:all"), [0.04]), (site_of(plant, "gain:a"), [0.6])]
+    r = D.diagnose(plant, toy_log(truth, noise=(0, 0, 0.003))).result
+    tried = {f"{t['effect']}:{t['site']}" for t in r["combination_tried"] if t["added_to"] == ["delay:all"]}
+    assert {"gain:a", "viscous_friction:a"} <= tried
+    assert _keys(r["verdict"]["effects"]) == ["delay:all", "gain:a"]
