@@ -19,13 +19,12 @@ floor and the best the vocabulary does explains less than EXPLAINED_SHARE of tha
 the verdict says where the residual sits and what it goes with (lab/gap/residual_structure.py).
 Combinations are greedy: with the best effect in, the best candidates by score and, for every
 joint still open, those that shrank that joint most are tried as additions, refitted jointly
-(the best by the whole error and, per open joint, the best for that joint); the best addition
-stays if it shrinks the remaining gap above the reference floor by MIN_SHRINK again; repeat up
-to MAX_EFFECTS. Spikes
-(lab/gap/outliers.py) are masked out of every gap and fit. Whatever fails inside one
-candidate's search (a plant that raises for a parameter set, e.g. an unphysical one, or a
-non-finite replay) refuses that candidate: it leaves the ranking and is listed in `refused`
-with the reason. Rules and measurements: docs/gap.md, docs/design/gap-verdict.md.
+(the grid's three best by the whole error and, per open joint, the best for that joint); the
+best addition stays if it shrinks the remaining gap above the reference floor by MIN_SHRINK
+again; repeat up to MAX_EFFECTS. Spikes (lab/gap/outliers.py) are masked out of every gap and
+fit. Whatever fails inside one candidate's search (a plant that raises for a parameter set,
+e.g. an unphysical one, or a non-finite replay) refuses that candidate: it leaves the ranking
+and is listed in `refused` with the reason. Rules and measurements: docs/gap.md, docs/design/gap-verdict.md.
 """
 from __future__ import annotations
 
@@ -418,8 +417,8 @@ def _pool(candidates, after: dict, floor_pj: dict, min_gap: float, taken: set, s
 def _additions_to_try(plant, segments, calibration, grid: list[Fitted], rest, candidates, chosen, after: dict,
                       floor_pj: dict, min_gap: float, joints) -> list[tuple[int, list]]:
     """(index in `rest`, start effects) of the additions least squares refines: the
-    GRID_BEST_REFINED best grid points by the whole SSE, and for every joint whose gap is still open the addition that
-    lowers that joint's SSE most on the grid (its replays are remembered), or, where no grid
+    GRID_BEST_REFINED best grid points by the whole SSE, and for every joint whose gap is still
+    open the addition that lowers that joint's SSE most on the grid (its replays are remembered), or, where no grid
     point lowers it (a small effect falls between the grid's points), the addition whose own
     single fit shrank that joint's gap most, started from that fit's values."""
     live = [i for i, g in enumerate(grid) if not g.refused]
