@@ -112,15 +112,24 @@ def _rod(link, radius) -> LinkInertial:
     return LinkInertial(link.mass, link.com, link.mass * link.length**2 / 12.0, link.mass * radius**2 / 2.0)
 
 
+def with_point_mass(inertial: LinkInertial, mass: float, position: float) -> LinkInertial:
+    """The link with a point mass added at `position` along it (negative: removed there): its
+    mass, centre of mass and inertia about that centre; unchecked (the total mass must be
+    non-zero). How the world folds a payload into a link, for whoever must predict it."""
+    total = inertial.mass + mass
+    com = (inertial.mass * inertial.com + mass * position) / total
+    perpendicular = inertial.perpendicular + inertial.mass * (inertial.com - com) ** 2 + mass * (position - com) ** 2
+    return LinkInertial(total, com, perpendicular, inertial.axial)
+
+
 def _add_point_mass(inertial: LinkInertial, mass: float, position: float, effect: Effect) -> LinkInertial:
     total = inertial.mass + mass
     if total <= 0:
         raise ValueError(f"{effect.describe()}: the link mass would be {total:g} kg (must stay > 0)")
-    com = (inertial.mass * inertial.com + mass * position) / total
-    perpendicular = inertial.perpendicular + inertial.mass * (inertial.com - com) ** 2 + mass * (position - com) ** 2
-    if perpendicular <= 0:
+    out = with_point_mass(inertial, mass, position)
+    if out.perpendicular <= 0:
         raise ValueError(f"{effect.describe()}: the link inertia would not stay positive")
-    return LinkInertial(total, com, perpendicular, inertial.axial)
+    return out
 
 
 # --- MJCF generation (pure) ------------------------------------------------------------------

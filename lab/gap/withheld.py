@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from hal.emulator.effects import format_effect
+from hal.emulator.world import LinkInertial, with_point_mass
 from lab.datasets import GENERATOR_VERSION, DatasetSpec, collect, parse_effects, write_dataset
 from lab.logio import read_log
 from gait.robot import JOINT_NAMES, load_robot
@@ -67,11 +68,10 @@ def removable(link, position: float, keep: float = 0.5) -> float:
     mass) can lose at `position` and keep `keep` of its own inertia about its new centre of mass:
     a larger removal is a link the world refuses (its inertia would not stay positive)."""
     rod = link.mass * link.length ** 2 / 12.0
+    own = LinkInertial(link.mass, link.com, rod, 0.0)
 
-    def inertia(dm: float) -> float:  # the world's point-mass rule (hal/emulator/world.py), dm < 0
-        total = link.mass + dm
-        com = (link.mass * link.com + dm * position) / total
-        return rod + link.mass * (link.com - com) ** 2 + dm * (position - com) ** 2
+    def inertia(dm: float) -> float:  # the world's point-mass rule, dm < 0
+        return with_point_mass(own, dm, position).perpendicular
 
     lo, hi = 0.0, 0.9 * link.mass  # removals known to keep it, and not to
     if inertia(-hi) >= keep * rod:
