@@ -43,11 +43,12 @@ def commands(n: int, period: float, seed: int = 0, piece: int = 200) -> np.ndarr
 
 
 def bench_log(plant=None, n: int = 2400, effects: Sequence = (), calibration: Mapping | None = None,
-              seed: int = 0, kp: float = 400, sensor=None) -> JointLog:
-    """The bench plant's own free run over `commands`, read through the encoder (and through
-    `sensor(y) -> y'` first, a distortion outside the vocabulary)."""
+              seed: int = 0, kp: float = 400, sensor=None, goal: np.ndarray | None = None) -> JointLog:
+    """The bench plant's own free run over `goal` (default: `commands`), read through the
+    encoder (and through `sensor(y) -> y'` first, a distortion outside the vocabulary)."""
     plant = plant or bench_plant()
-    goal = commands(n, plant.period, seed)
+    goal = commands(n, plant.period, seed) if goal is None else np.asarray(goal, dtype=float)
+    n = len(goal)
     seg = Segment(goal[:, None], np.full((n, 1), goal[0]), 0.0, {"kp": str(kp)})
     y = plant.simulate([seg], dict(calibration or {}), list(effects))[0][:, 0]
     if sensor is not None:

@@ -5,10 +5,12 @@ small offset falls between the coarse grid's points, so only a fit started from 
 candidate's own values finds it). Exercised on a toy plant (tests/lab/gap_synth.py)."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from gap_synth import ToyPlant, site_of, toy_log
 from lab.gap import diagnose as D
+from lab.logio import JointLog
 
 
 @pytest.fixture(scope="module")
@@ -59,10 +61,6 @@ def test_one_effect_alone_gets_no_partner(plant):
 def _distorted(log, amplitude=0.006):
     """The log read through a sensor whose error on joint c goes with its angle: a structure
     the toy plant lacks, in the reference and the field log alike (the plant's floor)."""
-    import numpy as np
-
-    from lab.logio import JointLog
-
     meas = log.meas.copy()
     meas[:, 2] += amplitude * np.sin(60.0 * meas[:, 2])
     q = ToyPlant.resolution

@@ -9,7 +9,6 @@ import pytest
 from gap_synth import bench_log, bench_plant, site_of
 from lab.gap.diagnose import diagnose, gap_of
 from lab.gap.reading_noise import MIN_REST_ROWS, SETTLE_ROWS, reading_noise
-from lab.gap.plant import Segment
 from lab.logio import JointLog
 
 Q = 0.005  # rad per tick
@@ -82,11 +81,7 @@ def _bench_steps(plant, n, seed, noise, effects=()):
     hold = int(round(3.0 / plant.period))
     levels = np.repeat(rng.uniform(-0.8, 0.8, -(-n // hold)), hold)[:n]
     goal = np.convolve(np.r_[np.full(7, levels[0]), levels, np.full(7, levels[-1])], np.ones(15) / 15, mode="valid")
-    seg = Segment(goal[:, None], np.full((n, 1), goal[0]), 0.0, {"kp": "400"})
-    y = plant.simulate([seg], {}, list(effects))[0][:, 0] + rng.normal(0.0, noise, n)
-    meas = np.round(y / plant.resolution) * plant.resolution
-    return JointLog({"period": f"{plant.period:g}", "source": "synthetic", "kp": "400"},
-                    np.arange(n) * plant.period, None, (plant.joint,), goal[:, None], meas[:, None])
+    return bench_log(plant, effects=effects, goal=goal, sensor=lambda y: y + rng.normal(0.0, noise, len(y)))
 
 
 def test_the_diagnosis_measures_the_references_noise_and_its_gaps_discount_it():

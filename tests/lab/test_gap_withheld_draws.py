@@ -3,7 +3,7 @@ more of a link than the world's rod model of it can lose (the suite with 2 draws
 drew 27.5 g off the tibia's tip, and the world refused the log). Cheap: no world is run."""
 from __future__ import annotations
 
-from gait.robot import load_robot
+from gait.robot import JOINT_NAMES, load_robot
 from hal.emulator.world import Modifications
 from lab.datasets import parse_effects
 from lab.gap import withheld
@@ -19,7 +19,7 @@ def test_every_drawn_effect_is_one_the_world_accepts():
                 if spec.startswith("payload:"):
                     link, values = spec.split(":")[1:]
                     mass, pos = map(float, values.split(","))
-                    L = robot.links[("coxa", "femur", "tibia").index(link)]
+                    L = robot.links[JOINT_NAMES.index(link)]
                     capped += mass < 0 and abs(mass) >= withheld.removable(L, pos) - 1e-4
     assert capped > 0  # the cap was needed somewhere in these draws (else the test shows nothing)
 
